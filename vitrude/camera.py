@@ -1,0 +1,168 @@
+"""Pinhole camera and its mount on the robot.
+
+Frames: the robot's ``base_link`` is x forward, y left, z up (REP 103); the camera's optical frame
+is x right, y down, z forward (REP 103 ``*_optical``). Image pixels are (u right, v down) with
+(0, 0) the centre of the top-left pixel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vitrude.config import require
+
+# Columns are the optical axes expressed in base_link: x_opt -> -y_base, y_opt -> -z_base,
+# z_opt -> +x_base.
+_BASE_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in pixels; ``distortion`` is plumb-bob (k1, k2, p1, p2, k3)."""
+
+    width_px: int = 640
+    height_px: int = 480
+    fx_px: float = 500.0
+    fy_px: float = 500.0
+    cx_px: float = 319.5
+    cy_px: float = 239.5
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        require(self.width_px > 0 and self.height_px > 0, "camera size must be positive")
+        require(self.fx_px > 0 and self.fy_px > 0, "camera focal lengths must be positive")
+
+    @property
+    def matrix(self) -> NDArray[np.float64]:
+        """(3, 3) K."""
+        return np.array(
+            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
+        )
+
+    @property
+    def horizontal_fov_rad(self) -> float:
+        return 2.0 * math.atan(self.width_px / (2.0 * self.fx_px))
+
+
+@dataclass(frozen=True)
+class CameraMount:
+    """Where the camera sits on the robot: offset in metres, yaw/pitch/roll in degrees.
+
+    ``yaw_deg`` is CCW from the robot's heading (positive looks left); ``pitch_deg`` positive
+    tilts the optical axis down towards the ground.
+    """
+
+    x_m: float = 0.2
+    y_m: float = 0.0
+    z_m: float = 0.6
+    yaw_deg: float = 0.0
+    pitch_deg: float = 5.0
+    roll_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        require(self.z_m > 0.05, f"camera mount z_m must be above the ground, got {self.z_m}")
+        require(abs(self.pitch_deg) < 80, f"camera pitch_deg must be within +-80, got {self.pitch_deg}")
+
+    @property
+    def rotation_base_optical(self) -> NDArray[np.float64]:
+        """(3, 3) R such that v_base = R @ v_optical."""
+        yaw, pitch, roll = (math.radians(a) for a in (self.yaw_deg, self.pitch_deg, self.roll_deg))
+        cz, sz = math.cos(yaw), math.sin(yaw)
+        cy, sy = math.cos(pitch), math.sin(pitch)
+        cx, sx = math.cos(roll), math.sin(roll)
+        rz = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+        ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+        rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+        return rz @ ry @ rx @ _BASE_FROM_OPTICAL
+
+    @property
+    def translation_base_m(self) -> NDArray[np.float64]:
+        """(3,) camera centre in base_link, metres."""
+        return np.array([self.x_m, self.y_m, self.z_m])
+
+    def quaternion_xyzw(self) -> tuple[float, float, float, float]:
+        """The rotation base_link -> camera optical frame as a unit quaternion (x, y, z, w)."""
+        return quaternion_from_matrix(self.rotation_base_optical)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics plus mount: everything needed to turn pixels into rays in base_link."""
+
+    intrinsics: CameraIntrinsics = field(default_factory=CameraIntrinsics)
+    mount: CameraMount = field(default_factory=CameraMount)
+
+
+def quaternion_from_matrix(rotation: NDArray[np.float64]) -> tuple[float, float, float, float]:
+    """(x, y, z, w) unit quaternion of a (3, 3) rotation matrix (Shepperd's method)."""
+    m = rotation
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    return (x / norm, y / norm, z / norm, w / norm)
+
+
+def matrix_from_quaternion(x: float, y: float, z: float, w: float) -> NDArray[np.float64]:
+    """(3, 3) rotation matrix of a quaternion (x, y, z, w); normalises it first."""
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if norm == 0:
+        raise ValueError("zero quaternion")
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def pixel_rays_optical(intrinsics: CameraIntrinsics) -> NDArray[np.float32]:
+    """(H, W, 3) float32 unit rays in the optical frame through every pixel centre (no distortion)."""
+    u = (np.arange(intrinsics.width_px, dtype=np.float64) - intrinsics.cx_px) / intrinsics.fx_px
+    v = (np.arange(intrinsics.height_px, dtype=np.float64) - intrinsics.cy_px) / intrinsics.fy_px
+    uu, vv = np.meshgrid(u, v)
+    rays = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    return rays.astype(np.float32)
+
+
+def project_optical(
+    points_optical: NDArray[np.float64], intrinsics: CameraIntrinsics
+) -> NDArray[np.float64]:
+    """(N, 3) points in the optical frame -> (N, 2) pixels (u, v). Points need z > 0."""
+    z = points_optical[:, 2]
+    u = intrinsics.fx_px * points_optical[:, 0] / z + intrinsics.cx_px
+    v = intrinsics.fy_px * points_optical[:, 1] / z + intrinsics.cy_px
+    return np.stack([u, v], axis=1)
+
+
+def bearing_from_pixel(
+    u_px: float | NDArray[np.float64],
+    v_px: float | NDArray[np.float64],
+    camera: Camera,
+) -> NDArray[np.float64]:
+    """Bearing (rad, base frame, CCW+) of the vertical plane through the ray of pixel (u, v).
+
+    For a vertical trunk this is the trunk's bearing from the camera centre, whatever the pitch.
+    """
+    k = camera.intrinsics
+    x = (np.asarray(u_px, dtype=np.float64) - k.cx_px) / k.fx_px
+    y = (np.asarray(v_px, dtype=np.float64) - k.cy_px) / k.fy_px
+    rays = np.stack([x, y, np.ones_like(x)], axis=-1) @ camera.mount.rotation_base_optical.T
+    return np.arctan2(rays[..., 1], rays[..., 0])

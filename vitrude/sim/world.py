@@ -1,0 +1,210 @@
+"""The synthetic vineyard: terraces along a hillside contour, rows of vines and masts.
+
+Geometry. The hill rises towards +y. The contour coordinate of a point is
+``c(x, y) = y - f(x)`` with ``f(x) = A sin(2 pi x / wavelength + phase)``: lines of equal ``c``
+are the gently curved contour lines the terraces follow. Terrace ``k`` is the band of ``c``
+around ``k * pitch``; its floor is flat at height ``k * bank_height``; the bank up to terrace
+``k + 1`` occupies ``c`` in ``[k pitch + pitch/2 - bank/2, k pitch + pitch/2 + bank/2]``. Each
+terrace holds two rows at ``c = k pitch -+ row_spacing / 2`` with the alley between them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vitrude.sim.scene import WorldConfig
+
+KIND_TRUNK = 0
+KIND_MAST = 1
+KIND_NAMES = ("trunk", "mast")
+
+
+@dataclass(frozen=True)
+class Contour:
+    """The hillside contour f(x) that the rows follow."""
+
+    amplitude_m: float
+    wavelength_m: float
+    phase_rad: float
+
+    def offset(self, x_m: NDArray[np.float64] | float) -> NDArray[np.float64]:
+        """f(x): lateral offset of the contour at x, metres."""
+        return self.amplitude_m * np.sin(2 * np.pi * np.asarray(x_m) / self.wavelength_m + self.phase_rad)
+
+    def slope(self, x_m: NDArray[np.float64] | float) -> NDArray[np.float64]:
+        """f'(x), dimensionless."""
+        k = 2 * np.pi / self.wavelength_m
+        return self.amplitude_m * k * np.cos(k * np.asarray(x_m) + self.phase_rad)
+
+    def c_of(self, x_m: NDArray[np.float64], y_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Contour coordinate c(x, y) = y - f(x)."""
+        return np.asarray(y_m) - self.offset(x_m)
+
+
+@dataclass(frozen=True)
+class Plants:
+    """All trunks and masts, one entry each (arrays of length M)."""
+
+    ids: NDArray[np.int64]
+    kind: NDArray[np.int8]  # KIND_TRUNK or KIND_MAST
+    xyz_m: NDArray[np.float64]  # (M, 3) base of the axis, z = floor height of its terrace
+    diameter_m: NDArray[np.float64]
+    height_m: NDArray[np.float64]
+    lean_xy: NDArray[np.float64]  # (M, 2) horizontal displacement of the top per metre of height
+    tint: NDArray[np.float64]  # (M, 3) colour multiplier
+    style: NDArray[np.int8]  # texture variant (bark variant or mast material)
+    terrace: NDArray[np.int64]
+    row: NDArray[np.int64]  # global row index: 2 * terrace + (0 downhill, 1 uphill)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+@dataclass(frozen=True)
+class CanopySegment:
+    """Foliage between two neighbouring plants of a row (planar quad), with a texture variant."""
+
+    start_xy_m: NDArray[np.float64]
+    end_xy_m: NDArray[np.float64]
+    z_m: float
+    variant: int
+    row: int
+
+
+@dataclass(frozen=True)
+class World:
+    """The vineyard: config, contour, plants, canopy segments, and wire spans between masts."""
+
+    config: WorldConfig
+    contour: Contour
+    plants: Plants
+    canopy: tuple[CanopySegment, ...]
+
+    # ---- terrace geometry -------------------------------------------------------------------
+    def terrace_height_m(self, k: int | NDArray[np.int64]) -> NDArray[np.float64]:
+        return np.asarray(k, dtype=np.float64) * self.config.bank_height_m
+
+    def alley_c_m(self, k: int) -> float:
+        """Contour coordinate of the centre of terrace k's alley."""
+        return k * self.config.terrace_pitch_m
+
+    def ground_height_m(self, c_m: NDArray[np.float64] | float) -> NDArray[np.float64]:
+        """Ground height (m) at contour coordinate c: flat floors joined by banks."""
+        cfg = self.config
+        c = np.asarray(c_m, dtype=np.float64)
+        p, b, h = cfg.terrace_pitch_m, cfg.bank_width_m, cfg.bank_height_m
+        k = np.floor((c + p / 2) / p)  # terrace whose band contains c
+        local = c - k * p  # in [-p/2, p/2)
+        rise_lo = p / 2 - b / 2
+        up = np.clip((local - rise_lo) / b, 0.0, 1.0)  # lower half of bank k (towards k + 1)
+        # local < -rise_lo: the upper half of bank k - 1, still below terrace k's floor
+        below = np.where(local < -rise_lo, (local + p / 2 + b / 2) / b - 1.0, 0.0)
+        return (k + up + below) * h
+
+    def row_c_m(self, row: int) -> float:
+        """Contour coordinate of a global row (2k downhill, 2k+1 uphill row of terrace k)."""
+        k, side = divmod(row, 2)
+        return self.alley_c_m(k) + (0.5 if side else -0.5) * self.config.row_spacing_m
+
+    @property
+    def extent_xy_m(self) -> tuple[float, float, float, float]:
+        """(xmin, xmax, ymin, ymax) of the plants, metres."""
+        xy = self.plants.xyz_m[:, :2]
+        return (float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max()))
+
+
+def build_world(config: WorldConfig, rng: np.random.Generator) -> World:
+    """Lay out the terraces, rows, vines and masts for ``config`` with randomness from ``rng``."""
+    contour = Contour(
+        config.contour_amplitude_m, config.contour_wavelength_m, float(rng.uniform(0, 2 * np.pi))
+    )
+    records: list[tuple] = []
+    canopy: list[CanopySegment] = []
+    n_rows = 2 * config.n_terraces
+    for row in range(n_rows):
+        row_plants = _lay_row(config, contour, row, rng)
+        records.extend(row_plants)
+        canopy.extend(_canopy_for_row(config, row_plants, row, rng))
+    plants = _plants_from_records(records)
+    return World(config=config, contour=contour, plants=plants, canopy=tuple(canopy))
+
+
+def _lay_row(config: WorldConfig, contour: Contour, row: int, rng: np.random.Generator) -> list[tuple]:
+    """Plants of one row as tuples (kind, x, y, z, diameter, height, lean_x, lean_y, tint, style, terrace, row)."""
+    terrace, side = divmod(row, 2)
+    c_row = terrace * config.terrace_pitch_m + (0.5 if side else -0.5) * config.row_spacing_m
+    z = terrace * config.bank_height_m
+    n_vines = int(config.row_length_m // config.vine_spacing_m) + 1
+    xs_vine = np.arange(n_vines) * config.vine_spacing_m
+    xs_vine = xs_vine + rng.normal(0.0, config.vine_spacing_jitter_m, n_vines)
+    present = rng.random(n_vines) >= config.missing_vine_fraction
+    present[0] = present[-1] = True
+    plants: list[tuple] = []
+
+    def place(kind: int, x: float, diameter: float, height: float, lean_deg: float, style: int) -> None:
+        normal = np.array([-float(contour.slope(x)), 1.0])
+        normal /= np.linalg.norm(normal)
+        lateral = rng.normal(0.0, config.vine_lateral_jitter_m)
+        y = float(contour.offset(x)) + c_row + lateral * normal[1]
+        x_pos = x + lateral * normal[0]
+        azimuth = rng.uniform(0, 2 * np.pi)
+        lean = math.tan(math.radians(lean_deg))
+        hue = rng.normal(1.0, 0.05 if kind == KIND_TRUNK else 0.02, 3)
+        tint = np.clip(hue * rng.normal(1.0, 0.15 if kind == KIND_TRUNK else 0.08), 0.55, 1.5)
+        plants.append(
+            (kind, x_pos, y, z, diameter, height, lean * math.cos(azimuth), lean * math.sin(azimuth),
+             tint, style, terrace, row)
+        )
+
+    end_offset = 0.6 * config.vine_spacing_m
+    for x_end in (xs_vine[0] - end_offset, xs_vine[-1] + end_offset):
+        place(KIND_MAST, x_end, rng.uniform(*config.mast_diameter_m) * 1.2, config.mast_height_m + 0.1,
+              rng.uniform(0, 3.0), int(rng.integers(0, 3)))
+    for i, x in enumerate(xs_vine):
+        if present[i]:
+            diameter = rng.uniform(*config.trunk_diameter_m)
+            height = rng.uniform(*config.trunk_height_m)
+            lean_deg = config.trunk_lean_deg_max * math.sqrt(rng.random())
+            place(KIND_TRUNK, float(x), diameter, height, lean_deg, int(rng.integers(0, 4)))
+        if i < n_vines - 1 and (i + 1) % config.mast_every_n_vines == 0:
+            x_mast = 0.5 * (xs_vine[i] + xs_vine[i + 1])
+            place(KIND_MAST, float(x_mast), rng.uniform(*config.mast_diameter_m), config.mast_height_m,
+                  rng.uniform(0, 2.0), int(rng.integers(0, 3)))
+    plants.sort(key=lambda p: p[1])
+    return plants
+
+
+def _canopy_for_row(config: WorldConfig, row_plants: list[tuple], row: int, rng: np.random.Generator) -> list[CanopySegment]:
+    segments = []
+    for a, b in zip(row_plants[:-1], row_plants[1:], strict=True):
+        segments.append(
+            CanopySegment(
+                start_xy_m=np.array([a[1], a[2]]),
+                end_xy_m=np.array([b[1], b[2]]),
+                z_m=float(a[3]),
+                variant=int(rng.integers(0, 4)),
+                row=row,
+            )
+        )
+    return segments
+
+
+def _plants_from_records(records: list[tuple]) -> Plants:
+    m = len(records)
+    cols = list(zip(*records, strict=True)) if records else [()] * 12
+    return Plants(
+        ids=np.arange(m, dtype=np.int64),
+        kind=np.array(cols[0], dtype=np.int8),
+        xyz_m=np.stack([np.array(cols[1]), np.array(cols[2]), np.array(cols[3])], axis=1).astype(np.float64),
+        diameter_m=np.array(cols[4], dtype=np.float64),
+        height_m=np.array(cols[5], dtype=np.float64),
+        lean_xy=np.stack([np.array(cols[6]), np.array(cols[7])], axis=1).astype(np.float64),
+        tint=np.array(cols[8], dtype=np.float64).reshape(m, 3),
+        style=np.array(cols[9], dtype=np.int8),
+        terrace=np.array(cols[10], dtype=np.int64),
+        row=np.array(cols[11], dtype=np.int64),
+    )
