@@ -68,9 +68,10 @@ class TrunkDetection:
 
 @dataclass(frozen=True)
 class GnssFix:
-    """A GNSS fix in local map metres (None when the receiver reports no fix)."""
+    """A GNSS fix in geodetic degrees (None when the receiver reports no fix), sigma in metres."""
 
     stamp_ns: int
-    x_m: float | None
-    y_m: float | None
+    latitude_deg: float | None
+    longitude_deg: float | None
+    altitude_m: float | None
     sigma_m: float

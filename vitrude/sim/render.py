@@ -32,8 +32,10 @@ from vitrude.sim.textures import TextureSet, build_textures
 from vitrude.sim.world import KIND_MAST, World
 
 _NEAR_M = 0.12
-_SKY = -1
-_CANOPY_ID = -2
+ID_BACKGROUND = -1
+ID_CANOPY = -2
+_SKY = ID_BACKGROUND
+_CANOPY_ID = ID_CANOPY
 _PLANT_TEX_COLS = 24
 
 
@@ -51,8 +53,12 @@ class VisibleTrunks:
 
 @dataclass(frozen=True)
 class RenderedFrame:
+    """A rendered image, its visibility truth, and the (H, W) int32 id buffer: the plant id at
+    each pixel, -1 for terrain or sky, -2 for canopy (a free segmentation mask)."""
+
     image: NDArray[np.uint8]  # (H, W, 3) RGB
     visible: VisibleTrunks
+    ids: NDArray[np.int32]
 
 
 def sun_direction(time_of_day_h: float) -> NDArray[np.float64]:
@@ -148,7 +154,7 @@ class Renderer:
         bg_depth = hit_r.reshape(self.height, self.width)
         ids = np.full((self.height, self.width), _SKY, np.int32)
         visible = self._draw_objects(image, ids, bg_depth, cam_pos, r_world_opt, sun_gain)
-        return RenderedFrame(self._sensor(image, yaw_rate_rps, rng), visible)
+        return RenderedFrame(self._sensor(image, yaw_rate_rps, rng), visible, ids)
 
     # ---- camera ------------------------------------------------------------------------------
     def _camera_pose(self, pose: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -1,0 +1,106 @@
+"""Trajectory and map files: TUM trajectories (interoperable with evo), trunk maps as CSV.
+
+TUM format: one pose a line, ``timestamp tx ty tz qx qy qz qw``, timestamp in seconds, ``#``
+comments allowed. Planar poses are written with tz = z (0 unless given) and a rotation about z.
+Writers write to a temporary file and rename it, so a crash never leaves a half-written file.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam.errors import TrajectoryFileError
+from slam.types import Trajectory2D, TrunkMap
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and a rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def format_tum(trajectory: Trajectory2D, z_m: NDArray[np.float64] | None = None) -> str:
+    """TUM text of a planar trajectory (z from ``z_m`` if given, else 0)."""
+    poses = trajectory.poses_xyyaw
+    z = np.zeros(len(poses)) if z_m is None else np.asarray(z_m, np.float64)
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for stamp, (x, y, yaw), zz in zip(trajectory.stamps_ns, poses, z, strict=True):
+        sec, nsec = divmod(int(stamp), 1_000_000_000)
+        lines.append(
+            f"{sec}.{nsec:09d} {x:.6f} {y:.6f} {zz:.6f} 0 0 {math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_tum(path: Path, trajectory: Trajectory2D, z_m: NDArray[np.float64] | None = None) -> None:
+    """Write a planar trajectory as a TUM file."""
+    atomic_write_text(Path(path), format_tum(trajectory, z_m))
+
+
+def read_tum(path: Path) -> Trajectory2D:
+    """Read a TUM file into a planar trajectory (yaw from the quaternion; z and tilt dropped)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise TrajectoryFileError(f"{path}: no such trajectory file") from None
+    stamps: list[int] = []
+    poses: list[tuple[float, float, float]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 8:
+            raise TrajectoryFileError(
+                f"{path}:{lineno}: expected 8 columns 'timestamp tx ty tz qx qy qz qw', got {len(parts)}"
+            )
+        try:
+            values = [float(v) for v in parts[1:]]
+        except ValueError:
+            raise TrajectoryFileError(f"{path}:{lineno}: non-numeric value in {line!r}") from None
+        stamps.append(_seconds_to_ns(parts[0], path, lineno))
+        x, y, _z, qx, qy, qz, qw = values
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        poses.append((x, y, yaw))
+    if not stamps:
+        raise TrajectoryFileError(f"{path}: no poses in the file")
+    stamps_arr = np.array(stamps, np.int64)
+    if np.any(np.diff(stamps_arr) <= 0):
+        bad = int(np.argmax(np.diff(stamps_arr) <= 0)) + 1
+        raise TrajectoryFileError(f"{path}: timestamps must increase; pose {bad + 1} is not after pose {bad}")
+    return Trajectory2D(stamps_arr, np.array(poses))
+
+
+def _seconds_to_ns(text: str, path: Path, lineno: int) -> int:
+    """Decimal seconds -> integer nanoseconds without float rounding."""
+    try:
+        if "e" in text.lower():
+            return int(round(float(text) * 1e9))
+        whole, _, frac = text.partition(".")
+        frac = (frac + "000000000")[:9]
+        sign = -1 if whole.startswith("-") else 1
+        return int(whole or "0") * 1_000_000_000 + sign * int(frac)
+    except ValueError:
+        raise TrajectoryFileError(f"{path}:{lineno}: bad timestamp {text!r}") from None
+
+
+def format_trunk_map_csv(trunk_map: TrunkMap, kinds: list[str] | None = None) -> str:
+    """CSV text: id, x_m, y_m, (kind), cov_xx, cov_xy, cov_yy, n_observations."""
+    header = "id,x_m,y_m" + (",kind" if kinds is not None else "") + ",cov_xx_m2,cov_xy_m2,cov_yy_m2,n_observations"
+    lines = [header]
+    for i in range(len(trunk_map)):
+        x, y = trunk_map.positions_xy_m[i]
+        c = trunk_map.covariances[i]
+        kind = f",{kinds[i]}" if kinds is not None else ""
+        lines.append(
+            f"{trunk_map.ids[i]},{x:.4f},{y:.4f}{kind},{c[0, 0]:.6g},{c[0, 1]:.6g},{c[1, 1]:.6g},{trunk_map.n_observations[i]}"
+        )
+    return "\n".join(lines) + "\n"
