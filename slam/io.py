@@ -33,9 +33,7 @@ def format_tum(trajectory: Trajectory2D, z_m: NDArray[np.float64] | None = None)
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for stamp, (x, y, yaw), zz in zip(trajectory.stamps_ns, poses, z, strict=True):
         sec, nsec = divmod(int(stamp), 1_000_000_000)
-        lines.append(
-            f"{sec}.{nsec:09d} {x:.6f} {y:.6f} {zz:.6f} 0 0 {math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}"
-        )
+        lines.append(f"{sec}.{nsec:09d} {x:.6f} {y:.6f} {zz:.6f} 0 0 {math.sin(yaw / 2):.9f} {math.cos(yaw / 2):.9f}")
     return "\n".join(lines) + "\n"
 
 

@@ -132,9 +132,7 @@ class Trajectory2D:
         stamps = _as_array("Trajectory2D.stamps_ns", self.stamps_ns, np.int64, (None,))
         poses = _as_array("Trajectory2D.poses_xyyaw", self.poses_xyyaw, np.float64, (None, 3))
         if len(stamps) != len(poses):
-            raise RecordError(
-                f"Trajectory2D: {len(stamps)} stamps but {len(poses)} poses; they must match"
-            )
+            raise RecordError(f"Trajectory2D: {len(stamps)} stamps but {len(poses)} poses; they must match")
         if len(stamps) > 1 and not np.all(np.diff(stamps) > 0):
             bad = int(np.argmin(np.diff(stamps) > 0))
             raise RecordError(

@@ -145,16 +145,18 @@ class BagWriter:
         src.rename(self.path)
 
     # ---- low level ---------------------------------------------------------------------------
-    def _write(self, topic: str, msgtype: str, stamp_ns: int, msg: Any) -> None:
+    def _write(self, topic: str, msgtype: str, stamp_ns: int, msg: Any, receive_ns: int | None = None) -> None:
         conn = self._connections.get(topic)
         if conn is None:
             if self.ros1:
-                conn = self._writer.add_connection(topic, msgtype, typestore=self.store, latching=1 if topic == TOPIC_TF_STATIC else None)
+                conn = self._writer.add_connection(
+                    topic, msgtype, typestore=self.store, latching=1 if topic == TOPIC_TF_STATIC else None
+                )
             else:
                 conn = self._writer.add_connection(topic, msgtype, typestore=self.store)
             self._connections[topic] = conn
         data = self.store.serialize_ros1(msg, msgtype) if self.ros1 else self.store.serialize_cdr(msg, msgtype)
-        self._writer.write(conn, int(stamp_ns), data)
+        self._writer.write(conn, int(stamp_ns if receive_ns is None else receive_ns), data)
 
     def _header(self, topic: str, stamp_ns: int, frame_id: str) -> Any:
         header_cls = self.store.types["std_msgs/msg/Header"]
@@ -165,7 +167,14 @@ class BagWriter:
         return header_cls(stamp=_stamp(self.store, stamp_ns), frame_id=frame_id)
 
     # ---- messages ----------------------------------------------------------------------------
-    def write_tf_static(self, stamp_ns: int, parent: str, child: str, translation_m: NDArray[np.float64], quaternion_xyzw: tuple[float, float, float, float]) -> None:
+    def write_tf_static(
+        self,
+        stamp_ns: int,
+        parent: str,
+        child: str,
+        translation_m: NDArray[np.float64],
+        quaternion_xyzw: tuple[float, float, float, float],
+    ) -> None:
         t = self.store.types
         tf = t["geometry_msgs/msg/TransformStamped"](
             header=self._header(TOPIC_TF_STATIC + child, stamp_ns, parent),
@@ -183,34 +192,65 @@ class BagWriter:
         pmat = np.array([k.fx_px, 0, k.cx_px, 0, 0, k.fy_px, k.cy_px, 0, 0, 0, 1, 0], np.float64)
         args = {
             "header": self._header(TOPIC_CAMERA_INFO, stamp_ns, frame_id),
-            "height": k.height_px, "width": k.width_px, "distortion_model": "plumb_bob",
-            "binning_x": 0, "binning_y": 0,
+            "height": k.height_px,
+            "width": k.width_px,
+            "distortion_model": "plumb_bob",
+            "binning_x": 0,
+            "binning_y": 0,
             "roi": t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
         }
         names = ("D", "K", "R", "P") if self.ros1 else ("d", "k", "r", "p")
-        args.update(
-            dict(zip(names, (np.array(k.distortion, np.float64), kmat, np.eye(3).ravel(), pmat), strict=True))
-        )
+        args.update(dict(zip(names, (np.array(k.distortion, np.float64), kmat, np.eye(3).ravel(), pmat), strict=True)))
         self._write(TOPIC_CAMERA_INFO, T_CAMERA_INFO, stamp_ns, t[T_CAMERA_INFO](**args))
 
-    def write_compressed_image(self, stamp_ns: int, data: bytes, frame_id: str, fmt: str = "jpeg", topic: str = TOPIC_IMAGE_COMPRESSED) -> None:
+    def write_compressed_image(
+        self,
+        stamp_ns: int,
+        data: bytes,
+        frame_id: str,
+        fmt: str = "jpeg",
+        topic: str = TOPIC_IMAGE_COMPRESSED,
+        receive_ns: int | None = None,
+    ) -> None:
+        """A sensor_msgs/CompressedImage; ``receive_ns`` is the bag time if not the header stamp."""
         msg = self.store.types[T_COMPRESSED](
             header=self._header(topic, stamp_ns, frame_id), format=fmt, data=np.frombuffer(data, np.uint8)
         )
-        self._write(topic, T_COMPRESSED, stamp_ns, msg)
+        self._write(topic, T_COMPRESSED, stamp_ns, msg, receive_ns)
 
-    def write_raw_image(self, stamp_ns: int, image: NDArray[np.uint8], frame_id: str, encoding: str = "rgb8", topic: str = TOPIC_IMAGE_RAW) -> None:
+    def write_raw_image(
+        self,
+        stamp_ns: int,
+        image: NDArray[np.uint8],
+        frame_id: str,
+        encoding: str = "rgb8",
+        topic: str = TOPIC_IMAGE_RAW,
+    ) -> None:
+        """A sensor_msgs/Image of ``image`` as is (its bytes must match ``encoding``)."""
         h, w = image.shape[:2]
         channels = 1 if image.ndim == 2 else image.shape[2]
         msg = self.store.types[T_IMAGE](
-            header=self._header(topic, stamp_ns, frame_id), height=h, width=w, encoding=encoding,
-            is_bigendian=0, step=w * channels * image.dtype.itemsize,
+            header=self._header(topic, stamp_ns, frame_id),
+            height=h,
+            width=w,
+            encoding=encoding,
+            is_bigendian=0,
+            step=w * channels * image.dtype.itemsize,
             data=np.ascontiguousarray(image).view(np.uint8).ravel(),
         )
         self._write(topic, T_IMAGE, stamp_ns, msg)
 
-    def write_odometry(self, topic: str, stamp_ns: int, pose_xyyaw: NDArray[np.float64], covariance_3x3: NDArray[np.float64],
-                       twist_v_w: tuple[float, float], frame_id: str, child_frame_id: str = "base_link", z_m: float = 0.0) -> None:
+    def write_odometry(
+        self,
+        topic: str,
+        stamp_ns: int,
+        pose_xyyaw: NDArray[np.float64],
+        covariance_3x3: NDArray[np.float64],
+        twist_v_w: tuple[float, float],
+        frame_id: str,
+        child_frame_id: str = "base_link",
+        z_m: float = 0.0,
+    ) -> None:
         t = self.store.types
         cov6 = np.zeros((6, 6))
         idx = [0, 1, 5]
@@ -226,13 +266,23 @@ class BagWriter:
             angular=t["geometry_msgs/msg/Vector3"](0.0, 0.0, float(twist_v_w[1])),
         )
         msg = t[T_ODOMETRY](
-            header=self._header(topic, stamp_ns, frame_id), child_frame_id=child_frame_id,
+            header=self._header(topic, stamp_ns, frame_id),
+            child_frame_id=child_frame_id,
             pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov6.ravel()),
             twist=t["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=twist_cov.ravel()),
         )
         self._write(topic, T_ODOMETRY, stamp_ns, msg)
 
-    def write_navsat(self, stamp_ns: int, lat_deg: float, lon_deg: float, alt_m: float, sigma_m: float, status: int, frame_id: str = "gnss") -> None:
+    def write_navsat(
+        self,
+        stamp_ns: int,
+        lat_deg: float,
+        lon_deg: float,
+        alt_m: float,
+        sigma_m: float,
+        status: int,
+        frame_id: str = "gnss",
+    ) -> None:
         t = self.store.types
         status_cls = t["sensor_msgs/msg/NavSatStatus"]
         no_fix = status < 0
@@ -315,13 +365,17 @@ class BagReader:
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag (expected a .bag or .mcap/.db3 file, or a ROS 2 bag folder)")
         if bag_storage_kind(self.path) == "unknown":
-            raise BagError(f"{self.path}: not a bag: expected a ROS 1 .bag, a ROS 2 .mcap or .db3 file, or a ROS 2 bag folder")
+            raise BagError(
+                f"{self.path}: not a bag: expected a ROS 1 .bag, a ROS 2 .mcap or .db3 file, or a ROS 2 bag folder"
+            )
         try:
             self._reader = AnyReader([self.path], default_typestore=_typestore(False))
             self._reader.open()
         except Exception as err:  # rosbags raises many kinds for corrupt files
             self._reader = None
-            raise BagError(f"{self.path}: cannot read this bag ({_short(err)}); is it complete and a ROS 1 or ROS 2 bag?") from None
+            raise BagError(
+                f"{self.path}: cannot read this bag ({_short(err)}); is it complete and a ROS 1 or ROS 2 bag?"
+            ) from None
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -351,11 +405,15 @@ class BagReader:
     def _candidates(self, msgtypes: tuple[str, ...]) -> list[TopicSummary]:
         return [t for t in self.topics if t.msgtype in msgtypes and not _is_ground_truth(t.name) and t.count > 0]
 
-    def _pick(self, requested: str | None, msgtypes: tuple[str, ...], what: str, flag: str, required: bool) -> str | None:
+    def _pick(
+        self, requested: str | None, msgtypes: tuple[str, ...], what: str, flag: str, required: bool
+    ) -> str | None:
         if requested is not None:
             known = {t.name: t for t in self.topics}
             if requested not in known:
-                raise BagError(f"{self.path}: no topic {requested!r} ({what}); topics are: {', '.join(known) or 'none'}")
+                raise BagError(
+                    f"{self.path}: no topic {requested!r} ({what}); topics are: {', '.join(known) or 'none'}"
+                )
             if known[requested].msgtype not in msgtypes:
                 raise BagError(
                     f"{self.path}: topic {requested!r} is {known[requested].msgtype}, expected {' or '.join(msgtypes)} for {what}"
@@ -396,7 +454,9 @@ class BagReader:
                 try:
                     msg = self._reader.deserialize(raw, conn.msgtype)
                 except Exception as err:
-                    raise BagError(f"{self.path}: message on {conn.topic} at {bag_ns} ns cannot be decoded ({_short(err)})") from None
+                    raise BagError(
+                        f"{self.path}: message on {conn.topic} at {bag_ns} ns cannot be decoded ({_short(err)})"
+                    ) from None
                 yield conn.topic, conn.msgtype, bag_ns, msg
         except BagError:
             raise
@@ -414,7 +474,9 @@ class BagReader:
                 self.stats.duplicate_stamps += 1
                 continue
             if stamp < last:
-                raise BagError(f"{self.path}: {topic}: stamps go backwards ({stamp} ns after {last} ns); the bag's header stamps are unsorted")
+                raise BagError(
+                    f"{self.path}: {topic}: stamps go backwards ({stamp} ns after {last} ns); the bag's header stamps are unsorted"
+                )
             last = stamp
             try:
                 image = decode_image(msg, msgtype)
@@ -440,7 +502,9 @@ class BagReader:
                 self.stats.duplicate_stamps += 1
                 continue
             if stamp < last:
-                raise BagError(f"{self.path}: {topic}: stamps go backwards ({stamp} ns after {last} ns); the bag's header stamps are unsorted")
+                raise BagError(
+                    f"{self.path}: {topic}: stamps go backwards ({stamp} ns after {last} ns); the bag's header stamps are unsorted"
+                )
             last = stamp
             self.stats.odometry += 1
             yield odometry_from_msg(msg, stamp)
@@ -454,8 +518,13 @@ class BagReader:
             stamp = _stamp_ns(msg.header.stamp) or bag_ns
             ok = int(msg.status.status) >= 0 and math.isfinite(msg.latitude)
             sigma = math.sqrt(max(float(msg.position_covariance[0]), 0.0)) if ok else float("nan")
-            yield GnssFix(stamp, float(msg.latitude) if ok else None, float(msg.longitude) if ok else None,
-                          float(msg.altitude) if ok else None, sigma)
+            yield GnssFix(
+                stamp,
+                float(msg.latitude) if ok else None,
+                float(msg.longitude) if ok else None,
+                float(msg.altitude) if ok else None,
+                sigma,
+            )
 
     def camera_intrinsics(self) -> CameraIntrinsics | None:
         """Intrinsics from the first CameraInfo message, or None when the bag has none."""
@@ -469,8 +538,13 @@ class BagReader:
                 raise BagError(f"{self.path}: {topic}: CameraInfo has no valid K matrix")
             dist = tuple(float(v) for v in (list(d[:5]) + [0.0] * 5)[:5])
             return CameraIntrinsics(
-                width_px=int(msg.width), height_px=int(msg.height), fx_px=float(k[0]), fy_px=float(k[4]),
-                cx_px=float(k[2]), cy_px=float(k[5]), distortion=dist,  # type: ignore[arg-type]
+                width_px=int(msg.width),
+                height_px=int(msg.height),
+                fx_px=float(k[0]),
+                fy_px=float(k[4]),
+                cx_px=float(k[2]),
+                cy_px=float(k[5]),
+                distortion=dist,  # type: ignore[arg-type]
             )
         return None
 
@@ -508,7 +582,9 @@ class BagReader:
         return None
 
 
-def _compose_chain(transforms: dict[tuple[str, str], tuple[NDArray[np.float64], NDArray[np.float64]]], parent: str, child: str):
+def _compose_chain(
+    transforms: dict[tuple[str, str], tuple[NDArray[np.float64], NDArray[np.float64]]], parent: str, child: str
+):
     """Compose static transforms from ``parent`` down to ``child`` (breadth-first), or None."""
     frontier: list[tuple[str, NDArray[np.float64], NDArray[np.float64]]] = [(parent, np.eye(3), np.zeros(3))]
     seen = {parent}
@@ -532,8 +608,12 @@ def mount_from_transform(rotation_base_optical: NDArray[np.float64], translation
     yaw = math.atan2(r_mount[1, 0], r_mount[0, 0])
     roll = math.atan2(r_mount[2, 1], r_mount[2, 2])
     return CameraMount(
-        x_m=float(translation_m[0]), y_m=float(translation_m[1]), z_m=float(translation_m[2]),
-        yaw_deg=math.degrees(yaw), pitch_deg=math.degrees(pitch), roll_deg=math.degrees(roll),
+        x_m=float(translation_m[0]),
+        y_m=float(translation_m[1]),
+        z_m=float(translation_m[2]),
+        yaw_deg=math.degrees(yaw),
+        pitch_deg=math.degrees(pitch),
+        roll_deg=math.degrees(roll),
     )
 
 
@@ -544,7 +624,11 @@ def odometry_from_msg(msg: Any, stamp_ns: int) -> Odometry:
     cov6 = np.asarray(msg.pose.covariance, np.float64).reshape(6, 6)
     idx = [0, 1, 5]
     cov = cov6[np.ix_(idx, idx)]
-    return Odometry(stamp_ns=stamp_ns, pose_odom_base=Pose2D(float(p.x), float(p.y), yaw_from_quaternion(q.x, q.y, q.z, q.w)), covariance=cov)
+    return Odometry(
+        stamp_ns=stamp_ns,
+        pose_odom_base=Pose2D(float(p.x), float(p.y), yaw_from_quaternion(q.x, q.y, q.z, q.w)),
+        covariance=cov,
+    )
 
 
 # ---- image decoding --------------------------------------------------------------------------
@@ -555,14 +639,33 @@ _BAYER = {
     "bayer_gbrg8": cv2.COLOR_BayerGR2RGB,
     "bayer_grbg8": cv2.COLOR_BayerGB2RGB,
 }
-SUPPORTED_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "yuv422", "uyvy", "yuv422_yuy2", "yuyv", *_BAYER)
+SUPPORTED_ENCODINGS = (
+    "rgb8",
+    "bgr8",
+    "rgba8",
+    "bgra8",
+    "mono8",
+    "mono16",
+    "yuv422",
+    "uyvy",
+    "yuv422_yuy2",
+    "yuyv",
+    *_BAYER,
+)
 
 
 def decode_image(msg: Any, msgtype: str) -> NDArray[np.uint8]:
     """A CompressedImage or Image message -> (H, W, 3) uint8 RGB. Raises ImageDecodeError."""
     if msgtype == T_COMPRESSED:
         return decode_compressed(bytes(msg.data), str(msg.format))
-    return decode_raw(np.asarray(msg.data, np.uint8), str(msg.encoding), int(msg.height), int(msg.width), int(msg.step), bool(msg.is_bigendian))
+    return decode_raw(
+        np.asarray(msg.data, np.uint8),
+        str(msg.encoding),
+        int(msg.height),
+        int(msg.width),
+        int(msg.step),
+        bool(msg.is_bigendian),
+    )
 
 
 def decode_compressed(data: bytes, fmt: str = "jpeg") -> NDArray[np.uint8]:
@@ -583,10 +686,23 @@ def decode_compressed(data: bytes, fmt: str = "jpeg") -> NDArray[np.uint8]:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def decode_raw(data: NDArray[np.uint8], encoding: str, height: int, width: int, step: int, bigendian: bool = False) -> NDArray[np.uint8]:
+def decode_raw(
+    data: NDArray[np.uint8], encoding: str, height: int, width: int, step: int, bigendian: bool = False
+) -> NDArray[np.uint8]:
     """sensor_msgs/Image data -> RGB for the encodings in SUPPORTED_ENCODINGS."""
     enc = encoding.lower()
-    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "mono16": 2, "yuv422": 2, "uyvy": 2, "yuv422_yuy2": 2, "yuyv": 2}
+    channels = {
+        "rgb8": 3,
+        "bgr8": 3,
+        "rgba8": 4,
+        "bgra8": 4,
+        "mono8": 1,
+        "mono16": 2,
+        "yuv422": 2,
+        "uyvy": 2,
+        "yuv422_yuy2": 2,
+        "yuyv": 2,
+    }
     if enc in _BAYER:
         bpp = 1
     elif enc in channels:
@@ -594,7 +710,9 @@ def decode_raw(data: NDArray[np.uint8], encoding: str, height: int, width: int, 
     else:
         raise ImageDecodeError(f"unknown image encoding {encoding!r}; supported: {', '.join(SUPPORTED_ENCODINGS)}")
     if height <= 0 or width <= 0 or step < width * bpp or data.size < step * height:
-        raise ImageDecodeError(f"image data of {data.size} bytes does not fit {width}x{height} {encoding} (step {step})")
+        raise ImageDecodeError(
+            f"image data of {data.size} bytes does not fit {width}x{height} {encoding} (step {step})"
+        )
     rows = data[: step * height].reshape(height, step)[:, : width * bpp]
     if enc == "mono16":
         arr = rows.copy().view(">u2" if bigendian else "<u2").reshape(height, width)

@@ -39,9 +39,7 @@ class CameraIntrinsics:
     @property
     def matrix(self) -> NDArray[np.float64]:
         """(3, 3) K."""
-        return np.array(
-            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
-        )
+        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
 
     @property
     def horizontal_fov_rad(self) -> float:
@@ -142,9 +140,7 @@ def pixel_rays_optical(intrinsics: CameraIntrinsics) -> NDArray[np.float32]:
     return rays.astype(np.float32)
 
 
-def project_optical(
-    points_optical: NDArray[np.float64], intrinsics: CameraIntrinsics
-) -> NDArray[np.float64]:
+def project_optical(points_optical: NDArray[np.float64], intrinsics: CameraIntrinsics) -> NDArray[np.float64]:
     """(N, 3) points in the optical frame -> (N, 2) pixels (u, v). Points need z > 0."""
     z = points_optical[:, 2]
     u = intrinsics.fx_px * points_optical[:, 0] / z + intrinsics.cx_px

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import sys
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -28,13 +28,13 @@ app = typer.Typer(
 _STATE: dict[str, Any] = {"quiet": False}
 
 
-class BagFormatOpt(str, Enum):
+class BagFormatOpt(StrEnum):
     mcap = "mcap"
     sqlite3 = "sqlite3"
     ros1 = "ros1"
 
 
-class CameraProfileOpt(str, Enum):
+class CameraProfileOpt(StrEnum):
     rgb = "rgb"
     noir = "noir"
     noir_filter = "noir-filter"
@@ -66,7 +66,9 @@ def simulate(
     scene: Annotated[str, typer.Option(help="Scene name in datasets/scenes, or a YAML file.")] = "default",
     format: Annotated[BagFormatOpt, typer.Option("--format", help="Bag format.")] = BagFormatOpt.mcap,
     camera: Annotated[CameraProfileOpt | None, typer.Option(help="Camera profile (overrides the scene).")] = None,
-    duration_s: Annotated[float | None, typer.Option("--duration-s", min=0.2, help="Seconds to record (default: the whole route).")] = None,
+    duration_s: Annotated[
+        float | None, typer.Option("--duration-s", min=0.2, help="Seconds to record (default: the whole route).")
+    ] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed (overrides the scene).")] = None,
     raw: Annotated[bool, typer.Option("--raw", help="Write sensor_msgs/Image rgb8 instead of JPEG.")] = False,
     workers: Annotated[int, typer.Option(min=0, max=64, help="Rendering processes (0: up to 2, one per core).")] = 0,
@@ -142,7 +144,9 @@ def bag_info(
         info_topic = reader.camera_info_topic()
         intrinsics = reader.camera_intrinsics() if info_topic else None
         if intrinsics is not None:
-            _echo(f"  {'intrinsics':<12} {info_topic}: {intrinsics.width_px}x{intrinsics.height_px}, fx {intrinsics.fx_px:.1f}, fy {intrinsics.fy_px:.1f}")
+            _echo(
+                f"  {'intrinsics':<12} {info_topic}: {intrinsics.width_px}x{intrinsics.height_px}, fx {intrinsics.fx_px:.1f}, fy {intrinsics.fy_px:.1f}"
+            )
         else:
             _echo(f"  {'intrinsics':<12} -- none in the bag: give them in the camera config")
         mount = reader.camera_mount()

@@ -67,9 +67,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if origin is typing.Literal:
         allowed = typing.get_args(tp)
         if value not in allowed:
-            raise ConfigError(
-                f"{where}: {value!r} is not one of {', '.join(repr(a) for a in allowed)}"
-            )
+            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(repr(a) for a in allowed)}")
         return value
     if origin in (tuple, list):
         if not isinstance(value, list | tuple):
@@ -119,9 +117,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
         if key not in fields:
             close = difflib.get_close_matches(str(key), list(fields), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(
-                f"{prefix}{key}: unknown key{hint}; known keys: {', '.join(sorted(fields))}"
-            )
+            raise ConfigError(f"{prefix}{key}: unknown key{hint}; known keys: {', '.join(sorted(fields))}")
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
         if name in data:

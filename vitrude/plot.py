@@ -61,27 +61,68 @@ def plot_scene_top_view(sim: Simulation, path: Path, title: str | None = None) -
         f = world.contour.offset(xs)
         ax.fill_between(xs, f + c_lo, f + c_hi, color=plt.cm.YlGn(0.15 + 0.12 * k), lw=0, zorder=0)
         ax.fill_between(xs, f + c_hi, f + c_hi + cfg.bank_width_m, color="#b89f7a", lw=0, zorder=0)
-        ax.text(xmin - 5.5, float(world.contour.offset(xmin - 5.5)) + world.alley_c_m(k), f"terrace {k}\n+{k * cfg.bank_height_m:.1f} m",
-                fontsize=7, va="center", color="#555")
+        ax.text(
+            xmin - 5.5,
+            float(world.contour.offset(xmin - 5.5)) + world.alley_c_m(k),
+            f"terrace {k}\n+{k * cfg.bank_height_m:.1f} m",
+            fontsize=7,
+            va="center",
+            color="#555",
+        )
     pl = world.plants
     trunk = pl.kind != KIND_MAST
     ax.scatter(pl.xyz_m[trunk, 0], pl.xyz_m[trunk, 1], s=7, c="#6b3e1f", label=f"vine trunks ({trunk.sum()})", zorder=3)
-    ax.scatter(pl.xyz_m[~trunk, 0], pl.xyz_m[~trunk, 1], s=16, marker="s", c="#777", label=f"masts ({(~trunk).sum()})", zorder=3)
-    ax.plot(truth[:, 0], truth[:, 1], "-", color="#1f5fbf", lw=1.6, label=f"route, truth ({sim.route.length_m:.0f} m)", zorder=4)
+    ax.scatter(
+        pl.xyz_m[~trunk, 0],
+        pl.xyz_m[~trunk, 1],
+        s=16,
+        marker="s",
+        c="#777",
+        label=f"masts ({(~trunk).sum()})",
+        zorder=3,
+    )
+    ax.plot(
+        truth[:, 0],
+        truth[:, 1],
+        "-",
+        color="#1f5fbf",
+        lw=1.6,
+        label=f"route, truth ({sim.route.length_m:.0f} m)",
+        zorder=4,
+    )
     ax.plot(*truth[0, :2], "o", color="#1f5fbf", ms=7, zorder=5)
     ax.annotate("start", truth[0, :2], xytext=(-28, -14), textcoords="offset points", fontsize=8, color="#1f5fbf")
     dr = dead_reckoning_in_map(sim.odometry.poses_xyyaw, truth[0])
     final_err = float(np.hypot(*(dr[-1, :2] - truth[-1, :2])))
-    ax.plot(dr[:, 0], dr[:, 1], "--", color="#d62728", lw=1.1, label=f"wheel odometry (end error {final_err:.1f} m)", zorder=4)
+    ax.plot(
+        dr[:, 0],
+        dr[:, 1],
+        "--",
+        color="#d62728",
+        lw=1.1,
+        label=f"wheel odometry (end error {final_err:.1f} m)",
+        zorder=4,
+    )
     if sim.gnss is not None:
         ok = sim.gnss.status >= 0
         err = np.hypot(*(sim.gnss.xy_m[ok] - sim.route.pose_at((sim.gnss.stamps_ns[ok] - sim.start_ns) / 1e9)[:, :2]).T)
-        ax.scatter(sim.gnss.xy_m[ok, 0], sim.gnss.xy_m[ok, 1], s=10, marker="x", c="#ff8c00", lw=0.8,
-                   label=f"GNSS fixes (median error {np.median(err):.1f} m, {100 * (~ok).mean():.0f}% no fix)", zorder=4)
+        ax.scatter(
+            sim.gnss.xy_m[ok, 0],
+            sim.gnss.xy_m[ok, 1],
+            s=10,
+            marker="x",
+            c="#ff8c00",
+            lw=0.8,
+            label=f"GNSS fixes (median error {np.median(err):.1f} m, {100 * (~ok).mean():.0f}% no fix)",
+            zorder=4,
+        )
     ax.set_aspect("equal")
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north, uphill (m)")
-    ax.set_title(title or f"scene '{sim.scene.name}' (seed {sim.scene.seed}): {cfg.n_terraces} terraces, rows of {cfg.row_length_m:.0f} m")
+    ax.set_title(
+        title
+        or f"scene '{sim.scene.name}' (seed {sim.scene.seed}): {cfg.n_terraces} terraces, rows of {cfg.row_length_m:.0f} m"
+    )
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3, fontsize=8, frameon=False)
     ax.set_xlim(xmin - 7, xmax + 6)
     ax.grid(alpha=0.25)

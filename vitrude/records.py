@@ -37,9 +37,7 @@ class Frame:
     def __post_init__(self) -> None:
         image = np.asarray(self.image)
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise RecordError(
-                f"Frame.image: expected (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}"
-            )
+            raise RecordError(f"Frame.image: expected (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
         object.__setattr__(self, "stamp_ns", int(self.stamp_ns))
 
     @property

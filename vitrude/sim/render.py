@@ -78,7 +78,9 @@ class Renderer:
 
     def __init__(self, world: World, camera: CameraConfig, render: RenderConfig, rng: np.random.Generator) -> None:
         if any(camera.intrinsics.distortion):
-            raise ConfigError("camera.intrinsics.distortion: the simulator renders ideal pinhole images; set it to zeros")
+            raise ConfigError(
+                "camera.intrinsics.distortion: the simulator renders ideal pinhole images; set it to zeros"
+            )
         self.world = world
         self.camera = camera
         self.look = render
@@ -138,10 +140,14 @@ class Renderer:
         shift_per_m = -s[1] / horiz / tan_el  # lateral shift of the shadow per metre of height
         h_mid = 0.5 * (cfg.canopy_bottom_m + cfg.canopy_top_m)
         self.shadow_centres = [side * cfg.row_spacing_m + shift_per_m * h_mid for side in (-0.5, 0.5)]
-        self.shadow_half_width = 0.5 * cfg.canopy_thickness_m + 0.5 * abs(shift_per_m) * (cfg.canopy_top_m - cfg.canopy_bottom_m)
+        self.shadow_half_width = 0.5 * cfg.canopy_thickness_m + 0.5 * abs(shift_per_m) * (
+            cfg.canopy_top_m - cfg.canopy_bottom_m
+        )
 
     # ------------------------------------------------------------------------------------------
-    def render(self, pose_xyyaw: NDArray[np.float64], t_s: float, yaw_rate_rps: float, rng: np.random.Generator) -> RenderedFrame:
+    def render(
+        self, pose_xyyaw: NDArray[np.float64], t_s: float, yaw_rate_rps: float, rng: np.random.Generator
+    ) -> RenderedFrame:
         """One frame with the robot's base at ``pose_xyyaw`` (map frame) at scene time ``t_s``."""
         cam_pos, r_world_opt = self._camera_pose(pose_xyyaw)
         c, s = np.float32(math.cos(pose_xyyaw[2])), np.float32(math.sin(pose_xyyaw[2]))
@@ -187,7 +193,9 @@ class Renderer:
         outside.append(True)
         return np.array(pieces), np.array(outside)
 
-    def _cast_terrain(self, cam: NDArray[np.float64], ux: NDArray[np.float32], uy: NDArray[np.float32]) -> tuple[NDArray[np.float32], NDArray[np.int32], dict[str, Any]]:
+    def _cast_terrain(
+        self, cam: NDArray[np.float64], ux: NDArray[np.float32], uy: NDArray[np.float32]
+    ) -> tuple[NDArray[np.float32], NDArray[np.int32], dict[str, Any]]:
         """Horizontal distance to the first terrain hit per ray (inf: none) and the piece hit."""
         contour = self.world.contour
         m = self.ray_m  # dz per metre of horizontal travel (the robot stays level)
@@ -225,8 +233,14 @@ class Renderer:
                     exit_r = ((cb_ if direction > 0 else ca_) - c0) / gg
                     todo = todo[~valid & (exit_r < far)]
         geometry = {
-            "ux": ux, "uy": uy, "m": m, "g": g, "c_cam": c0,
-            "slope": pieces[:, 4].astype(np.float32), "outside": outside, "z_ref": pieces[:, 2],
+            "ux": ux,
+            "uy": uy,
+            "m": m,
+            "g": g,
+            "c_cam": c0,
+            "slope": pieces[:, 4].astype(np.float32),
+            "outside": outside,
+            "z_ref": pieces[:, 2],
         }
         return hit_r, hit_piece, geometry
 
@@ -391,9 +405,16 @@ class Renderer:
         side *= np.where(side[:, :1] < 0, -1.0, 1.0)
         d = pl.diameter_m[sel][:, None]
         d_top = d * np.where(pl.kind[sel] == KIND_MAST, 1.0, 0.8)[:, None]
-        corners = np.stack([top_o - side * d_top / 2, top_o + side * d_top / 2, base_o + side * d / 2, base_o - side * d / 2], axis=1)
+        corners = np.stack(
+            [top_o - side * d_top / 2, top_o + side * d_top / 2, base_o + side * d / 2, base_o - side * d / 2], axis=1
+        )
         quad = _project(corners, k)
-        in_view = (quad[..., 0].max(1) >= 0) & (quad[..., 0].min(1) < k.width_px) & (quad[..., 1].max(1) >= 0) & (quad[..., 1].min(1) < k.height_px)
+        in_view = (
+            (quad[..., 0].max(1) >= 0)
+            & (quad[..., 0].min(1) < k.width_px)
+            & (quad[..., 1].max(1) >= 0)
+            & (quad[..., 1].min(1) < k.height_px)
+        )
         sel, quad, mid_o, base_o, top_o = sel[in_view], quad[in_view], mid_o[in_view], base_o[in_view], top_o[in_view]
         mid_px = _project(mid_o[:, None, :], k)[:, 0]
         # horizontal cylinder shading, per plant and texture column
@@ -404,10 +425,14 @@ class Renderer:
         direct = np.clip(np.outer(to_cam @ sun_h, np.cos(phi)) + np.outer(right @ sun_h, np.sin(phi)), 0, None)
         shading = self.ambient * (0.65 + 0.35 * np.cos(phi))[None, :] + self.sun_strength * sun_gain * direct
         return {
-            "id": pl.ids[sel], "quad": quad.astype(np.float32), "depth": horiz[sel],
-            "u_px": mid_px[:, 0], "v_base_px": _project(base_o[:, None, :], k)[:, 0, 1],
+            "id": pl.ids[sel],
+            "quad": quad.astype(np.float32),
+            "depth": horiz[sel],
+            "u_px": mid_px[:, 0],
+            "v_base_px": _project(base_o[:, None, :], k)[:, 0, 1],
             "v_top_px": _project(top_o[:, None, :], k)[:, 0, 1],
-            "width_px": k.fx_px * pl.diameter_m[sel] / mid_o[:, 2], "shading": shading.astype(np.float32),
+            "width_px": k.fx_px * pl.diameter_m[sel] / mid_o[:, 2],
+            "shading": shading.astype(np.float32),
         }
 
     def _plant_texture(self, pid: int, shading: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -435,7 +460,13 @@ class Renderer:
         z0 = z + cfg.canopy_bottom_m - 0.12
         z1 = z + cfg.canopy_top_m + 0.05
         cw = np.stack(
-            [np.column_stack([a2, z1]), np.column_stack([b2, z1]), np.column_stack([b2, z0]), np.column_stack([a2, z0])], axis=1
+            [
+                np.column_stack([a2, z1]),
+                np.column_stack([b2, z1]),
+                np.column_stack([b2, z0]),
+                np.column_stack([a2, z0]),
+            ],
+            axis=1,
         )
         co = (cw - cam) @ r_opt_world.T  # (S, 4, 3)
         za, zb = co[:, 0, 2], co[:, 1, 2]
@@ -453,7 +484,12 @@ class Renderer:
         u0 = np.where(cut_a, t[:, 0], u0)
         u1 = np.where(cut_b, t[:, 0], u1)
         quad = _project(co, k)
-        in_view = (quad[..., 0].max(1) >= 0) & (quad[..., 0].min(1) < k.width_px) & (quad[..., 1].max(1) >= 0) & (quad[..., 1].min(1) < k.height_px)
+        in_view = (
+            (quad[..., 0].max(1) >= 0)
+            & (quad[..., 0].min(1) < k.width_px)
+            & (quad[..., 1].max(1) >= 0)
+            & (quad[..., 1].min(1) < k.height_px)
+        )
         w = self.tex.canopy[0].shape[1]
         cols, wires = [], []
         zw = z + cfg.canopy_bottom_m - 0.05
@@ -470,8 +506,11 @@ class Renderer:
         depth = np.min(np.hypot(cw[..., 0] - cam[0], cw[..., 1] - cam[1]), axis=1)
         iv = np.nonzero(in_view)[0]
         return {
-            "index": sel[iv], "quad": quad[iv].astype(np.float32), "depth": depth[iv],
-            "cols": [cols[i] for i in iv], "wire": [wires[i] for i in iv],
+            "index": sel[iv],
+            "quad": quad[iv].astype(np.float32),
+            "depth": depth[iv],
+            "cols": [cols[i] for i in iv],
+            "wire": [wires[i] for i in iv],
         }
 
     def _composite(self, image, ids, bg_depth, rgba, quad, depth, elem_id, rgb_gain=None) -> int:
@@ -490,7 +529,9 @@ class Renderer:
             hom = cv2.getPerspectiveTransform(src, dst)
         except cv2.error:
             return 0
-        warped = cv2.warpPerspective(rgba, hom, (x1c - x0c, y1c - y0c), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        warped = cv2.warpPerspective(
+            rgba, hom, (x1c - x0c, y1c - y0c), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
         if warped.ndim != 3:
             return 0
         a = warped[..., 3]
@@ -514,12 +555,18 @@ class Renderer:
                 continue
             pid = int(plants["id"][i])
             visible = min(int(counts[pid]), n_total)
-            rows.append((pid, u, plants["v_base_px"][i], plants["v_top_px"][i], plants["width_px"][i], 1.0 - visible / n_total))
+            rows.append(
+                (pid, u, plants["v_base_px"][i], plants["v_top_px"][i], plants["width_px"][i], 1.0 - visible / n_total)
+            )
         rows.sort()
         arr = np.array(rows, dtype=np.float64).reshape(-1, 6)
         return VisibleTrunks(
-            trunk_id=arr[:, 0].astype(np.int64), u_px=arr[:, 1], v_base_px=arr[:, 2],
-            v_top_px=arr[:, 3], width_px=arr[:, 4], occluded_fraction=arr[:, 5],
+            trunk_id=arr[:, 0].astype(np.int64),
+            u_px=arr[:, 1],
+            v_base_px=arr[:, 2],
+            v_top_px=arr[:, 3],
+            width_px=arr[:, 4],
+            occluded_fraction=arr[:, 5],
         )
 
     # ---- sensor ------------------------------------------------------------------------------
@@ -549,7 +596,9 @@ def _split_channels(tex: NDArray[np.float32]) -> list[NDArray[np.float32]]:
     return [np.ascontiguousarray(tex[..., c0 : c0 + 4]) for c0 in range(0, tex.shape[2], 4)]
 
 
-def _remap_points(chunks: list[NDArray[np.float32]], u: NDArray[np.float32], v: NDArray[np.float32], wrap_v: bool) -> NDArray[np.float32]:
+def _remap_points(
+    chunks: list[NDArray[np.float32]], u: NDArray[np.float32], v: NDArray[np.float32], wrap_v: bool
+) -> NDArray[np.float32]:
     """Bilinear lookup of a texture (given as channel chunks) at N texel coordinates (u, v) with
     cv2.remap; u wraps, v wraps or clamps. Returns (N, C)."""
     h, w = chunks[0].shape[:2]
@@ -569,7 +618,9 @@ def _remap_points(chunks: list[NDArray[np.float32]], u: NDArray[np.float32], v: 
     return np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
 
 
-def _sample_mipmapped(levels: list[list[NDArray[np.float32]]], texel_m: float, u_m, v_m, footprint_m, wrap_v: bool = True) -> NDArray[np.float32]:
+def _sample_mipmapped(
+    levels: list[list[NDArray[np.float32]]], texel_m: float, u_m, v_m, footprint_m, wrap_v: bool = True
+) -> NDArray[np.float32]:
     """Sample a mip-mapped texture (levels of channel chunks) at metric coordinates, bilinear in
     the level whose texel matches the pixel footprint (finer levels alias, coarser ones blur)."""
     ratio = footprint_m * np.float32(1.5 / texel_m)

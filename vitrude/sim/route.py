@@ -42,8 +42,7 @@ class Route:
         """(N, 3) poses [x_m, y_m, yaw_rad (unwrapped)] at times t (s); the robot waits at the end."""
         t = np.clip(np.asarray(t_s, dtype=np.float64), 0.0, self.duration_s)
         return np.stack(
-            [np.interp(t, self.t_s, self.x_m), np.interp(t, self.t_s, self.y_m),
-             np.interp(t, self.t_s, self.yaw_rad)],
+            [np.interp(t, self.t_s, self.x_m), np.interp(t, self.t_s, self.y_m), np.interp(t, self.t_s, self.yaw_rad)],
             axis=1,
         )
 

@@ -60,8 +60,7 @@ class WorldConfig:
         require(self.vine_spacing_m > 0.3, "world.vine_spacing_m must be > 0.3")
         require(self.mast_every_n_vines >= 1, "world.mast_every_n_vines must be >= 1")
         require(
-            self.trunk_diameter_m[0] <= self.trunk_diameter_m[1]
-            and self.trunk_height_m[0] <= self.trunk_height_m[1],
+            self.trunk_diameter_m[0] <= self.trunk_diameter_m[1] and self.trunk_height_m[0] <= self.trunk_height_m[1],
             "world ranges must be given as (low, high)",
         )
         require(self.canopy_bottom_m < self.canopy_top_m, "world.canopy_bottom_m must be below canopy_top_m")
@@ -204,9 +203,7 @@ def resolve_scene_path(name_or_path: str) -> Path:
     candidate = scenes_dir() / f"{name_or_path}.yaml"
     if not candidate.is_file():
         known = ", ".join(available_scenes()) or "none"
-        raise ConfigError(
-            f"unknown scene {name_or_path!r}: give a YAML file or one of: {known}"
-        )
+        raise ConfigError(f"unknown scene {name_or_path!r}: give a YAML file or one of: {known}")
     return candidate
 
 

@@ -69,9 +69,7 @@ def simulate_odometry(
     meas_dy = dy + rng.normal(0, 1, n) * config.noise_lateral_m_per_sqrt_m * sq
     meas_dy = meas_dy + np.where(slipping, 0.05 * dx, 0.0)  # side slip down the slope
     meas_dyaw = (
-        dyaw * (1.0 + config.yaw_scale_error)
-        + drift * dt
-        + rng.normal(0, 1, n) * config.noise_yaw_rad_per_sqrt_m * sq
+        dyaw * (1.0 + config.yaw_scale_error) + drift * dt + rng.normal(0, 1, n) * config.noise_yaw_rad_per_sqrt_m * sq
     )
     poses, covs = _integrate(meas_dx, meas_dy, meas_dyaw, dist, config)
     dt_safe = np.where(dt > 0, dt, 1.0)
@@ -90,7 +88,9 @@ def _body_increments(poses: NDArray[np.float64]) -> tuple[NDArray[np.float64], .
     return dx, dy, dyaw
 
 
-def _slip_mask(t: NDArray[np.float64], route: Route, config: OdometryConfig, rng: np.random.Generator) -> NDArray[np.bool_]:
+def _slip_mask(
+    t: NDArray[np.float64], route: Route, config: OdometryConfig, rng: np.random.Generator
+) -> NDArray[np.bool_]:
     """Slip bursts: Poisson in travelled distance, each lasting ``slip_burst_duration_s``."""
     n_bursts = rng.poisson(config.slip_bursts_per_100m * route.length_m / 100.0)
     starts = np.sort(rng.uniform(0, route.duration_s, n_bursts))
@@ -101,8 +101,11 @@ def _slip_mask(t: NDArray[np.float64], route: Route, config: OdometryConfig, rng
 
 
 def _integrate(
-    dx: NDArray[np.float64], dy: NDArray[np.float64], dyaw: NDArray[np.float64],
-    dist: NDArray[np.float64], config: OdometryConfig,
+    dx: NDArray[np.float64],
+    dy: NDArray[np.float64],
+    dyaw: NDArray[np.float64],
+    dist: NDArray[np.float64],
+    config: OdometryConfig,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Dead-reckon increments from the origin and propagate the nominal covariance."""
     n = len(dx)
@@ -133,8 +136,12 @@ def _integrate(
 
 
 def simulate_gnss(
-    route: Route, world: World, stamps_ns: NDArray[np.int64], start_ns: int,
-    config: GnssConfig, rng: np.random.Generator,
+    route: Route,
+    world: World,
+    stamps_ns: NDArray[np.int64],
+    start_ns: int,
+    config: GnssConfig,
+    rng: np.random.Generator,
 ) -> GnssStream:
     """Fixes with a wandering multipath bias, white noise and outages (worst on low terraces)."""
     t = (stamps_ns - start_ns) / 1e9

@@ -95,7 +95,9 @@ def start_stamp_ns(scene: SceneConfig) -> int:
         day = dt.date.fromisoformat(scene.start_date)
     except ValueError:
         raise ConfigError(f"start_date: {scene.start_date!r} is not a date like 2026-09-21") from None
-    start = dt.datetime(day.year, day.month, day.day, tzinfo=dt.UTC) + dt.timedelta(hours=scene.render.time_of_day_h - 1.0)
+    start = dt.datetime(day.year, day.month, day.day, tzinfo=dt.UTC) + dt.timedelta(
+        hours=scene.render.time_of_day_h - 1.0
+    )
     return int(round(start.timestamp())) * 1_000_000_000
 
 
@@ -205,7 +207,9 @@ def write_simulation(
     final_scene = out_dir / "scene.yaml"
     existing = [p for p in (final_bag, final_truth, final_scene) if p.exists()]
     if existing and not overwrite:
-        raise OutputError(f"{', '.join(str(p) for p in existing)} already exist; pass --overwrite or choose another --out")
+        raise OutputError(
+            f"{', '.join(str(p) for p in existing)} already exist; pass --overwrite or choose another --out"
+        )
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -227,17 +231,24 @@ def write_simulation(
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return SimulationOutputs(
-        final_bag, final_truth, final_scene, n_frames, len(sim.odometry.stamps_ns),
+        final_bag,
+        final_truth,
+        final_scene,
+        n_frames,
+        len(sim.odometry.stamps_ns),
         0 if sim.gnss is None else len(sim.gnss.stamps_ns),
     )
 
 
 def _scene_yaml(scene: SceneConfig) -> str:
-    return "# effective scene: every setting, defaults filled in (vitrude simulate --scene this-file)\n" + dump_yaml(scene)
+    return "# effective scene: every setting, defaults filled in (vitrude simulate --scene this-file)\n" + dump_yaml(
+        scene
+    )
 
 
-def _write_bag_and_visibility(sim: Simulation, bag: Path, visible_csv: Path, fmt: BagFormat, workers: int,
-                              on_frame: Callable[[int], None] | None) -> int:
+def _write_bag_and_visibility(
+    sim: Simulation, bag: Path, visible_csv: Path, fmt: BagFormat, workers: int, on_frame: Callable[[int], None] | None
+) -> int:
     scene = sim.scene
     cam = scene.camera
     odo = sim.odometry
@@ -256,14 +267,29 @@ def _write_bag_and_visibility(sim: Simulation, bag: Path, visible_csv: Path, fmt
         while odo_i < n_odo and odo.stamps_ns[odo_i] <= stamp_ns:
             s = int(odo.stamps_ns[odo_i])
             v, w = odo.twist_v_w[odo_i]
-            writer.write_odometry(TOPIC_ODOM, s, odo.poses_xyyaw[odo_i], odo.covariances[odo_i], (v, w), ODOM_FRAME, BASE_FRAME)
-            writer.write_odometry(TOPIC_GROUND_TRUTH, s, truth.poses_xyyaw[odo_i], np.diag([1e-9, 1e-9, 1e-9]),
-                                  (float(sim.route.speed_at(np.array([(s - sim.start_ns) / 1e9]))[0]), 0.0), MAP_FRAME, BASE_FRAME,
-                                  z_m=float(truth_z[odo_i]))
+            writer.write_odometry(
+                TOPIC_ODOM, s, odo.poses_xyyaw[odo_i], odo.covariances[odo_i], (v, w), ODOM_FRAME, BASE_FRAME
+            )
+            writer.write_odometry(
+                TOPIC_GROUND_TRUTH,
+                s,
+                truth.poses_xyyaw[odo_i],
+                np.diag([1e-9, 1e-9, 1e-9]),
+                (float(sim.route.speed_at(np.array([(s - sim.start_ns) / 1e9]))[0]), 0.0),
+                MAP_FRAME,
+                BASE_FRAME,
+                z_m=float(truth_z[odo_i]),
+            )
             odo_i += 1
         while gnss is not None and gnss_i < n_gnss and gnss.stamps_ns[gnss_i] <= stamp_ns:
-            writer.write_navsat(int(gnss.stamps_ns[gnss_i]), lat[gnss_i], lon[gnss_i], float(gnss.alt_m[gnss_i]),
-                                float(gnss.sigma_m[gnss_i]), int(gnss.status[gnss_i]))
+            writer.write_navsat(
+                int(gnss.stamps_ns[gnss_i]),
+                lat[gnss_i],
+                lon[gnss_i],
+                float(gnss.alt_m[gnss_i]),
+                float(gnss.sigma_m[gnss_i]),
+                int(gnss.status[gnss_i]),
+            )
             gnss_i += 1
 
     n_frames = 0
@@ -271,7 +297,9 @@ def _write_bag_and_visibility(sim: Simulation, bag: Path, visible_csv: Path, fmt
     with BagWriter(bag, fmt) as writer, tmp_csv.open("w", encoding="utf-8") as csv:
         csv.write("stamp_ns,trunk_id,u_px,v_base_px,v_top_px,width_px,occluded_fraction\n")
         mount = cam.mount
-        writer.write_tf_static(sim.start_ns, BASE_FRAME, CAMERA_FRAME, mount.translation_base_m, mount.quaternion_xyzw())
+        writer.write_tf_static(
+            sim.start_ns, BASE_FRAME, CAMERA_FRAME, mount.translation_base_m, mount.quaternion_xyzw()
+        )
         for frame in render_frames(sim, workers):
             flush_until(writer, frame.stamp_ns)
             writer.write_camera_info(frame.stamp_ns, cam.intrinsics, CAMERA_FRAME)

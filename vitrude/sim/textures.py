@@ -52,8 +52,13 @@ def to_profile(rgbn: NDArray[np.float32], profile: str) -> NDArray[np.float32]:
     return np.ascontiguousarray(rgbn @ PROFILE_MATRICES[profile].T, dtype=np.float32)
 
 
-def periodic_noise(shape: tuple[int, int], rng: np.random.Generator, beta: float = 2.0,
-                   stretch: tuple[float, float] = (1.0, 1.0), low_cut: float = 1.0) -> NDArray[np.float32]:
+def periodic_noise(
+    shape: tuple[int, int],
+    rng: np.random.Generator,
+    beta: float = 2.0,
+    stretch: tuple[float, float] = (1.0, 1.0),
+    low_cut: float = 1.0,
+) -> NDArray[np.float32]:
     """Tileable fractal noise, zero mean, unit std. ``beta`` is the spectral slope; ``stretch``
     (rows, cols) > 1 makes features longer along that axis."""
     h, w = shape
@@ -117,7 +122,9 @@ def bank_texture(size: tuple[int, int], rng: np.random.Generator) -> NDArray[np.
     return tex.astype(np.float32)
 
 
-def bark_textures(n_variants: int, rng: np.random.Generator, size: tuple[int, int] = (160, 24)) -> list[NDArray[np.float32]]:
+def bark_textures(
+    n_variants: int, rng: np.random.Generator, size: tuple[int, int] = (160, 24)
+) -> list[NDArray[np.float32]]:
     """Vine bark: vertical fissures and shreds, (H, W, 4) each."""
     out = []
     h, w = size
@@ -141,7 +148,9 @@ def mast_textures(rng: np.random.Generator, size: tuple[int, int] = (256, 24)) -
     return [np.clip(t, 0, 1).astype(np.float32) for t in (wood, concrete, metal)]
 
 
-def canopy_textures(n_variants: int, rng: np.random.Generator, size: tuple[int, int] = (96, 128)) -> list[NDArray[np.float32]]:
+def canopy_textures(
+    n_variants: int, rng: np.random.Generator, size: tuple[int, int] = (96, 128)
+) -> list[NDArray[np.float32]]:
     """Foliage with holes and ragged edges: (H, W, 5) = RGBN + alpha. Row 0 is the top."""
     h, w = size
     out = []
@@ -149,7 +158,9 @@ def canopy_textures(n_variants: int, rng: np.random.Generator, size: tuple[int, 
     for _ in range(n_variants):
         leaves = periodic_noise((h, w), rng, beta=1.3)
         light = _smoothstep(periodic_noise((h, w), rng, beta=1.8), -0.5, 1.5)
-        colour = _mix(LEAF[None, None], LEAF_LIGHT[None, None], light) * (0.75 + 0.3 * _smoothstep(leaves, -1, 2)[..., None])
+        colour = _mix(LEAF[None, None], LEAF_LIGHT[None, None], light) * (
+            0.75 + 0.3 * _smoothstep(leaves, -1, 2)[..., None]
+        )
         # density: thin at the top and bottom, ragged
         envelope = 1.0 - np.abs(rows - 0.45) * 2.1 + 0.25 * periodic_noise((h, w), rng, beta=2.2, stretch=(1.0, 0.5))
         alpha = _smoothstep(envelope + 0.35 * leaves, 0.0, 0.35)

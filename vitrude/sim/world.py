@@ -119,9 +119,7 @@ class World:
 
 def build_world(config: WorldConfig, rng: np.random.Generator) -> World:
     """Lay out the terraces, rows, vines and masts for ``config`` with randomness from ``rng``."""
-    contour = Contour(
-        config.contour_amplitude_m, config.contour_wavelength_m, float(rng.uniform(0, 2 * np.pi))
-    )
+    contour = Contour(config.contour_amplitude_m, config.contour_wavelength_m, float(rng.uniform(0, 2 * np.pi)))
     records: list[tuple] = []
     canopy: list[CanopySegment] = []
     n_rows = 2 * config.n_terraces
@@ -156,14 +154,32 @@ def _lay_row(config: WorldConfig, contour: Contour, row: int, rng: np.random.Gen
         hue = rng.normal(1.0, 0.05 if kind == KIND_TRUNK else 0.02, 3)
         tint = np.clip(hue * rng.normal(1.0, 0.15 if kind == KIND_TRUNK else 0.08), 0.55, 1.5)
         plants.append(
-            (kind, x_pos, y, z, diameter, height, lean * math.cos(azimuth), lean * math.sin(azimuth),
-             tint, style, terrace, row)
+            (
+                kind,
+                x_pos,
+                y,
+                z,
+                diameter,
+                height,
+                lean * math.cos(azimuth),
+                lean * math.sin(azimuth),
+                tint,
+                style,
+                terrace,
+                row,
+            )
         )
 
     end_offset = 0.6 * config.vine_spacing_m
     for x_end in (xs_vine[0] - end_offset, xs_vine[-1] + end_offset):
-        place(KIND_MAST, x_end, rng.uniform(*config.mast_diameter_m) * 1.2, config.mast_height_m + 0.1,
-              rng.uniform(0, 3.0), int(rng.integers(0, 3)))
+        place(
+            KIND_MAST,
+            x_end,
+            rng.uniform(*config.mast_diameter_m) * 1.2,
+            config.mast_height_m + 0.1,
+            rng.uniform(0, 3.0),
+            int(rng.integers(0, 3)),
+        )
     for i, x in enumerate(xs_vine):
         if present[i]:
             diameter = rng.uniform(*config.trunk_diameter_m)
@@ -172,13 +188,21 @@ def _lay_row(config: WorldConfig, contour: Contour, row: int, rng: np.random.Gen
             place(KIND_TRUNK, float(x), diameter, height, lean_deg, int(rng.integers(0, 4)))
         if i < n_vines - 1 and (i + 1) % config.mast_every_n_vines == 0:
             x_mast = 0.5 * (xs_vine[i] + xs_vine[i + 1])
-            place(KIND_MAST, float(x_mast), rng.uniform(*config.mast_diameter_m), config.mast_height_m,
-                  rng.uniform(0, 2.0), int(rng.integers(0, 3)))
+            place(
+                KIND_MAST,
+                float(x_mast),
+                rng.uniform(*config.mast_diameter_m),
+                config.mast_height_m,
+                rng.uniform(0, 2.0),
+                int(rng.integers(0, 3)),
+            )
     plants.sort(key=lambda p: p[1])
     return plants
 
 
-def _canopy_for_row(config: WorldConfig, row_plants: list[tuple], row: int, rng: np.random.Generator) -> list[CanopySegment]:
+def _canopy_for_row(
+    config: WorldConfig, row_plants: list[tuple], row: int, rng: np.random.Generator
+) -> list[CanopySegment]:
     segments = []
     for a, b in zip(row_plants[:-1], row_plants[1:], strict=True):
         segments.append(

@@ -1,0 +1,87 @@
+from dataclasses import dataclass, field
+
+import pytest
+
+from vitrude.config import dump_yaml, from_mapping, load_yaml_mapping
+from vitrude.errors import ConfigError
+from vitrude.sim.scene import SceneConfig, load_scene
+
+
+@dataclass(frozen=True)
+class Inner:
+    rate_hz: float = 5.0
+    name: str = "x"
+
+
+@dataclass(frozen=True)
+class Outer:
+    inner: Inner = field(default_factory=Inner)
+    pair: tuple[float, float] = (1.0, 2.0)
+    count: int = 3
+    maybe: float | None = None
+
+
+def test_nested_mapping_builds_and_coerces_ints_to_floats():
+    cfg = from_mapping(Outer, {"inner": {"rate_hz": 10}, "pair": [3, 4], "maybe": 2})
+    assert cfg.inner.rate_hz == 10.0 and isinstance(cfg.inner.rate_hz, float)
+    assert cfg.pair == (3.0, 4.0)
+    assert cfg.maybe == 2.0
+
+
+def test_typo_is_an_error_with_a_suggestion():
+    with pytest.raises(ConfigError, match=r"inner\.rate_h: unknown key \(did you mean 'rate_hz'\?\)"):
+        from_mapping(Outer, {"inner": {"rate_h": 10}})
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"count": 2.5}, "count: expected an integer"),
+        ({"count": True}, "count: expected an integer"),
+        ({"inner": {"name": 3}}, "inner.name: expected a string"),
+        ({"pair": [1]}, "pair: expected 2 values"),
+        ({"inner": 7}, "inner: expected a mapping"),
+    ],
+)
+def test_wrong_types_are_errors(data, message):
+    with pytest.raises(ConfigError, match=message):
+        from_mapping(Outer, data)
+
+
+def test_yaml_syntax_error_names_the_line(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("a: 1\nb: [1, 2\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: not valid YAML at line"):
+        load_yaml_mapping(path)
+
+
+def test_scene_typo_in_file_names_file_and_key(tmp_path):
+    path = tmp_path / "myscene.yaml"
+    path.write_text("world:\n  row_lenght_m: 20\n")
+    with pytest.raises(
+        ConfigError, match=r"myscene.yaml: world.row_lenght_m: unknown key \(did you mean 'row_length_m'\?\)"
+    ):
+        load_scene(str(path))
+
+
+def test_scene_value_checks():
+    with pytest.raises(ConfigError, match="route.alleys"):
+        load_scene("tiny", {"route": {"alleys": [0, 5]}})
+    with pytest.raises(ConfigError, match="speed"):
+        load_scene("tiny", {"route": {"speed_row_mps": 2.0}})
+    with pytest.raises(ConfigError, match="profile"):
+        load_scene("tiny", {"camera": {"profile": "thermal"}})
+
+
+def test_unknown_scene_name_lists_the_known_ones():
+    with pytest.raises(ConfigError, match="unknown scene 'nope'.*default.*tiny"):
+        load_scene("nope")
+
+
+def test_effective_scene_yaml_round_trips(tmp_path):
+    scene = load_scene("default")
+    path = tmp_path / "scene.yaml"
+    path.write_text(dump_yaml(scene))
+    again = load_scene(str(path))
+    assert again == scene
+    assert isinstance(again, SceneConfig)
