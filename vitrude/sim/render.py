@@ -37,6 +37,8 @@ ID_CANOPY = -2
 _SKY = ID_BACKGROUND
 _CANOPY_ID = ID_CANOPY
 _PLANT_TEX_COLS = 24
+_CANOPY_BLOCK = 4  # canopy segments merged into one quad far from the camera
+_CANOPY_LOD_M = 7.0  # blocks closer than this are drawn segment by segment
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,9 @@ class Renderer:
         self.ray_dz = rays_base[:, 2].copy()
         self.ray_m = self.ray_dz / self.ray_hl
         self.ray_sec = np.sqrt(1 + self.ray_m**2)
+        grid = rays_base.reshape(k.height_px, k.width_px, 3)[2::4, 2::4]
+        grid_hl = np.hypot(grid[..., 0], grid[..., 1]) + np.float32(1e-9)
+        self._sky_grid = {"bx": grid[..., 0] / grid_hl, "by": grid[..., 1] / grid_hl, "hl": grid_hl, "dz": grid[..., 2], "shape": grid.shape[:2]}
         self.tex: TextureSet = build_textures(camera.profile, render.cloud_cover, rng)
         self.sun = sun_direction(render.time_of_day_h)
         self.sun_strength = 0.35 + 0.65 * min(1.0, self.sun[2] / 0.5)
@@ -126,10 +131,50 @@ class Renderer:
             assert self.plant_rgba[key].shape[1] == _PLANT_TEX_COLS
         self._scratch = {t.shape: t.copy() for t in self.plant_rgba.values()}
         self.plant_tint = (pl.tint * self.light_tint).astype(np.float32)
+        self._prepare_canopy()
+
+    def _prepare_canopy(self) -> None:
+        """Canopy segments, and blocks of up to _CANOPY_BLOCK consecutive segments of a row that
+        stand in for them far from the camera (level of detail: fewer, longer quads)."""
         segs = self.world.canopy
-        self._canopy_a = np.array([s.start_xy_m for s in segs]).reshape(-1, 2)
-        self._canopy_b = np.array([s.end_xy_m for s in segs]).reshape(-1, 2)
-        self._canopy_z = np.array([s.z_m for s in segs])
+        a = np.array([s.start_xy_m for s in segs]).reshape(-1, 2)
+        b = np.array([s.end_xy_m for s in segs]).reshape(-1, 2)
+        z = np.array([s.z_m for s in segs])
+        variant = np.array([s.variant for s in segs], np.int64)
+        rows = np.array([s.row for s in segs], np.int64)
+        blocks: list[list[int]] = []
+        for row in np.unique(rows):
+            members = np.nonzero(rows == row)[0].tolist()
+            blocks.extend(members[i : i + _CANOPY_BLOCK] for i in range(0, len(members), _CANOPY_BLOCK))
+        self._canopy_single = {"a": a, "b": b, "z": z, "variant": variant, "n": np.ones(len(segs), np.int64)}
+        self._canopy_blocks = {
+            "a": np.array([a[m[0]] for m in blocks]).reshape(-1, 2),
+            "b": np.array([b[m[-1]] for m in blocks]).reshape(-1, 2),
+            "z": np.array([z[m[0]] for m in blocks]),
+            "variant": np.array([variant[m[0]] for m in blocks], np.int64),
+            "n": np.array([len(m) for m in blocks], np.int64),
+        }
+        self._canopy_members = [np.array(m, np.int64) for m in blocks]
+        self._canopy_tex = {
+            (v, n): np.ascontiguousarray(np.tile(tex, (1, n, 1)))
+            for v, tex in enumerate(self.tex.canopy)
+            for n in range(1, _CANOPY_BLOCK + 1)
+        }
+
+    def _canopy_elements(self, cam) -> dict[str, NDArray[Any]]:
+        """The canopy quads to draw from here: single segments near the camera, blocks far away."""
+        blocks = self._canopy_blocks
+        da = np.hypot(blocks["a"][:, 0] - cam[0], blocks["a"][:, 1] - cam[1])
+        db = np.hypot(blocks["b"][:, 0] - cam[0], blocks["b"][:, 1] - cam[1])
+        mid = 0.5 * (blocks["a"] + blocks["b"])
+        dm = np.hypot(mid[:, 0] - cam[0], mid[:, 1] - cam[1])
+        near_dist = np.minimum(np.minimum(da, db), dm)
+        in_range = near_dist < self.look.max_range_m + 1.0
+        near = np.nonzero(in_range & (near_dist < _CANOPY_LOD_M))[0]
+        far = np.nonzero(in_range & (near_dist >= _CANOPY_LOD_M))[0]
+        singles = np.concatenate([self._canopy_members[i] for i in near]) if len(near) else np.zeros(0, np.int64)
+        single = self._canopy_single
+        return {key: np.concatenate([single[key][singles], blocks[key][far]]) for key in single}
 
     def _prepare_shadows(self) -> None:
         """Where the canopy's shadow falls on the floor, across the contour (alley-local metres)."""
@@ -154,6 +199,7 @@ class Renderer:
         ux = c * self.ray_bx - s * self.ray_by  # horizontal unit direction of each ray, world
         uy = s * self.ray_bx + c * self.ray_by
         hit_r, piece, geometry = self._cast_terrain(cam_pos, ux, uy)
+        geometry["yaw_cos"], geometry["yaw_sin"] = c, s
         sun_gain = self._sun_visibility(t_s)
         colour = self._shade_background(cam_pos, hit_r, piece, geometry, sun_gain, t_s)
         image = colour.reshape(self.height, self.width, 3)
@@ -255,48 +301,52 @@ class Renderer:
         return 1.0 - self.look.cloud_shadow_strength * min(1.0, 1.5 * cover)
 
     def _shade_background(self, cam, hit_r, piece, geo, sun_gain, t_s) -> NDArray[np.float32]:
-        n = len(hit_r)
-        out = np.empty((n, 3), np.float32)
-        ground = np.nonzero(piece >= 0)[0]
-        sky = np.nonzero(piece < 0)[0]
-        hl = self.ray_hl[sky]
-        dirs = np.stack([geo["ux"][sky] * hl, geo["uy"][sky] * hl, self.ray_dz[sky]], axis=1)
-        out[sky] = self._sky_colour(dirs, t_s)
-        # below the horizon with nothing hit within range: the far side of the valley in haze
-        low = sky[self.ray_dz[sky] < 0]
-        depth_cue = np.clip(-self.ray_m[low] * 8.0, 0, 1)[:, None]
-        out[low] = self.tex.haze * (1 - 0.35 * depth_cue) + self.tex.leaf_mean * (0.45 * depth_cue)
-        pc = piece[ground]
-        r = hit_r[ground]
-        m = geo["m"][ground]
-        x = np.float32(cam[0]) + r * geo["ux"][ground]
-        y = np.float32(cam[1]) + r * geo["uy"][ground]
-        z = np.float32(cam[2]) + r * m
-        c_hit = geo["c_cam"] + geo["g"][ground] * r
-        outside = geo["outside"][pc]
-        bank = (geo["slope"][pc] > 0) & ~outside
-        flat = ~bank & ~outside
-        dist3 = r * self.ray_sec[ground]
+        """(N, 3) colour of every pixel's terrain hit or sky, full-frame array operations."""
+        kind = self._piece_kind(geo)[piece + 1]  # 0 floor, 1 bank, 2 beyond the terraces, 3 nothing hit
+        sky = kind == 3
+        r = np.where(sky, np.float32(0), hit_r)
+        x = np.float32(cam[0]) + r * geo["ux"]
+        y = np.float32(cam[1]) + r * geo["uy"]
+        c_hit = geo["c_cam"] + geo["g"] * r
+        dist3 = r * self.ray_sec
         footprint = dist3 / np.float32(self.camera.intrinsics.fx_px)
-        colour = np.empty((len(ground), 3), np.float32)
-        light = np.full(len(ground), self.ambient, np.float32)
         sun = self.sun_strength * sun_gain
-        i_flat, i_bank, i_out = np.nonzero(flat)[0], np.nonzero(bank)[0], np.nonzero(outside)[0]
-        if len(i_flat):
-            col, shade_noise = self._floor_colour(x[i_flat], y[i_flat], c_hit[i_flat], footprint[i_flat])
-            colour[i_flat] = col
-            light[i_flat] += sun * float(self.sun[2]) * self._canopy_shadow(c_hit[i_flat], shade_noise)
+        colour, shade_noise = self._floor_colour(x, y, c_hit, footprint, kind == 0)
+        light = self.ambient + np.float32(sun * float(self.sun[2])) * self._canopy_shadow(c_hit, shade_noise)
+        i_bank, i_out = np.nonzero(kind == 1)[0], np.nonzero(kind == 2)[0]
         if len(i_bank):
-            zb = z[i_bank] - geo["z_ref"][pc[i_bank]].astype(np.float32)
+            z = np.float32(cam[2]) + r[i_bank] * self.ray_m[i_bank]
+            zb = z - geo["z_ref"][piece[i_bank]].astype(np.float32)
             colour[i_bank] = self._bank_colour(x[i_bank], zb, footprint[i_bank])
-            light[i_bank] += sun * self.bank_sun
+            light[i_bank] = self.ambient + sun * self.bank_sun
         if len(i_out):
             colour[i_out] = self._hill_colour(c_hit[i_out], dist3[i_out])
-            light[i_out] += sun * 0.6
-        colour *= light[:, None] * self.light_tint
-        fog = (1.0 - np.exp(-dist3 / np.float32(self.look.haze_distance_m)))[:, None]
-        out[ground] = colour + (self.tex.haze - colour) * fog
-        return out
+            light[i_out] = self.ambient + sun * 0.6
+        _scale_rows(colour, light)
+        colour *= self.light_tint
+        fog = 1.0 - np.exp(dist3 * np.float32(-1.0 / self.look.haze_distance_m))
+        _lerp_rows(colour, self.tex.haze, fog)
+        i_sky = np.nonzero(sky)[0]
+        colour[i_sky] = self._sky_image(geo, t_s)[i_sky]
+        # below the horizon with nothing hit within range: the far side of the valley in haze
+        low = i_sky[self.ray_dz[i_sky] < 0]
+        depth_cue = np.clip(-self.ray_m[low] * 8.0, 0, 1)[:, None]
+        colour[low] = self.tex.haze * (1 - 0.35 * depth_cue) + self.tex.leaf_mean * (0.45 * depth_cue)
+        return colour
+
+    def _piece_kind(self, geo) -> NDArray[np.int8]:
+        """Look-up from piece index + 1 to the material kind (index 0: no hit)."""
+        kinds = np.where(geo["outside"], 2, np.where(geo["slope"] > 0, 1, 0)).astype(np.int8)
+        return np.concatenate([[3], kinds]).astype(np.int8)
+
+    def _sky_image(self, geo, t_s: float) -> NDArray[np.float32]:
+        """(N, 3) sky colour for every pixel, computed on a 4x coarser grid and upsampled."""
+        yaw_c, yaw_s = geo["yaw_cos"], geo["yaw_sin"]
+        bx, by = self._sky_grid["bx"], self._sky_grid["by"]
+        hl = self._sky_grid["hl"]
+        dirs = np.stack([(yaw_c * bx - yaw_s * by) * hl, (yaw_s * bx + yaw_c * by) * hl, self._sky_grid["dz"]], axis=-1)
+        small = self._sky_colour(dirs.reshape(-1, 3), t_s).reshape(*self._sky_grid["shape"], 3)
+        return cv2.resize(small, (self.width, self.height), interpolation=cv2.INTER_LINEAR).reshape(-1, 3)
 
     def _sky_colour(self, dirs: NDArray[np.float32], t_s: float) -> NDArray[np.float32]:
         el = np.clip(dirs[:, 2], 0.0, 1.0)
@@ -311,17 +361,50 @@ class Renderer:
         v = (dirs[:, 1] / zpos * 120.0 + np.float32(self.wind_mps[1] * t_s * 0.4)).astype(np.int32) % h_c
         cloud = (self.tex.clouds[v, u] * np.clip(dirs[:, 2] * 8.0, 0, 1))[:, None]
         shade = 0.82 + 0.18 * np.clip(cos_sun, 0, 1)[:, None]
-        return col + (self.tex.cloud_colour * shade - col) * cloud
+        return (col + (self.tex.cloud_colour * shade - col) * cloud).astype(np.float32)
 
-    def _floor_colour(self, x, y, c_hit, footprint) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-        samples = _sample_mipmapped(self.floor_chunks, self.tex.floor_texel_m, x, y, footprint)
+    def _floor_colour(self, x, y, c_hit, footprint, is_floor) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """(N, 3) floor colour for every pixel (meaningful where ``is_floor``) and the (N,) mix
+        noise; the texture level is chosen per image row (a level floor's depth is ~ the row)."""
+        soil_mix, grass_rgb = self._sample_floor_rows(x, y, footprint, is_floor)
         cfg = self.world.config
         p = np.float32(cfg.terrace_pitch_m)
-        local = c_hit - np.round(c_hit / p) * p  # metres from the alley centre
-        under_row = np.exp(-0.5 * ((np.abs(local) - np.float32(cfg.row_spacing_m / 2)) / np.float32(0.3)) ** 2)
-        tracks = np.exp(-0.5 * ((np.abs(local) - np.float32(0.55)) / np.float32(0.12)) ** 2)
-        grass = np.clip(0.85 - 0.95 * under_row - 0.5 * tracks + samples[:, 6], 0, 1)[:, None]
-        return samples[:, 0:3] + (samples[:, 3:6] - samples[:, 0:3]) * grass, samples[:, 6]
+        local = np.abs(c_hit - np.round(c_hit / p) * p)  # metres from the alley centre
+        under_row = np.exp(((local - np.float32(cfg.row_spacing_m / 2)) * np.float32(1 / 0.3)) ** 2 * np.float32(-0.5))
+        tracks = np.exp(((local - np.float32(0.55)) * np.float32(1 / 0.12)) ** 2 * np.float32(-0.5))
+        mix = np.ascontiguousarray(soil_mix[:, 3])
+        grass = np.clip(0.85 - 0.95 * under_row - 0.5 * tracks + mix, 0, 1)
+        soil = np.ascontiguousarray(soil_mix[:, :3])
+        _lerp_rows(soil, grass_rgb, grass)
+        return soil, mix
+
+    def _sample_floor_rows(self, x, y, footprint, is_floor) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Floor texture at every pixel: (N, 4) soil RGB + mix noise and (N, 3) grass RGB."""
+        h, w = self.height, self.width
+        levels = self.floor_chunks
+        texel = self.tex.floor_texel_m
+        ratio = footprint * np.float32(1.5 / texel)
+        lvl = np.clip(np.floor(np.log2(np.maximum(ratio, 1e-6))) + 1, 0, len(levels) - 1).astype(np.int32)
+        row_level = np.where(is_floor, lvl, -1).reshape(h, w).max(axis=1)
+        soil = np.zeros((h, w, 4), np.float32)
+        grass = np.zeros((h, w, 3), np.float32)
+        x2, y2 = x.reshape(h, w), y.reshape(h, w)
+        row = 0
+        while row < h:
+            level = row_level[row]
+            end = row + 1
+            while end < h and row_level[end] == level:
+                end += 1
+            if level >= 0:
+                chunk_soil, chunk_grass = levels[level]
+                size = chunk_soil.shape[0]
+                scale = np.float32(1.0 / (texel * 2**level))
+                mu = np.mod(x2[row:end] * scale - 0.5, size).astype(np.float32)
+                mv = np.mod(y2[row:end] * scale - 0.5, size).astype(np.float32)
+                cv2.remap(chunk_soil, mu, mv, cv2.INTER_LINEAR, dst=soil[row:end], borderMode=cv2.BORDER_WRAP)
+                cv2.remap(chunk_grass, mu, mv, cv2.INTER_LINEAR, dst=grass[row:end], borderMode=cv2.BORDER_WRAP)
+            row = end
+        return soil.reshape(-1, 4), grass.reshape(-1, 3)
 
     def _canopy_shadow(self, c_hit: NDArray[np.float32], noise: NDArray[np.float32]) -> NDArray[np.float32]:
         """Fraction of direct sun reaching the floor: the canopy's dappled shadow beside each row."""
@@ -370,9 +453,8 @@ class Renderer:
                 if n_px:
                     total_px[i] = n_px
             else:
-                seg = self.world.canopy[int(canopy["index"][i])]
                 c0, c1 = canopy["cols"][i]
-                tex = self.tex.canopy[seg.variant][:, c0:c1]
+                tex = self._canopy_tex[canopy["texture"][i]][:, c0:c1]
                 self._composite(image, ids, bg_depth, tex, canopy["quad"][i], depth, _CANOPY_ID, rgb_gain=light)
                 wire = canopy["wire"][i]
                 if wire is not None:
@@ -446,11 +528,9 @@ class Renderer:
         """Image quads of the canopy wall segments in range, facing the camera."""
         k = self.camera.intrinsics
         cfg = self.world.config
-        a, b, z = self._canopy_a, self._canopy_b, self._canopy_z
-        mid = 0.5 * (a + b)
-        dist = np.hypot(mid[:, 0] - cam[0], mid[:, 1] - cam[1])
-        sel = np.nonzero(dist < self.look.max_range_m + 1.0)[0]
-        a, b, z = a[sel], b[sel], z[sel]
+        elements = self._canopy_elements(cam)
+        a, b, z = elements["a"], elements["b"], elements["z"]
+        sel = np.arange(len(a))
         along = b - a
         normal = np.stack([-along[:, 1], along[:, 0]], axis=1)
         normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-12
@@ -490,7 +570,7 @@ class Renderer:
             & (quad[..., 1].max(1) >= 0)
             & (quad[..., 1].min(1) < k.height_px)
         )
-        w = self.tex.canopy[0].shape[1]
+        w_single = self.tex.canopy[0].shape[1]
         cols, wires = [], []
         zw = z + cfg.canopy_bottom_m - 0.05
         pa = (np.column_stack([a, zw]) - cam) @ r_opt_world.T
@@ -499,6 +579,7 @@ class Renderer:
         pa_px = _project(np.where(wire_ok[:, None], pa, 1.0)[:, None], k)[:, 0]
         pb_px = _project(np.where(wire_ok[:, None], pb, 1.0)[:, None], k)[:, 0]
         for i in range(len(sel)):
+            w = w_single * int(elements["n"][sel[i]])
             c0 = int(u0[i] * (w - 1))
             cols.append((c0, max(c0 + 2, int(u1[i] * (w - 1)) + 1)))
             ok = wire_ok[i] and np.all(np.abs(np.concatenate([pa_px[i], pb_px[i]])) < 8000)
@@ -506,7 +587,7 @@ class Renderer:
         depth = np.min(np.hypot(cw[..., 0] - cam[0], cw[..., 1] - cam[1]), axis=1)
         iv = np.nonzero(in_view)[0]
         return {
-            "index": sel[iv],
+            "texture": [(int(elements["variant"][sel[i]]), int(elements["n"][sel[i]])) for i in iv],
             "quad": quad[iv].astype(np.float32),
             "depth": depth[iv],
             "cols": [cols[i] for i in iv],
@@ -639,3 +720,23 @@ def _sample_mipmapped(
 def _with_alpha(rgb: NDArray[np.float32]) -> NDArray[np.float32]:
     """(H, W, 3) -> (H, W, 4) with an opaque alpha channel."""
     return np.concatenate([rgb, np.ones(rgb.shape[:2] + (1,), np.float32)], axis=2)
+
+
+def _merge3(w: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(N,) -> (N, 3) with the value repeated per channel (cv2.merge: far faster than numpy)."""
+    w = np.ascontiguousarray(w, dtype=np.float32)
+    return cv2.merge([w, w, w]).reshape(-1, 3)
+
+
+def _scale_rows(colour: NDArray[np.float32], w: NDArray[np.float32]) -> None:
+    """colour (N, 3) *= w (N,), in place."""
+    cv2.multiply(colour, _merge3(w), dst=colour)
+
+
+def _lerp_rows(colour: NDArray[np.float32], target: NDArray[np.float32], w: NDArray[np.float32]) -> None:
+    """colour (N, 3) += (target - colour) * w (N,), in place; target is (N, 3) or (3,)."""
+    if target.ndim == 1:
+        target = np.broadcast_to(target.astype(np.float32), colour.shape)
+    diff = cv2.subtract(np.ascontiguousarray(target, np.float32), colour)
+    cv2.multiply(diff, _merge3(w), dst=diff)
+    cv2.add(colour, diff, dst=colour)

@@ -179,7 +179,7 @@ def cloud_texture(size: tuple[int, int], cover: float, rng: np.random.Generator)
 class TextureSet:
     """All textures of a scene as one camera profile records them (3-channel float32)."""
 
-    floor_levels: list[NDArray[np.float32]]  # (S, S, 7): soil RGB, grass RGB, mix noise
+    floor_levels: list[NDArray[np.float32]]  # (S, S, 7): soil RGB, mix noise, grass RGB
     floor_texel_m: float
     bank_levels: list[NDArray[np.float32]]
     bank_texel_m: float
@@ -202,7 +202,7 @@ def build_textures(profile: str, cloud_cover: float, rng: np.random.Generator) -
     soil = to_profile(soil_texture(floor_size, rng), profile)
     grass = to_profile(grass_texture(floor_size, rng), profile)
     mixn = periodic_noise((floor_size, floor_size), rng, beta=2.4)[..., None] * 0.5
-    floor = np.concatenate([soil, grass, mixn], axis=2).astype(np.float32)
+    floor = np.concatenate([soil, mixn, grass], axis=2).astype(np.float32)
     bank = to_profile(bank_texture((256, 512), rng), profile)
     canopy = []
     for tex in canopy_textures(4, rng):
