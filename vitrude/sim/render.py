@@ -34,11 +34,13 @@ from vitrude.sim.world import KIND_MAST, World
 _NEAR_M = 0.12
 ID_BACKGROUND = -1
 ID_CANOPY = -2
+ID_CORDON = -3  # the cordon arms along the wire at the top of each vine
 _SKY = ID_BACKGROUND
 _CANOPY_ID = ID_CANOPY
 _PLANT_TEX_COLS = 24
 _CANOPY_BLOCK = 4  # canopy segments merged into one quad far from the camera
 _CANOPY_LOD_M = 7.0  # blocks closer than this are drawn segment by segment
+_ARM_LENGTH_M = 0.35  # cordon arm length each side of a trunk
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,11 @@ class Renderer:
         self._scratch = {t.shape: t.copy() for t in self.plant_rgba.values()}
         self.plant_tint = (pl.tint * self.light_tint).astype(np.float32)
         self._prepare_canopy()
+        slope = self.world.contour.slope(pl.xyz_m[:, 0])
+        tangent = np.column_stack([np.ones(len(pl)), slope])
+        self._row_tangent = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+        bark = np.mean([t.mean(axis=(0, 1)) for t in self.tex.bark], axis=0)
+        self._arm_colour = tuple(float(v) for v in bark * 0.75 * (self.ambient + 0.25 * self.sun_strength) * self.light_tint)
 
     def _prepare_canopy(self) -> None:
         """Canopy segments, and blocks of up to _CANOPY_BLOCK consecutive segments of a row that
@@ -450,6 +457,12 @@ class Renderer:
                 pid = int(plants["id"][i])
                 tex = self._plant_texture(pid, plants["shading"][i])
                 n_px = self._composite(image, ids, bg_depth, tex, plants["quad"][i], depth, pid)
+                arms = plants["arms"][i]
+                if arms is not None and n_px:
+                    top, left, right, thickness = arms
+                    for end in (left, right):
+                        cv2.line(image, top, end, self._arm_colour, thickness)
+                        cv2.line(ids, top, end, ID_CORDON, thickness)
                 if n_px:
                     total_px[i] = n_px
             else:
@@ -514,8 +527,30 @@ class Renderer:
             "v_base_px": _project(base_o[:, None, :], k)[:, 0, 1],
             "v_top_px": _project(top_o[:, None, :], k)[:, 0, 1],
             "width_px": k.fx_px * pl.diameter_m[sel] / mid_o[:, 2],
+            "arms": self._cordon_arms(sel, cam, r_opt_world),
             "shading": shading.astype(np.float32),
         }
+
+    def _cordon_arms(self, sel: NDArray[np.int64], cam, r_opt_world) -> list[Any]:
+        """For each trunk in ``sel``: its two cordon arms along the row as image segments
+        (top, left end, right end, thickness px), or None (masts, or behind the camera)."""
+        k = self.camera.intrinsics
+        pl = self.world.plants
+        h = pl.height_m[sel]
+        top = pl.xyz_m[sel] + np.column_stack([pl.lean_xy[sel, 0] * h, pl.lean_xy[sel, 1] * h, h])
+        along = np.column_stack([self._row_tangent[sel] * _ARM_LENGTH_M, np.full(len(sel), 0.04)])
+        pts = np.stack([top, top - along, top + along], axis=1) - cam  # (S, 3, 3)
+        opt = pts @ r_opt_world.T
+        px = _project(np.where(opt[..., 2:3] > _NEAR_M, opt, 1.0), k)
+        out: list[Any] = []
+        for j, pid in enumerate(sel):
+            if pl.kind[pid] == KIND_MAST or np.any(opt[j, :, 2] < _NEAR_M) or np.any(np.abs(px[j]) > 8000):
+                out.append(None)
+                continue
+            thickness = int(max(1, round(k.fx_px * 0.025 / opt[j, 0, 2])))
+            p = [(int(round(u)), int(round(v))) for u, v in px[j]]
+            out.append((p[0], p[1], p[2], thickness))
+        return out
 
     def _plant_texture(self, pid: int, shading: NDArray[np.float32]) -> NDArray[np.float32]:
         pl = self.world.plants
