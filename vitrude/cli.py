@@ -110,6 +110,46 @@ def simulate(
         _echo(f"map:    {out / 'top_view.png'}")
 
 
+@app.command()
+def preview(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the PNGs.")],
+    scene: Annotated[str, typer.Option(help="Scene name in datasets/scenes, or a YAML file.")] = "default",
+    camera: Annotated[list[CameraProfileOpt] | None, typer.Option(help="Camera profile(s); default: all three.")] = None,
+    at_s: Annotated[list[float] | None, typer.Option("--at-s", help="Scene time(s) of the frames, seconds.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Random seed (overrides the scene).")] = None,
+    annotate: Annotated[bool, typer.Option(help="Also write frames with the ground-truth trunks marked.")] = True,
+) -> None:
+    """Render a few frames and the top view of a scene without writing a bag."""
+    from vitrude.plot import annotate_truth, plot_scene_top_view, save_image
+    from vitrude.sim.scene import load_scene
+    from vitrude.sim.simulate import make_renderer, plan_simulation, render_frame
+
+    overrides: dict[str, Any] = {"camera": {"compressed": False}}
+    if seed is not None:
+        overrides["seed"] = seed
+    profiles = [c.value for c in camera] if camera else ["rgb", "noir", "noir-filter"]
+    times = at_s or [20.0]
+    written = []
+    for profile in profiles:
+        overrides["camera"]["profile"] = profile
+        sim = plan_simulation(load_scene(scene, overrides))
+        renderer = make_renderer(sim)
+        for t in times:
+            index = int(min(max(t, 0.0) * sim.scene.camera.rate_hz, len(sim.frame_stamps_ns) - 1))
+            frame = render_frame(sim, renderer, index)
+            assert frame.image is not None
+            stem = f"{sim.scene.name}_{profile}_{t:g}s"
+            save_image(out / f"{stem}.png", frame.image)
+            written.append(out / f"{stem}.png")
+            if annotate:
+                save_image(out / f"{stem}_truth.png", annotate_truth(frame.image, frame.visible))
+                written.append(out / f"{stem}_truth.png")
+    plot_scene_top_view(sim, out / f"{sim.scene.name}_top_view.png")
+    written.append(out / f"{sim.scene.name}_top_view.png")
+    for path in written:
+        _echo(str(path))
+
+
 @app.command("bag-info")
 def bag_info(
     bag: Annotated[Path, typer.Argument(help="A ROS 1 .bag, ROS 2 .mcap/.db3 file or ROS 2 bag folder.")],

@@ -35,6 +35,38 @@ def save_figure(fig, path: Path, dpi: int = 110) -> None:
     os.replace(tmp, path)
 
 
+def save_image(path: Path, rgb: NDArray[np.uint8]) -> None:
+    """Write an (H, W, 3) RGB image as PNG (or JPEG by suffix), atomically."""
+    import cv2
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    if not cv2.imwrite(str(tmp), np.ascontiguousarray(rgb[:, :, ::-1])):
+        raise OSError(f"cannot write {path}")
+    os.replace(tmp, path)
+
+
+def annotate_truth(rgb: NDArray[np.uint8], visible, max_occluded: float = 0.5) -> NDArray[np.uint8]:
+    """A copy of ``rgb`` with each visible trunk's axis column (green, or orange when more than
+    ``max_occluded`` of it is hidden) from its top to its base row, and its id."""
+    import cv2
+
+    out = np.ascontiguousarray(rgb.copy())
+    h = out.shape[0]
+    for j in range(len(visible.trunk_id)):
+        u = int(round(visible.u_px[j]))
+        v0 = int(np.clip(visible.v_top_px[j], 0, h - 1))
+        v1 = int(np.clip(visible.v_base_px[j], 0, h - 1))
+        hidden = visible.occluded_fraction[j] > max_occluded
+        colour = (255, 150, 0) if hidden else (40, 255, 40)
+        cv2.line(out, (u, v0), (u, v1), colour, 1)
+        cv2.circle(out, (u, v1), 3, colour, 1)
+        if visible.width_px[j] > 6:
+            cv2.putText(out, str(int(visible.trunk_id[j])), (u + 3, max(v0, 10) + 10), cv2.FONT_HERSHEY_PLAIN, 0.8, colour, 1)
+    return out
+
+
 def dead_reckoning_in_map(odom_xyyaw: NDArray[np.float64], start_pose_map: NDArray[np.float64]) -> NDArray[np.float64]:
     """(N, 3) odometry poses (odom frame, starting at the origin) placed at the true start pose."""
     c, s = np.cos(start_pose_map[2]), np.sin(start_pose_map[2])

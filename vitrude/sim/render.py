@@ -220,7 +220,7 @@ class Renderer:
         x, y, yaw = (float(v) for v in pose[:3])
         c, s = math.cos(yaw), math.sin(yaw)
         rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        ground = float(self.world.ground_height_m(self.world.contour.c_of(np.array(x), np.array(y))))
+        ground = float(self.world.surface_height_m(x, y))
         cam = np.array([x, y, ground]) + rz @ self.camera.mount.translation_base_m
         return cam, rz @ self.rotation_base_optical
 
@@ -285,6 +285,7 @@ class Renderer:
                     hit_piece[todo[valid]] = idx
                     exit_r = ((cb_ if direction > 0 else ca_) - c0) / gg
                     todo = todo[~valid & (exit_r < far)]
+        ramp = self._cast_headland(cam, ux, m, g, c0, hit_r, hit_piece, far)
         geometry = {
             "ux": ux,
             "uy": uy,
@@ -294,8 +295,41 @@ class Renderer:
             "slope": pieces[:, 4].astype(np.float32),
             "outside": outside,
             "z_ref": pieces[:, 2],
+            "ramp_piece": ramp,
         }
         return hit_r, hit_piece, geometry
+
+    def _cast_headland(self, cam, ux, m, g, c0, hit_r, hit_piece, far) -> int:
+        """Headlands: beyond the row ends the terraces give way to ramps (one plane through the
+        alley centres). A ray's terrace hit counts only inside the rows' x range; outside it the
+        ramp's does. Edits ``hit_r``/``hit_piece`` in place; returns the ramp's piece index."""
+        lo, hi = self.world.rows_x_range_m
+        slope = np.float32(self.world.ramp_slope())
+        zc = np.float32(cam[2])
+        cam_inside = lo <= cam[0] <= hi
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            # where each ray crosses the rows' x boundaries (horizontal distance)
+            r_lo = (np.float32(lo) - np.float32(cam[0])) / ux
+            r_hi = (np.float32(hi) - np.float32(cam[0])) / ux
+            r_in = np.where(r_lo < r_hi, r_lo, r_hi)  # entering the x range
+            r_out = np.where(r_lo < r_hi, r_hi, r_lo)  # leaving it
+            r_ramp = (slope * c0 - zc) / (m - slope * g)
+            ramp_ok = (r_ramp > 0) & (r_ramp < far)
+            if cam_inside:
+                terrace_ok = np.isfinite(hit_r) & (hit_r <= r_out)
+                ramp_ok &= r_ramp > r_out
+            else:
+                terrace_ok = np.isfinite(hit_r) & (hit_r >= r_in) & (hit_r <= r_out) & (r_in > 0)
+                ramp_ok &= ~((r_ramp >= r_in) & (r_ramp <= r_out) & (r_in > 0))
+                ramp_ok &= ~(terrace_ok & (hit_r < r_ramp))
+        ramp_index = -2  # a virtual piece: floor material, slope of the ramp
+        use_ramp = ramp_ok & ~(terrace_ok & (hit_r < r_ramp))
+        # neither counts (a ray from the headland into the rows, whose terrace hit we did not
+        # trace from the row ends): the ramp stands in for the terraces' average slope
+        use_ramp |= ~use_ramp & ~terrace_ok & (r_ramp > 0) & (r_ramp < far)
+        hit_r[:] = np.where(use_ramp, r_ramp, np.where(terrace_ok, hit_r, np.float32(np.inf)))
+        hit_piece[:] = np.where(use_ramp, ramp_index, np.where(terrace_ok, hit_piece, -1))
+        return ramp_index
 
     # ---- background shading ------------------------------------------------------------------
     def _sun_visibility(self, t_s: float) -> float:
@@ -309,7 +343,7 @@ class Renderer:
 
     def _shade_background(self, cam, hit_r, piece, geo, sun_gain, t_s) -> NDArray[np.float32]:
         """(N, 3) colour of every pixel's terrain hit or sky, full-frame array operations."""
-        kind = self._piece_kind(geo)[piece + 1]  # 0 floor, 1 bank, 2 beyond the terraces, 3 nothing hit
+        kind = self._piece_kind(geo)[piece + 2]  # 0 floor, 1 bank, 2 beyond the terraces, 3 nothing hit
         sky = kind == 3
         r = np.where(sky, np.float32(0), hit_r)
         x = np.float32(cam[0]) + r * geo["ux"]
@@ -319,7 +353,8 @@ class Renderer:
         footprint = dist3 / np.float32(self.camera.intrinsics.fx_px)
         sun = self.sun_strength * sun_gain
         colour, shade_noise = self._floor_colour(x, y, c_hit, footprint, kind == 0)
-        light = self.ambient + np.float32(sun * float(self.sun[2])) * self._canopy_shadow(c_hit, shade_noise)
+        shadow = np.where(piece >= 0, self._canopy_shadow(c_hit, shade_noise), np.float32(1.0))
+        light = self.ambient + np.float32(sun * float(self.sun[2])) * shadow
         i_bank, i_out = np.nonzero(kind == 1)[0], np.nonzero(kind == 2)[0]
         if len(i_bank):
             z = np.float32(cam[2]) + r[i_bank] * self.ray_m[i_bank]
@@ -342,9 +377,10 @@ class Renderer:
         return colour
 
     def _piece_kind(self, geo) -> NDArray[np.int8]:
-        """Look-up from piece index + 1 to the material kind (index 0: no hit)."""
+        """Look-up from piece index + 2 to the material kind: index 0 is the headland ramp
+        (piece -2, floor), index 1 no hit (piece -1), then the terrace pieces."""
         kinds = np.where(geo["outside"], 2, np.where(geo["slope"] > 0, 1, 0)).astype(np.int8)
-        return np.concatenate([[3], kinds]).astype(np.int8)
+        return np.concatenate([[0, 3], kinds]).astype(np.int8)
 
     def _sky_image(self, geo, t_s: float) -> NDArray[np.float32]:
         """(N, 3) sky colour for every pixel, computed on a 4x coarser grid and upsampled."""

@@ -166,7 +166,7 @@ def simulate_gnss(
     noise = rng.normal(0, config.noise_sigma_m, (n, 2))
     xy = truth[:, :2] + bias + noise
     xy[status < 0] = np.nan
-    ground = world.ground_height_m(c)
+    ground = world.surface_height_m(truth[:, 0], truth[:, 1])
     alt = config.origin_alt_m + ground + 0.8 + rng.normal(0, 2 * config.noise_sigma_m, n)
     sigma = np.full(n, math.hypot(config.noise_sigma_m, config.multipath_bias_sigma_m * 0.5))
     return GnssStream(stamps_ns, xy, alt, sigma, status)

@@ -77,7 +77,7 @@ class Simulation:
 
     def truth_z_m(self) -> NDArray[np.float64]:
         poses = self.truth.poses_xyyaw
-        return self.world.ground_height_m(self.world.contour.c_of(poses[:, 0], poses[:, 1]))
+        return self.world.surface_height_m(poses[:, 0], poses[:, 1])
 
 
 @dataclass(frozen=True)

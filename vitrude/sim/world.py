@@ -105,6 +105,24 @@ class World:
         below = np.where(local < -rise_lo, (local + p / 2 + b / 2) / b - 1.0, 0.0)
         return (k + up + below) * h
 
+    @property
+    def rows_x_range_m(self) -> tuple[float, float]:
+        """x extent of the terraced part (the rows plus 0.8 m); beyond it lie the headlands."""
+        xs = self.plants.xyz_m[:, 0]
+        return float(xs.min()) - 0.8, float(xs.max()) + 0.8
+
+    def ramp_slope(self) -> float:
+        """dz/dc of the headland ramps, which join the alley centres of consecutive terraces."""
+        return self.config.bank_height_m / self.config.terrace_pitch_m
+
+    def surface_height_m(self, x_m: NDArray[np.float64] | float, y_m: NDArray[np.float64] | float) -> NDArray[np.float64]:
+        """Ground height (m) at map points: terraces between the row ends, ramps in the headlands.
+        Both agree on every alley centre line, so a robot leaving an alley climbs smoothly."""
+        x = np.asarray(x_m, dtype=np.float64)
+        c = self.contour.c_of(x, np.asarray(y_m, dtype=np.float64))
+        lo, hi = self.rows_x_range_m
+        return np.where((x >= lo) & (x <= hi), self.ground_height_m(c), c * self.ramp_slope())
+
     def row_c_m(self, row: int) -> float:
         """Contour coordinate of a global row (2k downhill, 2k+1 uphill row of terrace k)."""
         k, side = divmod(row, 2)
