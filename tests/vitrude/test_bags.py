@@ -281,3 +281,24 @@ def test_intrinsics_and_mount_from_bag_written_by_hand(tmp_path):
     assert got is not None
     assert (got.x_m, got.y_m, got.z_m) == pytest.approx((0.4, 0.1, 0.9))
     assert (got.yaw_deg, got.pitch_deg) == pytest.approx((30.0, 6.0))
+
+
+def _bag_images(path):
+    with BagReader(path) as reader:
+        return [f.image for f in reader.frames()]
+
+
+def test_same_seed_same_run_other_seed_other_vineyard(tmp_path):
+    """Whole runs: identical truth files and identical images for a seed, whether one process
+    renders or two; another seed gives another vineyard."""
+    sim = plan_simulation(tiny_scene(duration_s=2.4))
+    one = write_simulation(sim, tmp_path / "a", "mcap", workers=1)
+    two = write_simulation(plan_simulation(tiny_scene(duration_s=2.4)), tmp_path / "b", "mcap", workers=2)
+    for name in ("trunks.csv", "trajectory.tum", "visible.csv"):
+        assert (one.truth_dir / name).read_bytes() == (two.truth_dir / name).read_bytes()
+    images_one, images_two = _bag_images(one.bag), _bag_images(two.bag)
+    assert len(images_one) == 12
+    assert all(np.array_equal(a, b) for a, b in zip(images_one, images_two, strict=True))
+    other = write_simulation(plan_simulation(tiny_scene(duration_s=2.4, seed=99)), tmp_path / "c", "mcap")
+    assert (other.truth_dir / "trunks.csv").read_bytes() != (one.truth_dir / "trunks.csv").read_bytes()
+    assert not np.array_equal(_bag_images(other.bag)[5], images_one[5])

@@ -117,7 +117,7 @@ class CameraConfig:
     profile: CameraProfile = "rgb"
     intrinsics: CameraIntrinsics = field(default_factory=CameraIntrinsics)
     mount: CameraMount = field(default_factory=CameraMount)
-    jpeg_quality: int = 88
+    jpeg_quality: int = 80
     compressed: bool = True
     exposure_ms: float = 10.0
     noise_sigma_dn: float = 2.5
