@@ -103,7 +103,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default="default")
     parser.add_argument("--frames", type=int, default=60, help="frames for the stage table")
-    parser.add_argument("--seconds", type=float, default=40.0, help="simulated seconds for the end-to-end table")
+    parser.add_argument("--seconds", type=float, default=120.0, help="simulated seconds for the end-to-end table")
     args = parser.parse_args()
     print(f"machine: {os.cpu_count()} cores; target: >= 20 frames/s at 640x480")
     stage_table(args.scene, args.frames)
