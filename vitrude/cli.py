@@ -40,6 +40,27 @@ class CameraProfileOpt(StrEnum):
     noir_filter = "noir-filter"
 
 
+class DescriptorOpt(StrEnum):
+    by_colour = "by-colour"
+    plus_colour = "plus-colour"
+
+
+class KernelOpt(StrEnum):
+    linear = "linear"
+    rbf = "rbf"
+    poly = "poly"
+
+
+class ImportFormatOpt(StrEnum):
+    folders = "folders"
+    yolo = "yolo"
+    masks = "masks"
+
+
+dataset_app = typer.Typer(no_args_is_help=True, help="Patch datasets: build the paper's from simulation, import real ones.")
+app.add_typer(dataset_app, name="dataset")
+
+
 @app.callback()
 def _main(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars, warnings only.")] = False,
@@ -73,7 +94,8 @@ def simulate(
     raw: Annotated[bool, typer.Option("--raw", help="Write sensor_msgs/Image rgb8 instead of JPEG.")] = False,
     workers: Annotated[int, typer.Option(min=0, max=64, help="Rendering processes (0: up to 2, one per core).")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an earlier simulation in --out.")] = False,
-    pictures: Annotated[bool, typer.Option(help="Also write a top view and sample frames as PNG.")] = True,
+    pictures: Annotated[bool, typer.Option(help="Also write a top view as PNG.")] = True,
+    labels: Annotated[bool, typer.Option(help="Also write per-pixel material labels (truth/labels/<stamp_ns>.png).")] = False,
 ) -> None:
     """Simulate a steep-slope vineyard run and write its ROS bag with ground truth."""
     from vitrude.sim.scene import load_scene
@@ -96,7 +118,7 @@ def simulate(
     n = len(sim.frame_stamps_ns)
     with _progress(n, "frame", f"simulating {scene_cfg.name}") as bar:
         outputs = write_simulation(
-            sim, out, format.value, workers or default_workers(), overwrite, on_frame=lambda _i: bar.update(1)
+            sim, out, format.value, workers or default_workers(), overwrite, on_frame=lambda _i: bar.update(1), labels=labels
         )
     if pictures:
         from vitrude.plot import plot_scene_top_view
@@ -199,6 +221,134 @@ def bag_info(
             _echo(f"  {'mount':<12} -- no base_link -> camera chain in /tf_static: give it in the camera config")
         gnss = reader.gnss_topic()
         _echo(f"  {'gnss':<12} {gnss or '-- none (not needed)'}")
+
+
+@dataset_app.command("build")
+def dataset_build(
+    name: Annotated[str, typer.Argument(help="Recipe name in datasets/paper (e.g. RGB_4) or a recipe YAML.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for NAME.npz.")] = Path("build/datasets"),
+    cache: Annotated[Path, typer.Option(help="Where simulated runs are cached.")] = Path("build/sim-cache"),
+    workers: Annotated[int, typer.Option(min=0, help="Rendering processes (0: up to 2).")] = 0,
+) -> None:
+    """Build one of the paper's patch datasets (Table I) from a simulated run."""
+    from vitrude.data.patches import save_dataset
+    from vitrude.data.simulated import build_simulated_dataset, load_recipe
+    from vitrude.sim.simulate import default_workers
+
+    recipe = load_recipe(name)
+    dataset = build_simulated_dataset(recipe, cache, workers or default_workers())
+    path = out / f"{recipe.name}.npz"
+    save_dataset(dataset, path)
+    _echo(f"dataset: {path}")
+    for split, counts in dataset.counts().items():
+        _echo(f"  {split:<6} " + "  ".join(f"{c} {n}" for c, n in counts.items()))
+
+
+@dataset_app.command("import")
+def dataset_import(
+    src: Annotated[Path, typer.Argument(help="Folder of labelled images.")],
+    format: Annotated[ImportFormatOpt, typer.Option("--format", help="How the images are labelled.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset file to write (.npz).")],
+    name: Annotated[str | None, typer.Option(help="Dataset name (default: the folder's).")] = None,
+) -> None:
+    """Import real labelled data (class folders, YOLO boxes, or segmentation masks)."""
+    from vitrude.data.importers import import_dataset
+    from vitrude.data.patches import save_dataset
+
+    dataset = import_dataset(format.value, src, name)  # type: ignore[arg-type]
+    save_dataset(dataset, out)
+    _echo(f"dataset: {out}")
+    for split, counts in dataset.counts().items():
+        _echo(f"  {split:<6} " + "  ".join(f"{c} {n}" for c, n in counts.items()))
+
+
+@app.command()
+def train(
+    dataset: Annotated[Path, typer.Argument(help="Patch dataset (.npz).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Model file to write.")],
+    descriptor: Annotated[DescriptorOpt, typer.Option(help="hLBP by colour (472 bins) or plus colour (264).")] = DescriptorOpt.plus_colour,
+    kernel: Annotated[KernelOpt, typer.Option(help="SVM kernel.")] = KernelOpt.linear,
+    coef0: Annotated[float, typer.Option(help="coef0 of the polynomial kernel (the paper: 0 or 100).")] = 0.0,
+    c: Annotated[float, typer.Option("--C", help="SVM C.")] = 1.0,
+    split: Annotated[str, typer.Option(help="Split to train on.")] = "train",
+) -> None:
+    """Train a ViTruDe detector (descriptor + SVM) on a patch dataset."""
+    from vitrude.data.patches import load_dataset
+    from vitrude.detect.descriptors import DescriptorSettings
+    from vitrude.detect.detector import DetectorSettings, TrunkDetector
+    from vitrude.detect.svm import SvmSettings
+
+    data = load_dataset(dataset).subset(split)
+    settings = DetectorSettings(descriptor=DescriptorSettings(name=descriptor.value), svm=SvmSettings(kernel=kernel.value, coef0=coef0, C=c))  # type: ignore[arg-type]
+    detector = TrunkDetector.fit(data.patches, data.labels, data.classes, data.margin_px, settings,
+                                 {"dataset": data.name, "split": split, "fingerprint": data.fingerprint()})
+    detector.save(out)
+    _echo(f"model: {out}  ({descriptor.value}, {settings.svm.label}, {detector.model.n_support_vectors} support vectors, "
+          f"{len(data)} patches, classes {', '.join(data.classes)})")
+
+
+@app.command()
+def test(
+    dataset: Annotated[Path, typer.Argument(help="Patch dataset (.npz).")],
+    model: Annotated[Path, typer.Option(help="Model file from `vitrude train`.")],
+    split: Annotated[str, typer.Option(help="Split to test on.")] = "test",
+) -> None:
+    """Confusion matrix and the paper's T/TN/(F/FN/S/SN)/O/ON row of a model on a dataset."""
+    from vitrude.data.patches import load_dataset
+    from vitrude.detect.descriptors import patch_descriptors
+    from vitrude.detect.detector import ModelError, TrunkDetector
+    from vitrude.evaluate import confusion_matrix, paper_row
+
+    detector = TrunkDetector.load(model)
+    data = load_dataset(dataset).subset(split)
+    if tuple(data.classes) != detector.classes:
+        raise ModelError(f"{model}: trained for classes {detector.classes}, the dataset has {data.classes}")
+    predicted, _ = detector.predict_features(patch_descriptors(data.patches, data.margin_px, detector.settings.descriptor))
+    cm = confusion_matrix(data.labels, predicted, len(data.classes))
+    row = paper_row(cm, data.classes)
+    width = max(len(c) for c in data.classes) + 2
+    _echo("confusion matrix (rows: truth, columns: predicted)")
+    _echo(" " * width + "".join(f"{c:>{width}}" for c in data.classes))
+    for i, name in enumerate(data.classes):
+        _echo(f"{name:<{width}}" + "".join(f"{v:>{width}}" for v in cm[i]))
+    _echo("  ".join(f"{k} {int(v) if k != 'accuracy_pct' else v}" for k, v in row.items() if k != "accuracy_pct"))
+    _echo(f"accuracy {row['accuracy_pct']:.2f} %  ({len(data)} patches, {split} split)")
+
+
+@app.command()
+def tables(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for tables.md and tables.csv.")] = Path("build/tables"),
+    datasets: Annotated[Path, typer.Option(help="Folder of built datasets (missing ones are built).")] = Path("build/datasets"),
+    cache: Annotated[Path, typer.Option(help="Where simulated runs are cached.")] = Path("build/sim-cache"),
+    only: Annotated[list[str] | None, typer.Option(help="Only these datasets (e.g. RGB_4).")] = None,
+    workers: Annotated[int, typer.Option(min=0, help="Rendering processes (0: up to 2).")] = 0,
+) -> None:
+    """Reproduce Tables II and III: 6 datasets x 2 descriptors x 4 kernels, beside the paper's."""
+    from vitrude.sim.simulate import default_workers
+    from vitrude.tables import PAPER_DATASETS, reproduce_tables, write_tables
+
+    names = tuple(only) if only else PAPER_DATASETS
+    with _progress(len(names) * 8, "config", "training and testing") as bar:
+        rows, baseline = reproduce_tables(datasets, cache, workers or default_workers(), names, on_row=lambda _r: bar.update(1))
+    md, csv_path = write_tables(rows, baseline, out)
+    for r in rows:
+        _echo(f"{r.dataset:<8} {r.descriptor:<12} {r.kernel:<10} {r.accuracy_pct:6.2f} %  {1000 * r.sec_per_frame:6.1f} ms/frame")
+    _echo(f"tables: {md}  {csv_path}")
+
+
+@app.command()
+def detect(
+    source: Annotated[Path, typer.Argument(help="A bag, an image, or a folder of images.")],
+    model: Annotated[Path, typer.Option(help="Model file from `vitrude train`.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for detections.csv and annotated images.")],
+    image_topic: Annotated[str | None, typer.Option(help="Image topic of a bag (default: found by type).")] = None,
+    annotate_every: Annotated[int, typer.Option(min=0, help="Write every n-th annotated frame of a bag (0: none).")] = 25,
+) -> None:
+    """Detect trunks: detections.csv (one row per trunk instance) and annotated images (Fig. 7)."""
+    from vitrude.pipeline import detect_to_folder
+
+    n_images, n_detections = detect_to_folder(source, model, out, image_topic, annotate_every, progress=_progress)
+    _echo(f"detections: {out / 'detections.csv'}  ({n_detections} trunks in {n_images} images)")
 
 
 def main() -> None:

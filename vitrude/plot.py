@@ -67,6 +67,30 @@ def annotate_truth(rgb: NDArray[np.uint8], visible, max_occluded: float = 0.5) -
     return out
 
 
+WINDOW_COLOURS = {"sky": (230, 40, 40), "trunk": (40, 220, 40), "floor": (40, 90, 255)}
+
+
+def annotate_windows(rgb: NDArray[np.uint8], windows, classes: tuple[str, ...], detections=()) -> NDArray[np.uint8]:
+    """The paper's Fig. 7: window rectangles coloured by class (red sky, green trunk, blue
+    floor; others not drawn), and a yellow line on each detected trunk axis."""
+    import cv2
+
+    out = np.ascontiguousarray(rgb.copy())
+    h, w = out.shape[:2]
+    from vitrude.detect.keypoints import WINDOW_HEIGHT_PX, WINDOW_WIDTH_PX
+
+    for (top, left), cls in zip(windows.corners_rc, windows.classes, strict=True):
+        colour = WINDOW_COLOURS.get(classes[int(cls)])
+        if colour is not None:
+            cv2.rectangle(out, (int(left), int(top)), (int(left) + WINDOW_WIDTH_PX - 1, int(top) + WINDOW_HEIGHT_PX - 1), colour, 1)
+    for d in detections:
+        u = int(round(d.u_px))
+        cv2.line(out, (u, 0), (u, h - 1), (255, 230, 0), 1)
+        if d.v_base_px is not None:
+            cv2.circle(out, (u, int(d.v_base_px)), 4, (255, 230, 0), 2)
+    return out
+
+
 def dead_reckoning_in_map(odom_xyyaw: NDArray[np.float64], start_pose_map: NDArray[np.float64]) -> NDArray[np.float64]:
     """(N, 3) odometry poses (odom frame, starting at the origin) placed at the true start pose."""
     c, s = np.cos(start_pose_map[2]), np.sin(start_pose_map[2])

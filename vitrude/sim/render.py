@@ -35,6 +35,10 @@ _NEAR_M = 0.12
 ID_BACKGROUND = -1
 ID_CANOPY = -2
 ID_CORDON = -3  # the cordon arms along the wire at the top of each vine
+
+# material labels per pixel (the segmentation truth the patch datasets are cut with)
+MATERIALS: tuple[str, ...] = ("sky", "floor", "bank", "distant", "canopy", "trunk", "mast", "cordon")
+M_SKY, M_FLOOR, M_BANK, M_DISTANT, M_CANOPY, M_TRUNK, M_MAST, M_CORDON = range(8)
 _SKY = ID_BACKGROUND
 _CANOPY_ID = ID_CANOPY
 _PLANT_TEX_COLS = 24
@@ -63,6 +67,7 @@ class RenderedFrame:
     image: NDArray[np.uint8]  # (H, W, 3) RGB
     visible: VisibleTrunks
     ids: NDArray[np.int32]
+    labels: NDArray[np.uint8]  # (H, W) material per pixel, MATERIALS
 
 
 def sun_direction(time_of_day_h: float) -> NDArray[np.float64]:
@@ -208,12 +213,24 @@ class Renderer:
         hit_r, piece, geometry = self._cast_terrain(cam_pos, ux, uy)
         geometry["yaw_cos"], geometry["yaw_sin"] = c, s
         sun_gain = self._sun_visibility(t_s)
-        colour = self._shade_background(cam_pos, hit_r, piece, geometry, sun_gain, t_s)
+        colour, kind = self._shade_background(cam_pos, hit_r, piece, geometry, sun_gain, t_s)
         image = colour.reshape(self.height, self.width, 3)
         bg_depth = hit_r.reshape(self.height, self.width)
         ids = np.full((self.height, self.width), _SKY, np.int32)
         visible = self._draw_objects(image, ids, bg_depth, cam_pos, r_world_opt, sun_gain)
-        return RenderedFrame(self._sensor(image, yaw_rate_rps, rng), visible, ids)
+        labels = self._labels(kind, ids)
+        return RenderedFrame(self._sensor(image, yaw_rate_rps, rng), visible, ids, labels)
+
+    def _labels(self, kind: NDArray[np.int8], ids: NDArray[np.int32]) -> NDArray[np.uint8]:
+        """(H, W) material of each pixel from the terrain kinds and the object id buffer."""
+        terrain = np.array([M_FLOOR, M_BANK, M_DISTANT, M_SKY], np.uint8)[kind]
+        terrain[(kind == 3) & (self.ray_dz < 0)] = M_DISTANT  # haze below the horizon
+        labels = terrain.reshape(self.height, self.width)
+        labels[ids == ID_CANOPY] = M_CANOPY
+        labels[ids == ID_CORDON] = M_CORDON
+        plant = ids >= 0
+        labels[plant] = np.where(self.world.plants.kind[ids[plant]] == KIND_MAST, M_MAST, M_TRUNK)
+        return labels
 
     # ---- camera ------------------------------------------------------------------------------
     def _camera_pose(self, pose: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -341,8 +358,9 @@ class Renderer:
         cover = float(clouds[int(v) % clouds.shape[0], int(u) % clouds.shape[1]])
         return 1.0 - self.look.cloud_shadow_strength * min(1.0, 1.5 * cover)
 
-    def _shade_background(self, cam, hit_r, piece, geo, sun_gain, t_s) -> NDArray[np.float32]:
-        """(N, 3) colour of every pixel's terrain hit or sky, full-frame array operations."""
+    def _shade_background(self, cam, hit_r, piece, geo, sun_gain, t_s) -> tuple[NDArray[np.float32], NDArray[np.int8]]:
+        """(N, 3) colour of every pixel's terrain hit or sky, and its (N,) terrain kind
+        (0 floor, 1 bank, 2 beyond the terraces, 3 nothing hit), full-frame array operations."""
         kind = self._piece_kind(geo)[piece + 2]  # 0 floor, 1 bank, 2 beyond the terraces, 3 nothing hit
         sky = kind == 3
         r = np.where(sky, np.float32(0), hit_r)
@@ -374,7 +392,7 @@ class Renderer:
         low = i_sky[self.ray_dz[i_sky] < 0]
         depth_cue = np.clip(-self.ray_m[low] * 8.0, 0, 1)[:, None]
         colour[low] = self.tex.haze * (1 - 0.35 * depth_cue) + self.tex.leaf_mean * (0.45 * depth_cue)
-        return colour
+        return colour, kind
 
     def _piece_kind(self, geo) -> NDArray[np.int8]:
         """Look-up from piece index + 2 to the material kind: index 0 is the headland ramp

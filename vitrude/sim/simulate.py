@@ -87,6 +87,7 @@ class SimFrame:
     image: NDArray[np.uint8] | None  # RGB (raw bags)
     jpeg: bytes | None  # JPEG bytes (compressed bags)
     visible: VisibleTrunks
+    labels_png: bytes | None = None  # material labels as an 8-bit PNG (when asked for)
 
 
 def start_stamp_ns(scene: SceneConfig) -> int:
@@ -126,43 +127,50 @@ def make_renderer(sim: Simulation) -> Renderer:
     return Renderer(sim.world, sim.scene.camera, sim.scene.render, rng_for(sim.scene.seed, _STREAM_TEXTURES))
 
 
-def render_frame(sim: Simulation, renderer: Renderer, index: int) -> SimFrame:
-    """Frame ``index`` of the run (deterministic: its own random stream)."""
+def render_frame(sim: Simulation, renderer: Renderer, index: int, labels: bool = False) -> SimFrame:
+    """Frame ``index`` of the run (deterministic: its own random stream); with ``labels`` also
+    its per-pixel materials as PNG bytes."""
     stamp = int(sim.frame_stamps_ns[index])
     t = (stamp - sim.start_ns) / 1e9
     pose = sim.route.pose_at(np.array([t]))[0]
     yaw_rate = float(sim.route.yaw_rate_at(np.array([t]))[0])
     rendered = renderer.render(pose, t, yaw_rate, rng_for(sim.scene.seed, _STREAM_FRAME, index))
     cam = sim.scene.camera
+    labels_png = None
+    if labels:
+        ok, png = cv2.imencode(".png", rendered.labels)
+        assert ok
+        labels_png = png.tobytes()
     if cam.compressed:
         ok, buf = cv2.imencode(".jpg", rendered.image[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, cam.jpeg_quality])
         assert ok
-        return SimFrame(index, stamp, None, buf.tobytes(), rendered.visible)
-    return SimFrame(index, stamp, rendered.image, None, rendered.visible)
+        return SimFrame(index, stamp, None, buf.tobytes(), rendered.visible, labels_png)
+    return SimFrame(index, stamp, rendered.image, None, rendered.visible, labels_png)
 
 
-def _worker_init(scene_mapping: dict) -> None:
+def _worker_init(scene_mapping: dict, labels: bool = False) -> None:
     cv2.setNumThreads(1)
     scene = from_mapping(SceneConfig, scene_mapping)
     sim = plan_simulation(scene)
     _WORKER["sim"] = sim
     _WORKER["renderer"] = make_renderer(sim)
+    _WORKER["labels"] = labels
 
 
 def _worker_render(index: int) -> SimFrame:
-    return render_frame(_WORKER["sim"], _WORKER["renderer"], index)  # type: ignore[arg-type]
+    return render_frame(_WORKER["sim"], _WORKER["renderer"], index, bool(_WORKER["labels"]))  # type: ignore[arg-type]
 
 
-def render_frames(sim: Simulation, workers: int = 1) -> Iterator[SimFrame]:
+def render_frames(sim: Simulation, workers: int = 1, labels: bool = False) -> Iterator[SimFrame]:
     """All frames of the run in order, rendered by ``workers`` processes (1: in this process)."""
     n = len(sim.frame_stamps_ns)
     if workers <= 1 or n < 8:
         renderer = make_renderer(sim)
         for i in range(n):
-            yield render_frame(sim, renderer, i)
+            yield render_frame(sim, renderer, i, labels)
         return
     ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(to_mapping(sim.scene),)) as pool:
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(to_mapping(sim.scene), labels)) as pool:
         yield from pool.imap(_worker_render, range(n), chunksize=2)
 
 
@@ -194,8 +202,10 @@ def write_simulation(
     workers: int = 1,
     overwrite: bool = False,
     on_frame: Callable[[int], None] | None = None,
+    labels: bool = False,
 ) -> SimulationOutputs:
-    """Render and write the run: ``<out>/<scene>.<ext>``, ``<out>/truth/``, ``<out>/scene.yaml``.
+    """Render and write the run: ``<out>/<scene>.<ext>``, ``<out>/truth/``, ``<out>/scene.yaml``;
+    with ``labels`` also ``<out>/truth/labels/<stamp_ns>.png`` (material per pixel, MATERIALS).
 
     Everything is written into ``<out>/.vitrude-partial/`` first and moved into place only when
     complete; an existing output is an error unless ``overwrite``.
@@ -220,7 +230,9 @@ def write_simulation(
     try:
         bag = bag_path_for(staging, name, fmt)
         (staging / "truth").mkdir()
-        n_frames = _write_bag_and_visibility(sim, bag, staging / "truth" / "visible.csv", fmt, workers, on_frame)
+        if labels:
+            (staging / "truth" / "labels").mkdir()
+        n_frames = _write_bag_and_visibility(sim, bag, staging / "truth" / "visible.csv", fmt, workers, on_frame, labels)
         _write_truth_files(sim, staging / "truth")
         (staging / "scene.yaml").write_text(_scene_yaml(sim.scene), encoding="utf-8")
         for path in existing:
@@ -247,7 +259,13 @@ def _scene_yaml(scene: SceneConfig) -> str:
 
 
 def _write_bag_and_visibility(
-    sim: Simulation, bag: Path, visible_csv: Path, fmt: BagFormat, workers: int, on_frame: Callable[[int], None] | None
+    sim: Simulation,
+    bag: Path,
+    visible_csv: Path,
+    fmt: BagFormat,
+    workers: int,
+    on_frame: Callable[[int], None] | None,
+    labels: bool = False,
 ) -> int:
     scene = sim.scene
     cam = scene.camera
@@ -300,8 +318,10 @@ def _write_bag_and_visibility(
         writer.write_tf_static(
             sim.start_ns, BASE_FRAME, CAMERA_FRAME, mount.translation_base_m, mount.quaternion_xyzw()
         )
-        for frame in render_frames(sim, workers):
+        for frame in render_frames(sim, workers, labels):
             flush_until(writer, frame.stamp_ns)
+            if frame.labels_png is not None:
+                (visible_csv.parent / "labels" / f"{frame.stamp_ns}.png").write_bytes(frame.labels_png)
             writer.write_camera_info(frame.stamp_ns, cam.intrinsics, CAMERA_FRAME)
             if frame.jpeg is not None:
                 writer.write_compressed_image(frame.stamp_ns, frame.jpeg, CAMERA_FRAME)

@@ -1,0 +1,266 @@
+"""The ViTruDe frame detector: keypoints -> windows -> descriptor -> SVM -> trunk instances.
+
+``TrunkDetector`` holds the descriptor, keypoint and SVM settings and the trained SVM as plain
+arrays. ``fit`` trains on patches; ``classify_windows`` labels every keypoint window of a frame;
+``detect`` groups the trunk windows of a frame into trunk instances (``TrunkDetection``: the
+column of the trunk axis, the base row when the floor is seen below it, a score).
+
+A model file is data, not code: a ``.npz`` of arrays with a JSON header carrying the format
+version, every setting, the class names and a fingerprint of the training set. Loading a file
+of another version, a damaged file, or a model whose descriptor differs from the one asked for
+fails with a message that says so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vitrude.detect.descriptors import DescriptorSettings, code_maps, patch_descriptors, window_descriptors
+from vitrude.detect.keypoints import KeypointSettings, lattice_keypoints
+from vitrude.detect.svm import SvmModel, SvmSettings, train_svm
+from vitrude.errors import VitrudeError
+from vitrude.records import Frame, TrunkDetection
+
+MODEL_FORMAT = "vitrude-trunk-detector"
+MODEL_VERSION = 1
+
+
+class ModelError(VitrudeError):
+    """A model file is missing, damaged, of another format version, or of other settings."""
+
+
+@dataclass(frozen=True)
+class GroupingSettings:
+    """How trunk windows become trunk instances."""
+
+    column_gap_px: int = 20  # windows whose centres are closer than this in u belong together
+    refine_axis: bool = True  # move the column to the centre of the strongest vertical edge pair
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    descriptor: DescriptorSettings = field(default_factory=DescriptorSettings)
+    keypoints: KeypointSettings = field(default_factory=KeypointSettings)
+    svm: SvmSettings = field(default_factory=SvmSettings)
+    grouping: GroupingSettings = field(default_factory=GroupingSettings)
+
+
+@dataclass(frozen=True)
+class WindowResult:
+    """All keypoint windows of one frame: (K, 2) top-left corners, class index, trunk score."""
+
+    corners_rc: NDArray[np.int64]
+    classes: NDArray[np.int64]
+    trunk_score: NDArray[np.float64]
+
+
+class TrunkDetector:
+    """Train, run, save and load the ViTruDe detector."""
+
+    def __init__(self, settings: DetectorSettings, classes: tuple[str, ...], model: SvmModel, training: dict | None = None) -> None:
+        if "trunk" not in classes:
+            raise ModelError(f"a detector needs a 'trunk' class, got {classes}")
+        self.settings = settings
+        self.classes = tuple(classes)
+        self.model = model
+        self.training = training or {}
+        self.trunk_index = self.classes.index("trunk")
+        self._pairs = model.pairs
+
+    # ---- training ----------------------------------------------------------------------------
+    @classmethod
+    def fit(cls, patches: NDArray[np.uint8], labels: NDArray[np.int64], classes: tuple[str, ...], margin_px: int,
+            settings: DetectorSettings, training: dict | None = None) -> TrunkDetector:
+        """Train on (N, 100 + 2m, 30 + 2m, 3) patches with labels indexing ``classes``."""
+        features = patch_descriptors(patches, margin_px, settings.descriptor)
+        model, _svc = train_svm(features, labels, len(classes), settings.svm)
+        info = dict(training or {})
+        info.update({"n_train": int(len(labels)), "n_support_vectors": model.n_support_vectors})
+        return cls(settings, classes, model, info)
+
+    # ---- inference ---------------------------------------------------------------------------
+    def predict_features(self, features: NDArray, dtype=np.float32) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Class index and trunk score per descriptor row. The score is the mean signed decision
+        value of the pairs that involve the trunk class (positive: trunk wins)."""
+        classes, dec = self.model.predict(features, dtype)
+        t = self.trunk_index
+        score = np.zeros(len(classes))
+        n = 0
+        for p, (i, j) in enumerate(self._pairs):
+            if t == i:
+                score += dec[:, p]
+                n += 1
+            elif t == j:
+                score -= dec[:, p]
+                n += 1
+        return classes, score / max(n, 1)
+
+    def classify_windows(self, rgb: NDArray[np.uint8]) -> WindowResult:
+        """Every keypoint window of an RGB frame with its class and trunk score."""
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        corners = lattice_keypoints(gray, self.settings.keypoints)
+        kp = self.settings.keypoints
+        if len(corners) == 0:
+            return WindowResult(corners, np.zeros(0, np.int64), np.zeros(0))
+        maps = code_maps(rgb, self.settings.descriptor, gray)
+        features = window_descriptors(maps, corners, (kp.window_height_px, kp.window_width_px), self.settings.descriptor)
+        classes, score = self.predict_features(features)
+        return WindowResult(corners, classes, score)
+
+    def detect(self, frame: Frame | NDArray[np.uint8], stamp_ns: int | None = None) -> list[TrunkDetection]:
+        """Trunk instances in one frame, left to right."""
+        rgb = frame.image if isinstance(frame, Frame) else frame
+        stamp = frame.stamp_ns if isinstance(frame, Frame) else int(stamp_ns or 0)
+        windows = self.classify_windows(rgb)
+        return group_trunk_windows(windows, rgb, self.trunk_index, self.settings, stamp, self.classes)
+
+    # ---- files -------------------------------------------------------------------------------
+    def header(self) -> dict:
+        return {
+            "format": MODEL_FORMAT,
+            "version": MODEL_VERSION,
+            "classes": list(self.classes),
+            "settings": dataclasses.asdict(self.settings),
+            "gamma": self.model.gamma,
+            "training": self.training,
+        }
+
+    def save(self, path: Path) -> None:
+        """Write the model as .npz + JSON header, atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        m = self.model
+        arrays = {
+            "header": np.frombuffer(json.dumps(self.header()).encode(), np.uint8),
+            "feature_min": m.feature_min, "feature_scale": m.feature_scale, "support_vectors": m.support_vectors,
+            "pair_coef": m.pair_coef, "intercept": m.intercept,
+        }
+        if m.linear_w is not None:
+            arrays["linear_w"] = m.linear_w
+        tmp = path.with_name(f".{path.name}.partial")
+        with tmp.open("wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path, expect_descriptor: str | None = None) -> TrunkDetector:
+        """Read a model; ``expect_descriptor`` ('by-colour' / 'plus-colour') is checked if given."""
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"{path}: no such model file (train one with `vitrude train`)")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                header = json.loads(bytes(data["header"]).decode())
+                arrays = {k: data[k] for k in data.files if k != "header"}
+        except Exception as err:
+            raise ModelError(f"{path}: not a readable vitrude model ({type(err).__name__}); retrain it with `vitrude train`") from None
+        if header.get("format") != MODEL_FORMAT:
+            raise ModelError(f"{path}: not a vitrude trunk-detector model")
+        if header.get("version") != MODEL_VERSION:
+            raise ModelError(f"{path}: model format version {header.get('version')}, this vitrude reads version {MODEL_VERSION}; retrain it")
+        settings = _settings_from_dict(header["settings"], path)
+        if expect_descriptor is not None and settings.descriptor.name != expect_descriptor:
+            raise ModelError(f"{path}: the model was trained with the {settings.descriptor.name!r} descriptor, not {expect_descriptor!r}")
+        current = DescriptorSettings(name=settings.descriptor.name)
+        if (settings.descriptor.colour_quantiser, settings.descriptor.n_colours) != (current.colour_quantiser, current.n_colours):
+            raise ModelError(f"{path}: the model uses colour quantiser {settings.descriptor.colour_quantiser!r}, this vitrude has {current.colour_quantiser!r}; retrain it")
+        classes = tuple(header["classes"])
+        n_feat = settings.descriptor.n_features
+        sv = arrays.get("support_vectors")
+        if sv is None or sv.ndim != 2 or sv.shape[1] != n_feat or arrays["feature_min"].shape != (n_feat,):
+            raise ModelError(f"{path}: arrays do not match the {settings.descriptor.name!r} descriptor ({n_feat} features)")
+        model = SvmModel(
+            settings.svm, float(header["gamma"]), len(classes), arrays["feature_min"], arrays["feature_scale"], sv,
+            arrays["pair_coef"], arrays["intercept"], arrays.get("linear_w"),
+        )
+        return cls(settings, classes, model, header.get("training", {}))
+
+
+def _settings_from_dict(data: dict, path: Path) -> DetectorSettings:
+    from vitrude.config import from_mapping
+    from vitrude.errors import ConfigError
+
+    try:
+        return from_mapping(DetectorSettings, data)
+    except ConfigError as err:
+        raise ModelError(f"{path}: model settings not understood ({err}); retrain it") from None
+
+
+def group_trunk_windows(windows: WindowResult, rgb: NDArray[np.uint8], trunk_index: int, settings: DetectorSettings,
+                        stamp_ns: int, classes: tuple[str, ...]) -> list[TrunkDetection]:
+    """Trunk windows -> trunk instances: windows whose centre columns lie within
+    ``column_gap_px`` of each other form one trunk; its column is the score-weighted mean centre,
+    refined to the middle of the strongest pair of vertical edges; its base is the bottom of
+    its lowest window when the window below it is floor (4 classes) or not a trunk."""
+    kp = settings.keypoints
+    is_trunk = windows.classes == trunk_index
+    if not np.any(is_trunk):
+        return []
+    corners = windows.corners_rc[is_trunk]
+    scores = windows.trunk_score[is_trunk]
+    centres_u = corners[:, 1] + kp.window_width_px / 2.0
+    order = np.argsort(centres_u)
+    groups: list[list[int]] = [[int(order[0])]]
+    for idx in order[1:]:
+        if centres_u[idx] - centres_u[groups[-1][-1]] <= settings.grouping.column_gap_px:
+            groups[-1].append(int(idx))
+        else:
+            groups.append([int(idx)])
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if settings.grouping.refine_axis else None
+    floor_index = classes.index("floor") if "floor" in classes else None
+    out = []
+    for g in groups:
+        w = np.maximum(scores[g], 1e-6)
+        u = float(np.sum(centres_u[g] * w) / np.sum(w))
+        top = int(corners[g, 0].min())
+        bottom = int(corners[g, 0].max()) + kp.window_height_px
+        if gray is not None:
+            u = _refine_axis(gray, u, top, bottom, kp.window_width_px)
+        v_base = _base_row(windows, corners[g], bottom, trunk_index, floor_index, kp, rgb.shape[0])
+        out.append(TrunkDetection(stamp_ns=stamp_ns, u_px=u, v_base_px=v_base, score=float(scores[g].max()), cls="trunk"))
+    return out
+
+
+def _refine_axis(gray: NDArray[np.uint8], u: float, top: int, bottom: int, width: int) -> float:
+    """The middle of the strongest rising/falling edge pair near column ``u``, else ``u``."""
+    h, w = gray.shape
+    c0, c1 = int(max(0, u - width)), int(min(w, u + width))
+    if c1 - c0 < 6:
+        return u
+    band = gray[max(0, top) : min(h, bottom), c0:c1].astype(np.float32)
+    profile = np.diff(band.mean(axis=0))
+    if len(profile) < 4:
+        return u
+    left = int(np.argmax(np.abs(profile)))
+    sign = np.sign(profile[left])
+    best, best_j = 0.0, None
+    for j in range(len(profile)):
+        if np.sign(profile[j]) == -sign and 3 <= abs(j - left) <= 2 * width:
+            if abs(profile[j]) > best:
+                best, best_j = abs(profile[j]), j
+    if best_j is None or best < 0.3 * abs(profile[left]):
+        return u
+    return c0 + 0.5 * (left + best_j) + 1.0
+
+
+def _base_row(windows: WindowResult, corners: NDArray[np.int64], bottom: int, trunk_index: int, floor_index: int | None,
+              kp: KeypointSettings, height: int) -> float | None:
+    if bottom >= height:
+        return None
+    lowest = corners[np.argmax(corners[:, 0])]
+    below = (np.abs(windows.corners_rc[:, 1] - lowest[1]) <= kp.spacing_px // 2) & (windows.corners_rc[:, 0] > lowest[0])
+    if not np.any(below):
+        return float(bottom) if floor_index is None else None
+    nearest = np.argmin(np.where(below, windows.corners_rc[:, 0], np.iinfo(np.int64).max))
+    cls = windows.classes[nearest]
+    if floor_index is not None:
+        return float(bottom) if cls == floor_index else None
+    return float(bottom) if cls != trunk_index else None

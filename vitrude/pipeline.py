@@ -1,0 +1,96 @@
+"""Where the detector, the bags and (later) slam meet: bag or images in, results folder out.
+
+``detect_to_folder`` runs a trained detector over a bag, an image or a folder of images and
+writes ``detections.csv`` (one row per trunk instance) and annotated images like the paper's
+Fig. 7 (red: sky windows, green: trunk windows, blue: floor windows; yellow lines: trunk axes).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vitrude.errors import ImageDecodeError, VitrudeError
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+
+
+def _images_of(source: Path) -> list[Path]:
+    if source.is_file():
+        return [source]
+    return sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def _is_bag(source: Path) -> bool:
+    from vitrude.bags import bag_storage_kind
+
+    if source.is_file():
+        return source.suffix in (".bag", ".mcap", ".db3")
+    return bag_storage_kind(source) == "ros2-folder" and (source / "metadata.yaml").exists()
+
+
+def _iter_source(source: Path, image_topic: str | None) -> Iterator[tuple[str, int, NDArray[np.uint8]]]:
+    """(source name, stamp_ns, RGB image) for every frame of a bag or image of a folder."""
+    from vitrude.bags import BagReader, TopicChoice
+
+    if _is_bag(source):
+        with BagReader(source, TopicChoice(image=image_topic)) as reader:
+            topic = reader.image_topic()
+            for frame in reader.frames():
+                yield str(topic), frame.stamp_ns, frame.image
+        return
+    for path in _images_of(source):
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ImageDecodeError(f"{path}: cannot read this image (corrupt or not an image)")
+        yield path.name, 0, cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | None = None, annotate_every: int = 25,
+                     progress: Callable[..., Any] | None = None) -> tuple[int, int]:
+    """Run the detector; returns (images, trunk instances)."""
+    from vitrude.detect.detector import TrunkDetector
+    from vitrude.plot import annotate_windows, save_image
+
+    source, out = Path(source), Path(out)
+    if not source.exists():
+        raise VitrudeError(f"{source}: no such bag, image or folder")
+    detector = TrunkDetector.load(model)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = out / "detections.csv"
+    tmp = csv_path.with_name(".detections.csv.partial")
+    n_images = n_det = 0
+    bag = _is_bag(source)
+    total = None if bag else len(_images_of(source))
+    bar = progress(total or 0, "frame", "detecting") if progress is not None else None
+    try:
+        with tmp.open("w", newline="", encoding="utf-8") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(["source", "stamp_ns", "u_px", "v_base_px", "score"])
+            for name, stamp, rgb in _iter_source(source, image_topic):
+                windows = detector.classify_windows(rgb)
+                from vitrude.detect.detector import group_trunk_windows
+
+                found = group_trunk_windows(windows, rgb, detector.trunk_index, detector.settings, stamp, detector.classes)
+                for d in found:
+                    writer.writerow([name, stamp, f"{d.u_px:.1f}", "" if d.v_base_px is None else f"{d.v_base_px:.1f}", f"{d.score:.4f}"])
+                if not bag or (annotate_every and n_images % annotate_every == 0):
+                    stem = Path(name).stem if not bag else f"frame_{n_images:06d}"
+                    save_image(out / f"{stem}_detections.png", annotate_windows(rgb, windows, detector.classes, found))
+                n_images += 1
+                n_det += len(found)
+                if bar is not None:
+                    bar.update(1)
+        os.replace(tmp, csv_path)
+    finally:
+        if bar is not None:
+            bar.close()
+        tmp.unlink(missing_ok=True)
+    return n_images, n_det
