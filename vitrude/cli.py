@@ -68,7 +68,9 @@ def _main(
 ) -> None:
     _STATE["quiet"] = quiet
     level = logging.DEBUG if verbose else (logging.WARNING if quiet else logging.INFO)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    for name in ("vitrude", "slam"):  # our own messages at the chosen level, others' warnings only
+        logging.getLogger(name).setLevel(level)
 
 
 def _echo(text: str) -> None:
@@ -343,12 +345,16 @@ def detect(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for detections.csv and annotated images.")],
     image_topic: Annotated[str | None, typer.Option(help="Image topic of a bag (default: found by type).")] = None,
     annotate_every: Annotated[int, typer.Option(min=0, help="Write every n-th annotated frame of a bag (0: none).")] = 25,
+    truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the detections.")] = None,
 ) -> None:
     """Detect trunks: detections.csv (one row per trunk instance) and annotated images (Fig. 7)."""
     from vitrude.pipeline import detect_to_folder
 
-    n_images, n_detections = detect_to_folder(source, model, out, image_topic, annotate_every, progress=_progress)
+    n_images, n_detections, scores = detect_to_folder(source, model, out, image_topic, annotate_every, progress=_progress, truth_dir=truth)
     _echo(f"detections: {out / 'detections.csv'}  ({n_detections} trunks in {n_images} images)")
+    if scores is not None:
+        _echo(f"against the truth: precision {100 * scores.precision:.1f} % ({scores.detections_matched}/{scores.detections}), "
+              f"recall {100 * scores.recall:.1f} % ({scores.required_matched}/{scores.required} near, unoccluded trunks)")
 
 
 def main() -> None:

@@ -68,50 +68,58 @@ def median_frame_time_s(detector, frames: list[NDArray[np.uint8]], repeats: int 
     return statistics.median(times), statistics.median(windows)
 
 
-@dataclass(frozen=True)
+@dataclass
 class InstanceScores:
-    """Trunk instances against the truth: a detection matches a visible trunk when its column
-    lies within the trunk's projected width (each truth trunk matched at most once)."""
+    """Trunk instances against the simulator's truth, summed over frames.
 
-    n_detections: int
-    n_truth: int
-    true_positives: int
+    A detection matches a visible trunk or mast when its column lies within the trunk's
+    projected width (one-to-one, nearest first). Precision: matched detections / detections
+    (a detection on any visible trunk, however far or hidden, is not a false positive).
+    Recall: matched / required, where the required trunks are the ones a trunk detector must
+    find: at most ``max_occluded`` hidden, at least ``min_width_px`` wide (near), with at least
+    ``min_span_px`` of their axis inside the image.
+    """
+
+    detections: int = 0
+    detections_matched: int = 0
+    required: int = 0
+    required_matched: int = 0
+    frames: int = 0
 
     @property
     def precision(self) -> float:
-        return self.true_positives / self.n_detections if self.n_detections else float("nan")
+        return self.detections_matched / self.detections if self.detections else float("nan")
 
     @property
     def recall(self) -> float:
-        return self.true_positives / self.n_truth if self.n_truth else float("nan")
+        return self.required_matched / self.required if self.required else float("nan")
+
+    def add_frame(self, detected_u: NDArray[np.float64], truth_u: NDArray[np.float64], truth_width: NDArray[np.float64],
+                  required: NDArray[np.bool_]) -> None:
+        det = np.asarray(detected_u, np.float64)
+        tu = np.asarray(truth_u, np.float64)
+        half = np.maximum(np.asarray(truth_width, np.float64) / 2, 1.5)
+        self.frames += 1
+        self.detections += len(det)
+        self.required += int(np.sum(required))
+        if len(det) == 0 or len(tu) == 0:
+            return
+        dist = np.abs(det[:, None] - tu[None, :])
+        pairs = sorted((dist[i, j], i, j) for i, j in zip(*np.nonzero(dist <= half[None, :]), strict=True))
+        used_d: set[int] = set()
+        used_t: set[int] = set()
+        for _d, i, j in pairs:
+            if i in used_d or j in used_t:
+                continue
+            used_d.add(i)
+            used_t.add(j)
+            self.detections_matched += 1
+            self.required_matched += bool(required[j])
 
 
-def match_instances(detected_u: NDArray[np.float64], truth_u: NDArray[np.float64], truth_width: NDArray[np.float64],
-                    truth_required: NDArray[np.bool_] | None = None) -> tuple[int, int, int]:
-    """Greedy one-to-one matching within one frame, nearest first. Returns (TP, n_det, n_truth).
-
-    ``truth_required`` marks the trunks that recall counts (e.g. near, unoccluded ones); a
-    detection on any visible trunk, required or not, is not a false positive.
-    """
-    det = np.asarray(detected_u, np.float64)
-    tu = np.asarray(truth_u, np.float64)
-    half = np.maximum(np.asarray(truth_width, np.float64) / 2, 2.0)
-    required = np.ones(len(tu), bool) if truth_required is None else np.asarray(truth_required, bool)
-    if len(det) == 0 or len(tu) == 0:
-        return 0, len(det), int(required.sum())
-    dist = np.abs(det[:, None] - tu[None, :])
-    ok = dist <= half[None, :]
-    pairs = sorted((dist[i, j], i, j) for i, j in zip(*np.nonzero(ok), strict=True))
-    used_d, used_t = set(), set()
-    tp_required, matched_any = 0, 0
-    for _d, i, j in pairs:
-        if i in used_d or j in used_t:
-            continue
-        used_d.add(i)
-        used_t.add(j)
-        matched_any += 1
-        tp_required += bool(required[j])
-    unmatched_dets = len(det) - matched_any
-    # detections matched to non-required trunks count neither way
-    n_det_counted = tp_required + unmatched_dets
-    return tp_required, n_det_counted, int(required.sum())
+def required_trunks(visible_rows, height_px: int, max_occluded: float = 0.25, min_width_px: float = 12.0,
+                    min_span_px: float = 60.0) -> NDArray[np.bool_]:
+    """Which rows of a frame's visibility truth a detector must find (see InstanceScores)."""
+    v0 = np.clip(np.minimum(visible_rows["v_top_px"], visible_rows["v_base_px"]), 0, height_px)
+    v1 = np.clip(np.maximum(visible_rows["v_top_px"], visible_rows["v_base_px"]), 0, height_px)
+    return (visible_rows["occluded_fraction"] <= max_occluded) & (visible_rows["width_px"] >= min_width_px) & ((v1 - v0) >= min_span_px)

@@ -53,9 +53,20 @@ def _iter_source(source: Path, image_topic: str | None) -> Iterator[tuple[str, i
         yield path.name, 0, cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
+def _visible_by_stamp(truth_dir: Path) -> dict[int, Any]:
+    path = Path(truth_dir) / "visible.csv"
+    if not path.is_file():
+        raise VitrudeError(f"{path}: no visibility truth (give the truth/ folder of a simulated run)")
+    visible = np.genfromtxt(path, delimiter=",", names=True)
+    stamps = visible["stamp_ns"].astype(np.int64)
+    return {int(s): visible[stamps == s] for s in np.unique(stamps)}
+
+
 def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | None = None, annotate_every: int = 25,
-                     progress: Callable[..., Any] | None = None) -> tuple[int, int]:
-    """Run the detector; returns (images, trunk instances)."""
+                     progress: Callable[..., Any] | None = None, truth_dir: Path | None = None):
+    """Run the detector; returns (images, trunk instances, InstanceScores or None). With
+    ``truth_dir`` (a simulated run's truth/), detections are scored against visible.csv."""
+    from vitrude.evaluate import InstanceScores, required_trunks
     from vitrude.detect.detector import TrunkDetector
     from vitrude.plot import annotate_windows, save_image
 
@@ -67,6 +78,8 @@ def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | No
     csv_path = out / "detections.csv"
     tmp = csv_path.with_name(".detections.csv.partial")
     n_images = n_det = 0
+    truth = _visible_by_stamp(truth_dir) if truth_dir is not None else None
+    scores = InstanceScores() if truth is not None else None
     bag = _is_bag(source)
     total = None if bag else len(_images_of(source))
     bar = progress(total or 0, "frame", "detecting") if progress is not None else None
@@ -79,6 +92,11 @@ def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | No
                 from vitrude.detect.detector import group_trunk_windows
 
                 found = group_trunk_windows(windows, rgb, detector.trunk_index, detector.settings, stamp, detector.classes)
+                if truth is not None and scores is not None:
+                    rows = truth.get(stamp)
+                    if rows is None:
+                        raise VitrudeError(f"{truth_dir}: no truth for the frame at {stamp} ns; is it the truth of this bag?")
+                    scores.add_frame(np.array([d.u_px for d in found]), rows["u_px"], rows["width_px"], required_trunks(rows, rgb.shape[0]))
                 for d in found:
                     writer.writerow([name, stamp, f"{d.u_px:.1f}", "" if d.v_base_px is None else f"{d.v_base_px:.1f}", f"{d.score:.4f}"])
                 if not bag or (annotate_every and n_images % annotate_every == 0):
@@ -93,4 +111,4 @@ def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | No
         if bar is not None:
             bar.close()
         tmp.unlink(missing_ok=True)
-    return n_images, n_det
+    return n_images, n_det, scores

@@ -92,3 +92,38 @@ def test_corrupt_bag_info(tmp_path):
     result = run("bag-info", str(bad))
     assert result.returncode == 3
     assert "cannot read this bag" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
+    from vitrude.data.patches import save_dataset
+
+    data = tmp_path / "tiny_4.npz"
+    save_dataset(small_dataset, data)
+    model = tmp_path / "m.npz"
+    result = run("train", str(data), "--descriptor", "by-colour", "--kernel", "poly", "--coef0", "100", "--out", str(model))
+    assert result.returncode == 0, result.stderr
+    assert "POLY_C_100" in result.stdout and model.exists()
+    result = run("test", str(data), "--model", str(model))
+    assert result.returncode == 0, result.stderr
+    assert "T " in result.stdout and "FN " in result.stdout and "accuracy" in result.stdout
+    accuracy = float(result.stdout.split("accuracy ")[1].split(" %")[0])
+    assert accuracy > 60.0
+    _sim, outputs = tiny_run
+    out = tmp_path / "det"
+    result = run("--quiet", "detect", str(outputs.bag), "--model", str(model), "--out", str(out), "--truth", str(outputs.truth_dir),
+                 "--annotate-every", "5")
+    assert result.returncode == 0, result.stderr
+    assert "precision" in result.stdout and "recall" in result.stdout
+    header = (out / "detections.csv").read_text().splitlines()[0]
+    assert header == "source,stamp_ns,u_px,v_base_px,score"
+    assert len(list(out.glob("*_detections.png"))) == 3  # frames 0, 5, 10 of 15
+
+
+def test_model_and_dataset_errors_are_one_line(tmp_path):
+    (tmp_path / "junk.npz").write_bytes(b"junk")
+    result = run("test", str(tmp_path / "junk.npz"), "--model", str(tmp_path / "junk.npz"))
+    assert result.returncode == 2 and "not a readable vitrude model" in result.stderr and "Traceback" not in result.stderr
+    result = run("dataset", "build", "NoSuchSet")
+    assert result.returncode == 2 and "unknown dataset recipe 'NoSuchSet'" in result.stderr
+    result = run("detect", str(tmp_path / "nothing"), "--model", "m.npz", "--out", str(tmp_path / "o"))
+    assert result.returncode == 2 and "no such bag, image or folder" in result.stderr

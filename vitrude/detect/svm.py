@@ -79,8 +79,16 @@ class SvmModel:
         x = self.scale(features, dtype)
         if self.linear_w is not None:
             return x @ self.linear_w.T.astype(dtype) + self.intercept.astype(dtype)
+        coef = self.pair_coef.astype(dtype)
+        if self.settings.kernel == "poly" and self.settings.coef0 != 0:
+            # (a + c)^d is ~c^d with small variations: with coef0 = 100 that is 1e6 + O(3e4 a),
+            # which float32 cannot resolve. Take the constant c^d out of the kernel (it only
+            # shifts each pair's decision by c^d * sum(coef)) and keep the small part exact.
+            k = shifted_poly_kernel(x, self.support_vectors.astype(dtype), self.settings, dtype(self.gamma))
+            shift = (self.settings.coef0**self.settings.degree) * self.pair_coef.sum(axis=0)
+            return k @ coef + (self.intercept + shift).astype(dtype)
         k = kernel_matrix(x, self.support_vectors.astype(dtype), self.settings, dtype(self.gamma))
-        return k @ self.pair_coef.astype(dtype) + self.intercept.astype(dtype)
+        return k @ coef + self.intercept.astype(dtype)
 
     def predict(self, features: NDArray, dtype=np.float64) -> tuple[NDArray[np.int64], NDArray]:
         """Class index per row (LibSVM voting, ties to the lower index) and the decision values."""
@@ -108,6 +116,16 @@ def kernel_matrix(x: NDArray, sv: NDArray, settings: SvmSettings, gamma) -> NDAr
         return base * base * base if settings.degree == 3 else base**settings.degree
     sq = np.einsum("ij,ij->i", x, x)[:, None] + np.einsum("ij,ij->i", sv, sv)[None, :] - 2 * dot
     return np.exp(-gamma * np.maximum(sq, 0))
+
+
+def shifted_poly_kernel(x: NDArray, sv: NDArray, settings: SvmSettings, gamma) -> NDArray:
+    """(gamma x.sv + c)^d - c^d, computed without cancellation: for d = 3,
+    a (3c^2 + 3ca + a^2) with a = gamma x.sv."""
+    a = gamma * (x @ sv.T)
+    c = x.dtype.type(settings.coef0)
+    if settings.degree == 3:
+        return a * (3 * c * c + a * (3 * c + a))
+    return (a + c) ** settings.degree - c**settings.degree
 
 
 def fit_scaling(features: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -62,3 +62,17 @@ def test_training_needs_every_class():
     x, y = _data(2, n=20)
     with pytest.raises(ValueError, match="expected all of 0..2"):
         train_svm(x, y, 3, SvmSettings("linear"))
+
+
+def test_float32_path_is_exact_enough_for_poly_coef0_100():
+    """(gamma x.y + 100)^3 is ~1e6: float32 lost the decision in it (measured: 86.5 % instead
+    of 97.8 % on NoIRF_4). The shifted kernel keeps float32 predictions equal to float64."""
+    x, y = _data(4, n=400, n_features=472, seed=3)
+    model, svc = train_svm(x, y, 4, SvmSettings("poly", 100.0, C=1.0))
+    p64, d64 = model.predict(x)
+    p32, d32 = model.predict(x, np.float32)
+    assert np.array_equal(p32, p64)
+    assert np.abs(d32 - d64).max() < 1e-3 * max(1.0, np.abs(d64).max())
+    naive = (model.gamma * (model.scale(x).astype(np.float32) @ model.support_vectors.T.astype(np.float32)) + np.float32(100)) ** 3
+    exact = (model.gamma * (model.scale(x) @ model.support_vectors.T) + 100.0) ** 3
+    assert np.abs(naive - exact).max() > 1e-2  # the naive float32 kernel really is off
