@@ -28,7 +28,9 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("build/sim-cache"))
     args = parser.parse_args()
     paper = read_paper_tables()
-    print("| classes | descriptor | kernel | windows/frame | ours ms/frame (median) | paper s/frame (NoIRI, NoIRF, RGB) | min speed-up |")
+    print(
+        "| classes | descriptor | kernel | windows/frame | ours ms/frame (median) | paper s/frame (NoIRI, NoIRF, RGB) | min speed-up |"
+    )
     print("|---:|---|---|---:|---:|---|---:|")
     worst = float("inf")
     for n_classes in (2, 4):
@@ -37,15 +39,23 @@ def main() -> None:
         frames = timing_frames(name, args.cache, args.frames)
         for descriptor in ("by-colour", "plus-colour"):
             for kernel, coef0 in KERNEL_CONFIGS:
-                settings = DetectorSettings(descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0))  # type: ignore[arg-type]
+                settings = DetectorSettings(
+                    descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0)
+                )  # type: ignore[arg-type]
                 det = TrunkDetector.fit(data.patches, data.labels, data.classes, data.margin_px, settings)
                 sec, windows = median_frame_time_s(det, frames, repeats=2)
                 label = KERNEL_LABELS[(kernel, coef0)]
-                theirs = [float(paper[(f"{cam}_{n_classes}", descriptor, label)]["sec_per_frame"]) for cam in ("NoIRI", "NoIRF", "RGB")]
+                theirs = [
+                    float(paper[(f"{cam}_{n_classes}", descriptor, label)]["sec_per_frame"])
+                    for cam in ("NoIRI", "NoIRF", "RGB")
+                ]
                 speed = min(theirs) / sec
                 worst = min(worst, speed)
-                print(f"| {n_classes} | {descriptor} | {label} | {windows:.0f} | {1000 * sec:.1f} | "
-                      f"{', '.join(f'{t:.3f}' for t in theirs)} | {speed:.0f}x |", flush=True)
+                print(
+                    f"| {n_classes} | {descriptor} | {label} | {windows:.0f} | {1000 * sec:.1f} | "
+                    f"{', '.join(f'{t:.3f}' for t in theirs)} | {speed:.0f}x |",
+                    flush=True,
+                )
     print(f"\nsmallest speed-up over the paper: {worst:.0f}x (target 10x)")
 
 

@@ -31,7 +31,15 @@ def balanced(data: PatchDataset, rng: np.random.Generator) -> PatchDataset:
     trunk = np.nonzero(data.labels == 0)[0]
     others = np.nonzero(data.labels == 1)[0]
     keep = np.sort(np.concatenate([trunk, rng.choice(others, min(len(others), len(trunk)), replace=False)]))
-    return PatchDataset(data.name, data.classes, data.patches[keep], data.labels[keep], data.source[keep], data.split[keep], data.margin_px)
+    return PatchDataset(
+        data.name,
+        data.classes,
+        data.patches[keep],
+        data.labels[keep],
+        data.source[keep],
+        data.split[keep],
+        data.margin_px,
+    )
 
 
 def main() -> None:
@@ -50,7 +58,8 @@ def main() -> None:
         "Robotics 13(2):20, 2024. Patches labelled from the masks at the scale where the trunk fills 75 % of the window;",
         "each split balanced (background windows subsampled to the number of trunk windows), so chance is 50 %.",
         "",
-        "patches (trunk / others): " + ", ".join(f"{s} {int((d.labels == 0).sum())} / {int((d.labels == 1).sum())}" for s, d in splits.items()),
+        "patches (trunk / others): "
+        + ", ".join(f"{s} {int((d.labels == 0).sum())} / {int((d.labels == 1).sum())}" for s, d in splits.items()),
         "",
         "| descriptor | kernel | test accuracy % | valid accuracy % | test T/TN/O/ON |",
         "|---|---|---:|---:|---|",
@@ -59,7 +68,9 @@ def main() -> None:
     best = 0.0
     for descriptor in ("by-colour", "plus-colour"):
         for kernel, coef0 in KERNEL_CONFIGS:
-            settings = DetectorSettings(descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0))  # type: ignore[arg-type]
+            settings = DetectorSettings(
+                descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0)
+            )  # type: ignore[arg-type]
             det = TrunkDetector.fit(train.patches, train.labels, train.classes, train.margin_px, settings)
             accs = {}
             for split in ("test", "valid"):

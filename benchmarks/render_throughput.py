@@ -65,7 +65,7 @@ def stage_table(scene_name: str, n_frames: int) -> None:
     finally:
         for name, fn in originals.items():
             setattr(R.Renderer, name, fn)
-    for i in indices[:10]:
+    for _ in range(10):
         img = renderer.render(sim.route.pose_at(np.array([1.0]))[0], 1.0, 0.0, np.random.default_rng(0)).image
         t0 = time.perf_counter()
         cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 88])

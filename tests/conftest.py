@@ -38,6 +38,15 @@ def small_dataset(tmp_path_factory):
     """A 4-class patch dataset cut from 40 s of the tiny scene (80 patches per class)."""
     from vitrude.data.simulated import DatasetRecipe, build_simulated_dataset
 
-    recipe = DatasetRecipe(name="tiny_4", classes=4, scene="tiny", seed=5, duration_s=40.0, per_class=80,
-                           test_per_class=20, n_blocks=6, test_blocks=1)
+    recipe = DatasetRecipe(
+        name="tiny_4",
+        classes=4,
+        scene="tiny",
+        seed=5,
+        duration_s=40.0,
+        per_class=80,
+        test_per_class=20,
+        n_blocks=6,
+        test_blocks=1,
+    )
     return build_simulated_dataset(recipe, tmp_path_factory.mktemp("sim_cache"), workers=1)

@@ -57,7 +57,9 @@ class ImportFormatOpt(StrEnum):
     masks = "masks"
 
 
-dataset_app = typer.Typer(no_args_is_help=True, help="Patch datasets: build the paper's from simulation, import real ones.")
+dataset_app = typer.Typer(
+    no_args_is_help=True, help="Patch datasets: build the paper's from simulation, import real ones."
+)
 app.add_typer(dataset_app, name="dataset")
 
 
@@ -97,7 +99,9 @@ def simulate(
     workers: Annotated[int, typer.Option(min=0, max=64, help="Rendering processes (0: up to 2, one per core).")] = 0,
     overwrite: Annotated[bool, typer.Option(help="Replace an earlier simulation in --out.")] = False,
     pictures: Annotated[bool, typer.Option(help="Also write a top view as PNG.")] = True,
-    labels: Annotated[bool, typer.Option(help="Also write per-pixel material labels (truth/labels/<stamp_ns>.png).")] = False,
+    labels: Annotated[
+        bool, typer.Option(help="Also write per-pixel material labels (truth/labels/<stamp_ns>.png).")
+    ] = False,
 ) -> None:
     """Simulate a steep-slope vineyard run and write its ROS bag with ground truth."""
     from vitrude.sim.scene import load_scene
@@ -120,7 +124,13 @@ def simulate(
     n = len(sim.frame_stamps_ns)
     with _progress(n, "frame", f"simulating {scene_cfg.name}") as bar:
         outputs = write_simulation(
-            sim, out, format.value, workers or default_workers(), overwrite, on_frame=lambda _i: bar.update(1), labels=labels
+            sim,
+            out,
+            format.value,
+            workers or default_workers(),
+            overwrite,
+            on_frame=lambda _i: bar.update(1),
+            labels=labels,
         )
     if pictures:
         from vitrude.plot import plot_scene_top_view
@@ -138,7 +148,9 @@ def simulate(
 def preview(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the PNGs.")],
     scene: Annotated[str, typer.Option(help="Scene name in datasets/scenes, or a YAML file.")] = "default",
-    camera: Annotated[list[CameraProfileOpt] | None, typer.Option(help="Camera profile(s); default: all three.")] = None,
+    camera: Annotated[
+        list[CameraProfileOpt] | None, typer.Option(help="Camera profile(s); default: all three.")
+    ] = None,
     at_s: Annotated[list[float] | None, typer.Option("--at-s", help="Scene time(s) of the frames, seconds.")] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed (overrides the scene).")] = None,
     annotate: Annotated[bool, typer.Option(help="Also write frames with the ground-truth trunks marked.")] = True,
@@ -268,7 +280,9 @@ def dataset_import(
 def train(
     dataset: Annotated[Path, typer.Argument(help="Patch dataset (.npz).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Model file to write.")],
-    descriptor: Annotated[DescriptorOpt, typer.Option(help="hLBP by colour (472 bins) or plus colour (264).")] = DescriptorOpt.plus_colour,
+    descriptor: Annotated[
+        DescriptorOpt, typer.Option(help="hLBP by colour (472 bins) or plus colour (264).")
+    ] = DescriptorOpt.plus_colour,
     kernel: Annotated[KernelOpt, typer.Option(help="SVM kernel.")] = KernelOpt.linear,
     coef0: Annotated[float, typer.Option(help="coef0 of the polynomial kernel (the paper: 0 or 100).")] = 0.0,
     c: Annotated[float, typer.Option("--C", help="SVM C.")] = 1.0,
@@ -281,12 +295,22 @@ def train(
     from vitrude.detect.svm import SvmSettings
 
     data = load_dataset(dataset).subset(split)
-    settings = DetectorSettings(descriptor=DescriptorSettings(name=descriptor.value), svm=SvmSettings(kernel=kernel.value, coef0=coef0, C=c))  # type: ignore[arg-type]
-    detector = TrunkDetector.fit(data.patches, data.labels, data.classes, data.margin_px, settings,
-                                 {"dataset": data.name, "split": split, "fingerprint": data.fingerprint()})
+    settings = DetectorSettings(
+        descriptor=DescriptorSettings(name=descriptor.value), svm=SvmSettings(kernel=kernel.value, coef0=coef0, C=c)
+    )  # type: ignore[arg-type]
+    detector = TrunkDetector.fit(
+        data.patches,
+        data.labels,
+        data.classes,
+        data.margin_px,
+        settings,
+        {"dataset": data.name, "split": split, "fingerprint": data.fingerprint()},
+    )
     detector.save(out)
-    _echo(f"model: {out}  ({descriptor.value}, {settings.svm.label}, {detector.model.n_support_vectors} support vectors, "
-          f"{len(data)} patches, classes {', '.join(data.classes)})")
+    _echo(
+        f"model: {out}  ({descriptor.value}, {settings.svm.label}, {detector.model.n_support_vectors} support vectors, "
+        f"{len(data)} patches, classes {', '.join(data.classes)})"
+    )
 
 
 @app.command()
@@ -305,7 +329,9 @@ def test(
     data = load_dataset(dataset).subset(split)
     if tuple(data.classes) != detector.classes:
         raise ModelError(f"{model}: trained for classes {detector.classes}, the dataset has {data.classes}")
-    predicted, _ = detector.predict_features(patch_descriptors(data.patches, data.margin_px, detector.settings.descriptor))
+    predicted, _ = detector.predict_features(
+        patch_descriptors(data.patches, data.margin_px, detector.settings.descriptor)
+    )
     cm = confusion_matrix(data.labels, predicted, len(data.classes))
     row = paper_row(cm, data.classes)
     width = max(len(c) for c in data.classes) + 2
@@ -319,8 +345,12 @@ def test(
 
 @app.command()
 def tables(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for tables.md and tables.csv.")] = Path("build/tables"),
-    datasets: Annotated[Path, typer.Option(help="Folder of built datasets (missing ones are built).")] = Path("build/datasets"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for tables.md and tables.csv.")] = Path(
+        "build/tables"
+    ),
+    datasets: Annotated[Path, typer.Option(help="Folder of built datasets (missing ones are built).")] = Path(
+        "build/datasets"
+    ),
     cache: Annotated[Path, typer.Option(help="Where simulated runs are cached.")] = Path("build/sim-cache"),
     only: Annotated[list[str] | None, typer.Option(help="Only these datasets (e.g. RGB_4).")] = None,
     workers: Annotated[int, typer.Option(min=0, help="Rendering processes (0: up to 2).")] = 0,
@@ -331,10 +361,14 @@ def tables(
 
     names = tuple(only) if only else PAPER_DATASETS
     with _progress(len(names) * 8, "config", "training and testing") as bar:
-        rows, baseline = reproduce_tables(datasets, cache, workers or default_workers(), names, on_row=lambda _r: bar.update(1))
+        rows, baseline = reproduce_tables(
+            datasets, cache, workers or default_workers(), names, on_row=lambda _r: bar.update(1)
+        )
     md, csv_path = write_tables(rows, baseline, out)
     for r in rows:
-        _echo(f"{r.dataset:<8} {r.descriptor:<12} {r.kernel:<10} {r.accuracy_pct:6.2f} %  {1000 * r.sec_per_frame:6.1f} ms/frame")
+        _echo(
+            f"{r.dataset:<8} {r.descriptor:<12} {r.kernel:<10} {r.accuracy_pct:6.2f} %  {1000 * r.sec_per_frame:6.1f} ms/frame"
+        )
     _echo(f"tables: {md}  {csv_path}")
 
 
@@ -344,17 +378,23 @@ def detect(
     model: Annotated[Path, typer.Option(help="Model file from `vitrude train`.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for detections.csv and annotated images.")],
     image_topic: Annotated[str | None, typer.Option(help="Image topic of a bag (default: found by type).")] = None,
-    annotate_every: Annotated[int, typer.Option(min=0, help="Write every n-th annotated frame of a bag (0: none).")] = 25,
+    annotate_every: Annotated[
+        int, typer.Option(min=0, help="Write every n-th annotated frame of a bag (0: none).")
+    ] = 25,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the detections.")] = None,
 ) -> None:
     """Detect trunks: detections.csv (one row per trunk instance) and annotated images (Fig. 7)."""
     from vitrude.pipeline import detect_to_folder
 
-    n_images, n_detections, scores = detect_to_folder(source, model, out, image_topic, annotate_every, progress=_progress, truth_dir=truth)
+    n_images, n_detections, scores = detect_to_folder(
+        source, model, out, image_topic, annotate_every, progress=_progress, truth_dir=truth
+    )
     _echo(f"detections: {out / 'detections.csv'}  ({n_detections} trunks in {n_images} images)")
     if scores is not None:
-        _echo(f"against the truth: precision {100 * scores.precision:.1f} % ({scores.detections_matched}/{scores.detections}), "
-              f"recall {100 * scores.recall:.1f} % ({scores.required_matched}/{scores.required} near, unoccluded trunks)")
+        _echo(
+            f"against the truth: precision {100 * scores.precision:.1f} % ({scores.detections_matched}/{scores.detections}), "
+            f"recall {100 * scores.recall:.1f} % ({scores.required_matched}/{scores.required} near, unoccluded trunks)"
+        )
 
 
 def main() -> None:

@@ -16,7 +16,12 @@ from numpy.typing import NDArray
 
 PAPER_TABLES_CSV = Path(__file__).resolve().parents[1] / "datasets" / "paper" / "tables_paper.csv"
 KERNEL_CONFIGS: tuple[tuple[str, float], ...] = (("linear", 0.0), ("rbf", 0.0), ("poly", 0.0), ("poly", 100.0))
-KERNEL_LABELS = {("linear", 0.0): "LINEAR", ("rbf", 0.0): "RBF", ("poly", 0.0): "POLY_C_0", ("poly", 100.0): "POLY_C_100"}
+KERNEL_LABELS = {
+    ("linear", 0.0): "LINEAR",
+    ("rbf", 0.0): "RBF",
+    ("poly", 0.0): "POLY_C_0",
+    ("poly", 100.0): "POLY_C_100",
+}
 CAMERA_OF_DATASET = {"NoIRI": "NoIR without filter", "NoIRF": "NoIR with filter", "RGB": "RGB"}
 
 
@@ -94,8 +99,13 @@ class InstanceScores:
     def recall(self) -> float:
         return self.required_matched / self.required if self.required else float("nan")
 
-    def add_frame(self, detected_u: NDArray[np.float64], truth_u: NDArray[np.float64], truth_width: NDArray[np.float64],
-                  required: NDArray[np.bool_]) -> None:
+    def add_frame(
+        self,
+        detected_u: NDArray[np.float64],
+        truth_u: NDArray[np.float64],
+        truth_width: NDArray[np.float64],
+        required: NDArray[np.bool_],
+    ) -> None:
         det = np.asarray(detected_u, np.float64)
         tu = np.asarray(truth_u, np.float64)
         half = np.maximum(np.asarray(truth_width, np.float64) / 2, 1.5)
@@ -117,9 +127,14 @@ class InstanceScores:
             self.required_matched += bool(required[j])
 
 
-def required_trunks(visible_rows, height_px: int, max_occluded: float = 0.25, min_width_px: float = 12.0,
-                    min_span_px: float = 60.0) -> NDArray[np.bool_]:
+def required_trunks(
+    visible_rows, height_px: int, max_occluded: float = 0.25, min_width_px: float = 12.0, min_span_px: float = 60.0
+) -> NDArray[np.bool_]:
     """Which rows of a frame's visibility truth a detector must find (see InstanceScores)."""
     v0 = np.clip(np.minimum(visible_rows["v_top_px"], visible_rows["v_base_px"]), 0, height_px)
     v1 = np.clip(np.maximum(visible_rows["v_top_px"], visible_rows["v_base_px"]), 0, height_px)
-    return (visible_rows["occluded_fraction"] <= max_occluded) & (visible_rows["width_px"] >= min_width_px) & ((v1 - v0) >= min_span_px)
+    return (
+        (visible_rows["occluded_fraction"] <= max_occluded)
+        & (visible_rows["width_px"] >= min_width_px)
+        & ((v1 - v0) >= min_span_px)
+    )

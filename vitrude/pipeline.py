@@ -62,12 +62,19 @@ def _visible_by_stamp(truth_dir: Path) -> dict[int, Any]:
     return {int(s): visible[stamps == s] for s in np.unique(stamps)}
 
 
-def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | None = None, annotate_every: int = 25,
-                     progress: Callable[..., Any] | None = None, truth_dir: Path | None = None):
+def detect_to_folder(
+    source: Path,
+    model: Path,
+    out: Path,
+    image_topic: str | None = None,
+    annotate_every: int = 25,
+    progress: Callable[..., Any] | None = None,
+    truth_dir: Path | None = None,
+):
     """Run the detector; returns (images, trunk instances, InstanceScores or None). With
     ``truth_dir`` (a simulated run's truth/), detections are scored against visible.csv."""
-    from vitrude.evaluate import InstanceScores, required_trunks
     from vitrude.detect.detector import TrunkDetector
+    from vitrude.evaluate import InstanceScores, required_trunks
     from vitrude.plot import annotate_windows, save_image
 
     source, out = Path(source), Path(out)
@@ -80,6 +87,7 @@ def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | No
     n_images = n_det = 0
     truth = _visible_by_stamp(truth_dir) if truth_dir is not None else None
     scores = InstanceScores() if truth is not None else None
+    matched_truth = 0
     bag = _is_bag(source)
     total = None if bag else len(_images_of(source))
     bar = progress(total or 0, "frame", "detecting") if progress is not None else None
@@ -88,17 +96,28 @@ def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | No
             writer = csv.writer(fh)
             writer.writerow(["source", "stamp_ns", "u_px", "v_base_px", "score"])
             for name, stamp, rgb in _iter_source(source, image_topic):
-                windows = detector.classify_windows(rgb)
-                from vitrude.detect.detector import group_trunk_windows
-
-                found = group_trunk_windows(windows, rgb, detector.trunk_index, detector.settings, stamp, detector.classes)
+                found, windows = detector.detect_with_windows(rgb, stamp)
                 if truth is not None and scores is not None:
                     rows = truth.get(stamp)
-                    if rows is None:
-                        raise VitrudeError(f"{truth_dir}: no truth for the frame at {stamp} ns; is it the truth of this bag?")
-                    scores.add_frame(np.array([d.u_px for d in found]), rows["u_px"], rows["width_px"], required_trunks(rows, rgb.shape[0]))
+                    matched_truth += rows is not None
+                    if rows is None:  # no trunk in view in this frame
+                        rows = next(iter(truth.values()))[:0]
+                    scores.add_frame(
+                        np.array([d.u_px for d in found]),
+                        rows["u_px"],
+                        rows["width_px"],
+                        required_trunks(rows, rgb.shape[0]),
+                    )
                 for d in found:
-                    writer.writerow([name, stamp, f"{d.u_px:.1f}", "" if d.v_base_px is None else f"{d.v_base_px:.1f}", f"{d.score:.4f}"])
+                    writer.writerow(
+                        [
+                            name,
+                            stamp,
+                            f"{d.u_px:.1f}",
+                            "" if d.v_base_px is None else f"{d.v_base_px:.1f}",
+                            f"{d.score:.4f}",
+                        ]
+                    )
                 if not bag or (annotate_every and n_images % annotate_every == 0):
                     stem = Path(name).stem if not bag else f"frame_{n_images:06d}"
                     save_image(out / f"{stem}_detections.png", annotate_windows(rgb, windows, detector.classes, found))
@@ -106,6 +125,8 @@ def detect_to_folder(source: Path, model: Path, out: Path, image_topic: str | No
                 n_det += len(found)
                 if bar is not None:
                     bar.update(1)
+        if truth is not None and n_images and not matched_truth:
+            raise VitrudeError(f"{truth_dir}: none of its stamps is a frame of {source}; is it the truth of this bag?")
         os.replace(tmp, csv_path)
     finally:
         if bar is not None:

@@ -63,7 +63,9 @@ def annotate_truth(rgb: NDArray[np.uint8], visible, max_occluded: float = 0.5) -
         cv2.line(out, (u, v0), (u, v1), colour, 1)
         cv2.circle(out, (u, v1), 3, colour, 1)
         if visible.width_px[j] > 6:
-            cv2.putText(out, str(int(visible.trunk_id[j])), (u + 3, max(v0, 10) + 10), cv2.FONT_HERSHEY_PLAIN, 0.8, colour, 1)
+            cv2.putText(
+                out, str(int(visible.trunk_id[j])), (u + 3, max(v0, 10) + 10), cv2.FONT_HERSHEY_PLAIN, 0.8, colour, 1
+            )
     return out
 
 
@@ -82,7 +84,13 @@ def annotate_windows(rgb: NDArray[np.uint8], windows, classes: tuple[str, ...], 
     for (top, left), cls in zip(windows.corners_rc, windows.classes, strict=True):
         colour = WINDOW_COLOURS.get(classes[int(cls)])
         if colour is not None:
-            cv2.rectangle(out, (int(left), int(top)), (int(left) + WINDOW_WIDTH_PX - 1, int(top) + WINDOW_HEIGHT_PX - 1), colour, 1)
+            cv2.rectangle(
+                out,
+                (int(left), int(top)),
+                (int(left) + WINDOW_WIDTH_PX - 1, int(top) + WINDOW_HEIGHT_PX - 1),
+                colour,
+                1,
+            )
     for d in detections:
         u = int(round(d.u_px))
         cv2.line(out, (u, 0), (u, h - 1), (255, 230, 0), 1)

@@ -19,7 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from vitrude.data.patches import PatchDataset, load_dataset, save_dataset
-from vitrude.evaluate import KERNEL_CONFIGS, KERNEL_LABELS, confusion_matrix, median_frame_time_s, paper_row, read_paper_tables
+from vitrude.evaluate import (
+    KERNEL_CONFIGS,
+    KERNEL_LABELS,
+    confusion_matrix,
+    median_frame_time_s,
+    paper_row,
+    read_paper_tables,
+)
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +47,9 @@ class TableRow:
     paper: dict[str, str]
 
 
-def ensure_dataset(name: str, datasets_dir: Path, cache_dir: Path, workers: int, on_frame: Callable[[int], None] | None = None) -> PatchDataset:
+def ensure_dataset(
+    name: str, datasets_dir: Path, cache_dir: Path, workers: int, on_frame: Callable[[int], None] | None = None
+) -> PatchDataset:
     """Load ``datasets_dir/name.npz``, building it from its recipe first if missing."""
     from vitrude.data.simulated import build_simulated_dataset, load_recipe
 
@@ -65,8 +74,13 @@ def timing_frames(name: str, cache_dir: Path, n: int = 20) -> list[np.ndarray]:
     return [frames[i] for i in idx]
 
 
-def reproduce_tables(datasets_dir: Path, cache_dir: Path, workers: int = 1, only: tuple[str, ...] = PAPER_DATASETS,
-                     on_row: Callable[[TableRow], None] | None = None) -> tuple[list[TableRow], dict[str, float]]:
+def reproduce_tables(
+    datasets_dir: Path,
+    cache_dir: Path,
+    workers: int = 1,
+    only: tuple[str, ...] = PAPER_DATASETS,
+    on_row: Callable[[TableRow], None] | None = None,
+) -> tuple[list[TableRow], dict[str, float]]:
     """All rows for the datasets in ``only``, and the baseline accuracy per dataset."""
     from vitrude.detect.baseline import mean_colour_baseline
     from vitrude.detect.descriptors import DescriptorSettings
@@ -84,18 +98,37 @@ def reproduce_tables(datasets_dir: Path, cache_dir: Path, workers: int = 1, only
         frames = timing_frames(name, cache_dir)
         for descriptor in DESCRIPTOR_ORDER:
             for kernel, coef0 in KERNEL_CONFIGS:
-                settings = DetectorSettings(descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0))  # type: ignore[arg-type]
-                detector = TrunkDetector.fit(train.patches, train.labels, dataset.classes, dataset.margin_px, settings,
-                                             {"dataset": name, "fingerprint": train.fingerprint()})
+                settings = DetectorSettings(
+                    descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0)
+                )  # type: ignore[arg-type]
+                detector = TrunkDetector.fit(
+                    train.patches,
+                    train.labels,
+                    dataset.classes,
+                    dataset.margin_px,
+                    settings,
+                    {"dataset": name, "fingerprint": train.fingerprint()},
+                )
                 from vitrude.detect.descriptors import patch_descriptors
 
-                pred, _ = detector.predict_features(patch_descriptors(test.patches, test.margin_px, settings.descriptor))
+                pred, _ = detector.predict_features(
+                    patch_descriptors(test.patches, test.margin_px, settings.descriptor)
+                )
                 cm = confusion_matrix(test.labels, pred, len(dataset.classes))
                 counts = paper_row(cm, dataset.classes)
                 sec, windows = median_frame_time_s(detector, frames)
                 label = KERNEL_LABELS[(kernel, coef0)]
-                row = TableRow(name, descriptor, label, counts, counts["accuracy_pct"], sec, windows,
-                               detector.model.n_support_vectors, paper.get((name, descriptor, label), {}))
+                row = TableRow(
+                    name,
+                    descriptor,
+                    label,
+                    counts,
+                    counts["accuracy_pct"],
+                    sec,
+                    windows,
+                    detector.model.n_support_vectors,
+                    paper.get((name, descriptor, label), {}),
+                )
                 rows.append(row)
                 if on_row is not None:
                     on_row(row)
@@ -111,13 +144,20 @@ def tables_markdown(rows: list[TableRow], baseline: dict[str, float]) -> str:
     out.write("disjoint time blocks of the run. sec/frame: median over 20 simulated 640x480 frames of the whole\n")
     out.write("pipeline (Sobel, keypoints, LBP, colours, descriptors, SVM), one core; the paper's column is an\n")
     out.write("i7-4700HQ (2013).\n\n")
-    for n_classes, title in ((2, "Table II: two classes (Trunks and Others)"), (4, "Table III: four classes (Trunks, Sky, Floor, Others)")):
+    for n_classes, title in (
+        (2, "Table II: two classes (Trunks and Others)"),
+        (4, "Table III: four classes (Trunks, Sky, Floor, Others)"),
+    ):
         sel = [r for r in rows if r.dataset.endswith(f"_{n_classes}")]
         if not sel:
             continue
         letters = ["T", "TN", "O", "ON"] if n_classes == 2 else ["T", "TN", "F", "FN", "S", "SN", "O", "ON"]
         out.write(f"## {title}\n\n")
-        out.write("| dataset | descriptor | kernel | " + " | ".join(letters) + " | accuracy % | paper % | sec/frame | paper sec/frame | speed-up | windows | SVs |\n")
+        out.write(
+            "| dataset | descriptor | kernel | "
+            + " | ".join(letters)
+            + " | accuracy % | paper % | sec/frame | paper sec/frame | speed-up | windows | SVs |\n"
+        )
         out.write("|---" * (len(letters) + 10) + "|\n")
         for r in sel:
             p = r.paper
@@ -125,15 +165,21 @@ def tables_markdown(rows: list[TableRow], baseline: dict[str, float]) -> str:
             ps = float(p["sec_per_frame"]) if p else float("nan")
             speed = ps / r.sec_per_frame if p else float("nan")
             counts = " | ".join(str(int(r.counts[k])) for k in letters)
-            out.write(f"| {r.dataset} | {r.descriptor} | {r.kernel} | {counts} | {r.accuracy_pct:.2f} | {pa} | "
-                      f"{r.sec_per_frame:.4f} | {ps:.3f} | {speed:.0f}x | {r.windows_per_frame:.0f} | {r.n_support_vectors} |\n")
+            out.write(
+                f"| {r.dataset} | {r.descriptor} | {r.kernel} | {counts} | {r.accuracy_pct:.2f} | {pa} | "
+                f"{r.sec_per_frame:.4f} | {ps:.3f} | {speed:.0f}x | {r.windows_per_frame:.0f} | {r.n_support_vectors} |\n"
+            )
         out.write("\n")
     accs = [r.accuracy_pct for r in rows]
     if accs:
-        out.write(f"Summary: {len(accs)} configurations; lowest accuracy {min(accs):.2f} %, "
-                  f"{sum(a >= 95 for a in accs)} at least 95 %, {sum(a >= 98 for a in accs)} at least 98 %; "
-                  f"smallest speed-up over the paper {min((float(r.paper['sec_per_frame']) / r.sec_per_frame) for r in rows if r.paper):.0f}x.\n\n")
-    out.write("## Trivial baseline: mean colour of the window + logistic regression\n\n| dataset | accuracy % | best SVM % |\n|---|---:|---:|\n")
+        out.write(
+            f"Summary: {len(accs)} configurations; lowest accuracy {min(accs):.2f} %, "
+            f"{sum(a >= 95 for a in accs)} at least 95 %, {sum(a >= 98 for a in accs)} at least 98 %; "
+            f"smallest speed-up over the paper {min((float(r.paper['sec_per_frame']) / r.sec_per_frame) for r in rows if r.paper):.0f}x.\n\n"
+        )
+    out.write(
+        "## Trivial baseline: mean colour of the window + logistic regression\n\n| dataset | accuracy % | best SVM % |\n|---|---:|---:|\n"
+    )
     for name, acc in baseline.items():
         best = max((r.accuracy_pct for r in rows if r.dataset == name), default=float("nan"))
         out.write(f"| {name} | {acc:.2f} | {best:.2f} |\n")
@@ -153,11 +199,34 @@ def write_tables(rows: list[TableRow], baseline: dict[str, float], out_dir: Path
     letters = ["T", "TN", "F", "FN", "S", "SN", "O", "ON"]
     with tmp.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
-        w.writerow(["dataset", "descriptor", "kernel", *letters, "accuracy_pct", "sec_per_frame", "windows_per_frame",
-                    "n_support_vectors", "paper_accuracy_pct", "paper_sec_per_frame"])
+        w.writerow(
+            [
+                "dataset",
+                "descriptor",
+                "kernel",
+                *letters,
+                "accuracy_pct",
+                "sec_per_frame",
+                "windows_per_frame",
+                "n_support_vectors",
+                "paper_accuracy_pct",
+                "paper_sec_per_frame",
+            ]
+        )
         for r in rows:
-            w.writerow([r.dataset, r.descriptor, r.kernel, *[r.counts.get(k, "") for k in letters], f"{r.accuracy_pct:.2f}",
-                        f"{r.sec_per_frame:.5f}", f"{r.windows_per_frame:.0f}", r.n_support_vectors,
-                        r.paper.get("accuracy_pct", ""), r.paper.get("sec_per_frame", "")])
+            w.writerow(
+                [
+                    r.dataset,
+                    r.descriptor,
+                    r.kernel,
+                    *[r.counts.get(k, "") for k in letters],
+                    f"{r.accuracy_pct:.2f}",
+                    f"{r.sec_per_frame:.5f}",
+                    f"{r.windows_per_frame:.0f}",
+                    r.n_support_vectors,
+                    r.paper.get("accuracy_pct", ""),
+                    r.paper.get("sec_per_frame", ""),
+                ]
+            )
     os.replace(tmp, path)
     return md, path

@@ -100,7 +100,9 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     data = tmp_path / "tiny_4.npz"
     save_dataset(small_dataset, data)
     model = tmp_path / "m.npz"
-    result = run("train", str(data), "--descriptor", "by-colour", "--kernel", "poly", "--coef0", "100", "--out", str(model))
+    result = run(
+        "train", str(data), "--descriptor", "by-colour", "--kernel", "poly", "--coef0", "100", "--out", str(model)
+    )
     assert result.returncode == 0, result.stderr
     assert "POLY_C_100" in result.stdout and model.exists()
     result = run("test", str(data), "--model", str(model))
@@ -110,8 +112,19 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert accuracy > 60.0
     _sim, outputs = tiny_run
     out = tmp_path / "det"
-    result = run("--quiet", "detect", str(outputs.bag), "--model", str(model), "--out", str(out), "--truth", str(outputs.truth_dir),
-                 "--annotate-every", "5")
+    result = run(
+        "--quiet",
+        "detect",
+        str(outputs.bag),
+        "--model",
+        str(model),
+        "--out",
+        str(out),
+        "--truth",
+        str(outputs.truth_dir),
+        "--annotate-every",
+        "5",
+    )
     assert result.returncode == 0, result.stderr
     assert "precision" in result.stdout and "recall" in result.stdout
     header = (out / "detections.csv").read_text().splitlines()[0]
@@ -122,7 +135,9 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
 def test_model_and_dataset_errors_are_one_line(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"junk")
     result = run("test", str(tmp_path / "junk.npz"), "--model", str(tmp_path / "junk.npz"))
-    assert result.returncode == 2 and "not a readable vitrude model" in result.stderr and "Traceback" not in result.stderr
+    assert (
+        result.returncode == 2 and "not a readable vitrude model" in result.stderr and "Traceback" not in result.stderr
+    )
     result = run("dataset", "build", "NoSuchSet")
     assert result.returncode == 2 and "unknown dataset recipe 'NoSuchSet'" in result.stderr
     result = run("detect", str(tmp_path / "nothing"), "--model", "m.npz", "--out", str(tmp_path / "o"))

@@ -77,8 +77,14 @@ def _collect(items: list[tuple[NDArray[np.uint8], int, str, str]], name: str, de
     if not (np.any(labels == 0) and np.any(labels == 1)):
         raise DatasetError(f"dataset {name}: need patches of both classes (trunk and others)")
     dataset = PatchDataset(
-        name, CLASSES_2, np.stack([i[0] for i in items]), labels, np.array([i[2] for i in items]), np.array([i[3] for i in items]),
-        PATCH_MARGIN_PX, description,
+        name,
+        CLASSES_2,
+        np.stack([i[0] for i in items]),
+        labels,
+        np.array([i[2] for i in items]),
+        np.array([i[3] for i in items]),
+        PATCH_MARGIN_PX,
+        description,
     )
     dataset.check_sources_disjoint()
     return dataset
@@ -95,14 +101,20 @@ def _import_folders(src: Path, name: str) -> PatchDataset:
                 rgb = _read_rgb(path)
                 patch = cv2.copyMakeBorder(
                     cv2.resize(rgb, (WINDOW_WIDTH_PX, WINDOW_HEIGHT_PX), interpolation=cv2.INTER_AREA),
-                    PATCH_MARGIN_PX, PATCH_MARGIN_PX, PATCH_MARGIN_PX, PATCH_MARGIN_PX, cv2.BORDER_REPLICATE,
+                    PATCH_MARGIN_PX,
+                    PATCH_MARGIN_PX,
+                    PATCH_MARGIN_PX,
+                    PATCH_MARGIN_PX,
+                    cv2.BORDER_REPLICATE,
                 )
                 source = str(path.relative_to(src))
                 items.append((patch, label, source, split or _hash_split(source)))
     return _collect(items, name, f"imported from class folders {src}")
 
 
-def windows_from_mask(rgb: NDArray[np.uint8], trunk_mask: NDArray[np.bool_], stride_frac: float = 1 / 3) -> list[tuple[NDArray[np.uint8], int]]:
+def windows_from_mask(
+    rgb: NDArray[np.uint8], trunk_mask: NDArray[np.bool_], stride_frac: float = 1 / 3
+) -> list[tuple[NDArray[np.uint8], int]]:
     """Labelled patches of one image from its trunk mask (see the module docstring)."""
     h, w = trunk_mask.shape
     runs = trunk_mask.sum(axis=1)
@@ -140,7 +152,9 @@ def _import_masks(src: Path, name: str) -> PatchDataset:
     for split, folder in _split_folders(src):
         for mask_path in sorted(folder.glob("*_mask.png")):
             stem = mask_path.name[: -len("_mask.png")]
-            image_path = next((folder / f"{stem}{s}" for s in _IMAGE_SUFFIXES if (folder / f"{stem}{s}").exists()), None)
+            image_path = next(
+                (folder / f"{stem}{s}" for s in _IMAGE_SUFFIXES if (folder / f"{stem}{s}").exists()), None
+            )
             if image_path is None:
                 raise DatasetError(f"{mask_path}: no image {stem}.jpg/.png beside this mask")
             rgb = _read_rgb(image_path)

@@ -51,7 +51,9 @@ class PatchDataset:
         n = len(self.labels)
         shape = (n, WINDOW_HEIGHT_PX + 2 * self.margin_px, WINDOW_WIDTH_PX + 2 * self.margin_px, 3)
         if self.patches.shape != shape or self.patches.dtype != np.uint8:
-            raise DatasetError(f"dataset {self.name}: patches must be {shape} uint8, got {self.patches.shape} {self.patches.dtype}")
+            raise DatasetError(
+                f"dataset {self.name}: patches must be {shape} uint8, got {self.patches.shape} {self.patches.dtype}"
+            )
         if len(self.source) != n or len(self.split) != n:
             raise DatasetError(f"dataset {self.name}: labels, sources and splits differ in length")
         if n and (self.labels.min() < 0 or self.labels.max() >= len(self.classes)):
@@ -69,7 +71,16 @@ class PatchDataset:
         if split not in self.splits:
             raise DatasetError(f"dataset {self.name} has no {split!r} split (it has: {', '.join(self.splits)})")
         keep = self.split == split
-        return PatchDataset(self.name, self.classes, self.patches[keep], self.labels[keep], self.source[keep], self.split[keep], self.margin_px, self.description)
+        return PatchDataset(
+            self.name,
+            self.classes,
+            self.patches[keep],
+            self.labels[keep],
+            self.source[keep],
+            self.split[keep],
+            self.margin_px,
+            self.description,
+        )
 
     def counts(self) -> dict[str, dict[str, int]]:
         """{split: {class: count}}."""
@@ -98,15 +109,23 @@ def save_dataset(dataset: PatchDataset, path: Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {
-        "format": DATASET_FORMAT, "version": DATASET_VERSION, "name": dataset.name,
-        "classes": list(dataset.classes), "margin_px": dataset.margin_px,
-        "description": dataset.description, "counts": dataset.counts(),
+        "format": DATASET_FORMAT,
+        "version": DATASET_VERSION,
+        "name": dataset.name,
+        "classes": list(dataset.classes),
+        "margin_px": dataset.margin_px,
+        "description": dataset.description,
+        "counts": dataset.counts(),
     }
     tmp = path.with_name(f".{path.name}.partial")
     with tmp.open("wb") as fh:
         np.savez_compressed(
-            fh, header=np.frombuffer(json.dumps(header).encode(), np.uint8), patches=dataset.patches,
-            labels=dataset.labels, source=dataset.source.astype(str), split=dataset.split.astype(str),
+            fh,
+            header=np.frombuffer(json.dumps(header).encode(), np.uint8),
+            patches=dataset.patches,
+            labels=dataset.labels,
+            source=dataset.source.astype(str),
+            split=dataset.split.astype(str),
         )
     os.replace(tmp, path)
 
@@ -115,17 +134,27 @@ def load_dataset(path: Path) -> PatchDataset:
     """Read a dataset written by :func:`save_dataset`."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"{path}: no such dataset file (build one with `vitrude dataset build` or `vitrude dataset import`)")
+        raise DatasetError(
+            f"{path}: no such dataset file (build one with `vitrude dataset build` or `vitrude dataset import`)"
+        )
     try:
         with np.load(path, allow_pickle=False) as data:
             header = json.loads(bytes(data["header"]).decode())
             if header.get("format") != DATASET_FORMAT:
                 raise DatasetError(f"{path}: not a vitrude patch dataset")
             if header.get("version") != DATASET_VERSION:
-                raise DatasetError(f"{path}: dataset format version {header.get('version')}, this vitrude reads {DATASET_VERSION}")
+                raise DatasetError(
+                    f"{path}: dataset format version {header.get('version')}, this vitrude reads {DATASET_VERSION}"
+                )
             return PatchDataset(
-                header["name"], tuple(header["classes"]), data["patches"], data["labels"].astype(np.int64),
-                data["source"], data["split"], int(header["margin_px"]), header.get("description", ""),
+                header["name"],
+                tuple(header["classes"]),
+                data["patches"],
+                data["labels"].astype(np.int64),
+                data["source"],
+                data["split"],
+                int(header["margin_px"]),
+                header.get("description", ""),
             )
     except DatasetError:
         raise

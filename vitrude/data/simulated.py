@@ -50,6 +50,7 @@ class DatasetRecipe:
     test_per_class: int = 500
     n_blocks: int = 12
     test_blocks: int = 2
+    hard_negatives: bool = False
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -85,20 +86,26 @@ def load_recipe(name_or_path: str) -> DatasetRecipe:
         raise ConfigError(f"{path}: {err}") from None
 
 
-def simulation_for(recipe: DatasetRecipe, cache_dir: Path, workers: int, on_frame: Callable[[int], None] | None = None) -> Path:
+def simulation_for(
+    recipe: DatasetRecipe, cache_dir: Path, workers: int, on_frame: Callable[[int], None] | None = None
+) -> Path:
     """The cached simulated run of a recipe (made when missing): its folder."""
     from vitrude.sim.scene import load_scene
     from vitrude.sim.simulate import plan_simulation, write_simulation
 
-    scene = load_scene(recipe.scene, {"seed": recipe.seed, "duration_s": recipe.duration_s, "camera": {"profile": recipe.camera}})
+    scene = load_scene(
+        recipe.scene, {"seed": recipe.seed, "duration_s": recipe.duration_s, "camera": {"profile": recipe.camera}}
+    )
     folder = Path(cache_dir) / f"{scene.name}_{recipe.camera}_seed{recipe.seed}_{recipe.duration_s:g}s"
     if (folder / "truth" / "labels").is_dir() and (folder / f"{scene.name}.mcap").exists():
         return folder
-    write_simulation(plan_simulation(scene), folder, "mcap", workers=workers, overwrite=True, on_frame=on_frame, labels=True)
+    write_simulation(
+        plan_simulation(scene), folder, "mcap", workers=workers, overwrite=True, on_frame=on_frame, labels=True
+    )
     return folder
 
 
-def _window_class(labels: NDArray[np.uint8], top: int, left: int, four: bool) -> int:
+def _window_class(labels: NDArray[np.uint8], top: int, left: int, four: bool, hard: bool = False) -> int:
     from vitrude.sim.render import M_FLOOR, M_MAST, M_SKY, M_TRUNK
 
     win = labels[top : top + WINDOW_HEIGHT_PX, left : left + WINDOW_WIDTH_PX]
@@ -108,7 +115,9 @@ def _window_class(labels: NDArray[np.uint8], top: int, left: int, four: bool) ->
     if fr_trunk >= 0.4 and centre >= 0.7:
         return _TRUNK
     if fr_trunk >= 0.05:
-        return _AMBIGUOUS
+        # part of a trunk, off-centre: ambiguous for the paper's datasets; a 'hard negative'
+        # for a frame detector that must fire only on windows centred on a trunk
+        return _OTHER if hard and centre < 0.3 else _AMBIGUOUS
     if four:
         if (win == M_SKY).mean() >= 0.9:
             return _SKY
@@ -117,7 +126,14 @@ def _window_class(labels: NDArray[np.uint8], top: int, left: int, four: bool) ->
     return _OTHER
 
 
-def _frame_candidates(image: NDArray[np.uint8], labels: NDArray[np.uint8], visible: NDArray, four: bool, rng: np.random.Generator) -> list[tuple[int, int, int]]:
+def _frame_candidates(
+    image: NDArray[np.uint8],
+    labels: NDArray[np.uint8],
+    visible: NDArray,
+    four: bool,
+    rng: np.random.Generator,
+    hard: bool = False,
+) -> list[tuple[int, int, int]]:
     """(class, top, left) of the labelled windows of one frame."""
     h, w = labels.shape
     out: list[tuple[int, int, int]] = []
@@ -129,23 +145,35 @@ def _frame_candidates(image: NDArray[np.uint8], labels: NDArray[np.uint8], visib
         if v_hi - v_lo < 0.6 * WINDOW_HEIGHT_PX:
             continue
         for _ in range(2):
-            centre_v = rng.uniform(v_lo + 0.3 * WINDOW_HEIGHT_PX, max(v_lo + 0.3 * WINDOW_HEIGHT_PX, v_hi - 0.3 * WINDOW_HEIGHT_PX))
+            centre_v = rng.uniform(
+                v_lo + 0.3 * WINDOW_HEIGHT_PX, max(v_lo + 0.3 * WINDOW_HEIGHT_PX, v_hi - 0.3 * WINDOW_HEIGHT_PX)
+            )
             top = int(np.clip(centre_v - WINDOW_HEIGHT_PX / 2, 0, h - WINDOW_HEIGHT_PX))
             left = int(np.clip(row["u_px"] + rng.normal(0, 2.0) - WINDOW_WIDTH_PX / 2, 0, w - WINDOW_WIDTH_PX))
             if _window_class(labels, top, left, four) == _TRUNK:
                 out.append((_TRUNK, top, left))
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     corners = list(map(tuple, lattice_keypoints(gray)))
-    corners += [(int(rng.integers(0, h - WINDOW_HEIGHT_PX + 1)), int(rng.integers(0, w - WINDOW_WIDTH_PX + 1))) for _ in range(12)]
+    corners += [
+        (int(rng.integers(0, h - WINDOW_HEIGHT_PX + 1)), int(rng.integers(0, w - WINDOW_WIDTH_PX + 1)))
+        for _ in range(12)
+    ]
+    if hard:  # windows beside each trunk, half a window off its axis
+        for row in visible:
+            for side in (-1, 1):
+                top = int(rng.integers(0, h - WINDOW_HEIGHT_PX + 1))
+                left = int(np.clip(row["u_px"] + side * rng.uniform(0.5, 1.0) * WINDOW_WIDTH_PX - WINDOW_WIDTH_PX / 2, 0, w - WINDOW_WIDTH_PX))
+                corners.append((top, left))
     for top, left in corners:
-        cls = _window_class(labels, int(top), int(left), four)
+        cls = _window_class(labels, int(top), int(left), four, hard)
         if cls != _AMBIGUOUS:
             out.append((cls, int(top), int(left)))
     return out
 
 
-def build_simulated_dataset(recipe: DatasetRecipe, cache_dir: Path, workers: int = 1,
-                            on_frame: Callable[[int], None] | None = None) -> PatchDataset:
+def build_simulated_dataset(
+    recipe: DatasetRecipe, cache_dir: Path, workers: int = 1, on_frame: Callable[[int], None] | None = None
+) -> PatchDataset:
     """Build the dataset of ``recipe`` (simulating its run first if it is not cached)."""
     from vitrude.bags import BagReader
 
@@ -168,7 +196,7 @@ def build_simulated_dataset(recipe: DatasetRecipe, cache_dir: Path, workers: int
             if labels is None:
                 raise DatasetError(f"{folder}: no label mask for frame {frame.stamp_ns}")
             rows = by_stamp.get(frame.stamp_ns, visible[:0])
-            for cls, top, left in _frame_candidates(frame.image, labels, rows, four, rng):
+            for cls, top, left in _frame_candidates(frame.image, labels, rows, four, rng, recipe.hard_negatives):
                 candidates.append((i, to_label[cls], top, left))
             frame_stamps.append(frame.stamp_ns)
     n_frames = len(frame_stamps)
@@ -178,7 +206,10 @@ def build_simulated_dataset(recipe: DatasetRecipe, cache_dir: Path, workers: int
     is_test = np.isin(block[cand[:, 0]], list(test_blocks))
     chosen: list[tuple[int, int, int, int, str]] = []
     classes = recipe.class_names
-    for split, mask, count in (("train", ~is_test, recipe.per_class - recipe.test_per_class), ("test", is_test, recipe.test_per_class)):
+    for split, mask, count in (
+        ("train", ~is_test, recipe.per_class - recipe.test_per_class),
+        ("test", is_test, recipe.test_per_class),
+    ):
         for label in range(len(classes)):
             pool = np.nonzero(mask & (cand[:, 1] == label))[0]
             if len(pool) < count:
@@ -192,11 +223,15 @@ def build_simulated_dataset(recipe: DatasetRecipe, cache_dir: Path, workers: int
     return _cut_chosen(recipe, bag, frame_stamps, chosen)
 
 
-def _cut_chosen(recipe: DatasetRecipe, bag: Path, frame_stamps: list[int], chosen: list[tuple[int, int, int, int, str]]) -> PatchDataset:
+def _cut_chosen(
+    recipe: DatasetRecipe, bag: Path, frame_stamps: list[int], chosen: list[tuple[int, int, int, int, str]]
+) -> PatchDataset:
     from vitrude.bags import BagReader
 
     chosen.sort()
-    patches = np.empty((len(chosen), WINDOW_HEIGHT_PX + 2 * PATCH_MARGIN_PX, WINDOW_WIDTH_PX + 2 * PATCH_MARGIN_PX, 3), np.uint8)
+    patches = np.empty(
+        (len(chosen), WINDOW_HEIGHT_PX + 2 * PATCH_MARGIN_PX, WINDOW_WIDTH_PX + 2 * PATCH_MARGIN_PX, 3), np.uint8
+    )
     labels = np.empty(len(chosen), np.int64)
     source = np.empty(len(chosen), dtype="<U40")
     split = np.empty(len(chosen), dtype="<U5")
@@ -208,6 +243,8 @@ def _cut_chosen(recipe: DatasetRecipe, bag: Path, frame_stamps: list[int], chose
                 patches[k] = cut_patch(frame.image, top, left)
                 labels[k], source[k], split[k] = lab, f"{bag.stem}@{frame_stamps[i]}", sp
                 k += 1
-    dataset = PatchDataset(recipe.name, recipe.class_names, patches, labels, source, split, PATCH_MARGIN_PX, recipe.description)
+    dataset = PatchDataset(
+        recipe.name, recipe.class_names, patches, labels, source, split, PATCH_MARGIN_PX, recipe.description
+    )
     dataset.check_sources_disjoint()
     return dataset

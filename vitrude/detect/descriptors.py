@@ -82,7 +82,9 @@ def _window_histograms(lbp, colour, corners, wh: int, ww: int, n_lbp: int, by_co
     return out * scale
 
 
-def window_descriptors(maps: CodeMaps, corners_rc: NDArray[np.int64], window_hw: tuple[int, int], settings: DescriptorSettings) -> NDArray[np.float64]:
+def window_descriptors(
+    maps: CodeMaps, corners_rc: NDArray[np.int64], window_hw: tuple[int, int], settings: DescriptorSettings
+) -> NDArray[np.float64]:
     """(K, n_features) L1-normalised descriptors of the windows with top-left ``corners_rc``."""
     corners = np.ascontiguousarray(corners_rc, dtype=np.int64).reshape(-1, 2)
     wh, ww = window_hw

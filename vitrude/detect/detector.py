@@ -42,7 +42,8 @@ class GroupingSettings:
     """How trunk windows become trunk instances."""
 
     column_gap_px: int = 20  # windows whose centres are closer than this in u belong together
-    refine_axis: bool = True  # move the column to the centre of the strongest vertical edge pair
+    refine_axis: bool = True  # re-centre each trunk by a fine horizontal scan of the classifier
+    scan_step_px: int = 3  # the fine scan's step; it covers +- half a window width
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,9 @@ class WindowResult:
 class TrunkDetector:
     """Train, run, save and load the ViTruDe detector."""
 
-    def __init__(self, settings: DetectorSettings, classes: tuple[str, ...], model: SvmModel, training: dict | None = None) -> None:
+    def __init__(
+        self, settings: DetectorSettings, classes: tuple[str, ...], model: SvmModel, training: dict | None = None
+    ) -> None:
         if "trunk" not in classes:
             raise ModelError(f"a detector needs a 'trunk' class, got {classes}")
         self.settings = settings
@@ -77,8 +80,15 @@ class TrunkDetector:
 
     # ---- training ----------------------------------------------------------------------------
     @classmethod
-    def fit(cls, patches: NDArray[np.uint8], labels: NDArray[np.int64], classes: tuple[str, ...], margin_px: int,
-            settings: DetectorSettings, training: dict | None = None) -> TrunkDetector:
+    def fit(
+        cls,
+        patches: NDArray[np.uint8],
+        labels: NDArray[np.int64],
+        classes: tuple[str, ...],
+        margin_px: int,
+        settings: DetectorSettings,
+        training: dict | None = None,
+    ) -> TrunkDetector:
         """Train on (N, 100 + 2m, 30 + 2m, 3) patches with labels indexing ``classes``."""
         features = patch_descriptors(patches, margin_px, settings.descriptor)
         model, _svc = train_svm(features, labels, len(classes), settings.svm)
@@ -111,7 +121,9 @@ class TrunkDetector:
         if len(corners) == 0:
             return WindowResult(corners, np.zeros(0, np.int64), np.zeros(0))
         maps = code_maps(rgb, self.settings.descriptor, gray)
-        features = window_descriptors(maps, corners, (kp.window_height_px, kp.window_width_px), self.settings.descriptor)
+        features = window_descriptors(
+            maps, corners, (kp.window_height_px, kp.window_width_px), self.settings.descriptor
+        )
         classes, score = self.predict_features(features)
         return WindowResult(corners, classes, score)
 
@@ -119,8 +131,75 @@ class TrunkDetector:
         """Trunk instances in one frame, left to right."""
         rgb = frame.image if isinstance(frame, Frame) else frame
         stamp = frame.stamp_ns if isinstance(frame, Frame) else int(stamp_ns or 0)
-        windows = self.classify_windows(rgb)
-        return group_trunk_windows(windows, rgb, self.trunk_index, self.settings, stamp, self.classes)
+        return self.detect_with_windows(rgb, stamp)[0]
+
+    def detect_with_windows(
+        self, rgb: NDArray[np.uint8], stamp_ns: int = 0
+    ) -> tuple[list[TrunkDetection], WindowResult]:
+        """Trunk instances and the classified keypoint windows they came from."""
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        kp = self.settings.keypoints
+        corners = lattice_keypoints(gray, kp)
+        if len(corners) == 0:
+            return [], WindowResult(corners, np.zeros(0, np.int64), np.zeros(0))
+        maps = code_maps(rgb, self.settings.descriptor, gray)
+        features = window_descriptors(
+            maps, corners, (kp.window_height_px, kp.window_width_px), self.settings.descriptor
+        )
+        classes, score = self.predict_features(features)
+        windows = WindowResult(corners, classes, score)
+        scan = (
+            (lambda groups: self._fine_scan(maps, rgb.shape[:2], groups))
+            if self.settings.grouping.refine_axis
+            else None
+        )
+        return group_trunk_windows(windows, rgb, self.trunk_index, self.settings, stamp_ns, self.classes, scan), windows
+
+    def _fine_scan(
+        self, maps, shape_hw: tuple[int, int], groups: list[NDArray[np.int64]]
+    ) -> list[tuple[float, float] | None]:
+        """For each group of trunk windows (their corners): slide the windows sideways over
+        +- half a window width and take the shift where the mean trunk score peaks (with a
+        parabolic sub-pixel step). Returns (u_px, score) per group, None where no shift scores
+        as trunk (the group is dropped)."""
+        kp = self.settings.keypoints
+        h, w = shape_hw
+        half = kp.window_width_px // 2
+        shifts = np.arange(-half, half + 1, self.settings.grouping.scan_step_px)
+        cand, owner = [], []
+        for gi, corners in enumerate(groups):
+            tops = np.unique(corners[:, 0])
+            left0 = int(np.median(corners[:, 1]))
+            for s in shifts:
+                left = int(np.clip(left0 + s, 0, w - kp.window_width_px))
+                for t in tops:
+                    cand.append((int(t), left))
+                    owner.append((gi, int(s)))
+        if not cand:
+            return []
+        feats = window_descriptors(
+            maps, np.array(cand, np.int64), (kp.window_height_px, kp.window_width_px), self.settings.descriptor
+        )
+        _cls, score = self.predict_features(feats)
+        out: list[tuple[float, float] | None] = []
+        owner_arr = np.array(owner)
+        for gi, corners in enumerate(groups):
+            left0 = int(np.median(corners[:, 1]))
+            sel = owner_arr[:, 0] == gi
+            per_shift = np.array([score[sel & (owner_arr[:, 1] == s)].mean() for s in shifts])
+            best = int(np.argmax(per_shift))
+            if per_shift[best] <= 0:
+                out.append(None)
+                continue
+            offset = float(shifts[best])
+            if 0 < best < len(shifts) - 1:
+                a, b, c = per_shift[best - 1], per_shift[best], per_shift[best + 1]
+                denom = a - 2 * b + c
+                if denom < 0:
+                    offset += 0.5 * (a - c) / denom * self.settings.grouping.scan_step_px
+            u = float(np.clip(left0 + offset, 0, w - kp.window_width_px)) + kp.window_width_px / 2.0
+            out.append((u, float(per_shift[best])))
+        return out
 
     # ---- files -------------------------------------------------------------------------------
     def header(self) -> dict:
@@ -140,8 +219,11 @@ class TrunkDetector:
         m = self.model
         arrays = {
             "header": np.frombuffer(json.dumps(self.header()).encode(), np.uint8),
-            "feature_min": m.feature_min, "feature_scale": m.feature_scale, "support_vectors": m.support_vectors,
-            "pair_coef": m.pair_coef, "intercept": m.intercept,
+            "feature_min": m.feature_min,
+            "feature_scale": m.feature_scale,
+            "support_vectors": m.support_vectors,
+            "pair_coef": m.pair_coef,
+            "intercept": m.intercept,
         }
         if m.linear_w is not None:
             arrays["linear_w"] = m.linear_w
@@ -161,25 +243,45 @@ class TrunkDetector:
                 header = json.loads(bytes(data["header"]).decode())
                 arrays = {k: data[k] for k in data.files if k != "header"}
         except Exception as err:
-            raise ModelError(f"{path}: not a readable vitrude model ({type(err).__name__}); retrain it with `vitrude train`") from None
+            raise ModelError(
+                f"{path}: not a readable vitrude model ({type(err).__name__}); retrain it with `vitrude train`"
+            ) from None
         if header.get("format") != MODEL_FORMAT:
             raise ModelError(f"{path}: not a vitrude trunk-detector model")
         if header.get("version") != MODEL_VERSION:
-            raise ModelError(f"{path}: model format version {header.get('version')}, this vitrude reads version {MODEL_VERSION}; retrain it")
+            raise ModelError(
+                f"{path}: model format version {header.get('version')}, this vitrude reads version {MODEL_VERSION}; retrain it"
+            )
         settings = _settings_from_dict(header["settings"], path)
         if expect_descriptor is not None and settings.descriptor.name != expect_descriptor:
-            raise ModelError(f"{path}: the model was trained with the {settings.descriptor.name!r} descriptor, not {expect_descriptor!r}")
+            raise ModelError(
+                f"{path}: the model was trained with the {settings.descriptor.name!r} descriptor, not {expect_descriptor!r}"
+            )
         current = DescriptorSettings(name=settings.descriptor.name)
-        if (settings.descriptor.colour_quantiser, settings.descriptor.n_colours) != (current.colour_quantiser, current.n_colours):
-            raise ModelError(f"{path}: the model uses colour quantiser {settings.descriptor.colour_quantiser!r}, this vitrude has {current.colour_quantiser!r}; retrain it")
+        if (settings.descriptor.colour_quantiser, settings.descriptor.n_colours) != (
+            current.colour_quantiser,
+            current.n_colours,
+        ):
+            raise ModelError(
+                f"{path}: the model uses colour quantiser {settings.descriptor.colour_quantiser!r}, this vitrude has {current.colour_quantiser!r}; retrain it"
+            )
         classes = tuple(header["classes"])
         n_feat = settings.descriptor.n_features
         sv = arrays.get("support_vectors")
         if sv is None or sv.ndim != 2 or sv.shape[1] != n_feat or arrays["feature_min"].shape != (n_feat,):
-            raise ModelError(f"{path}: arrays do not match the {settings.descriptor.name!r} descriptor ({n_feat} features)")
+            raise ModelError(
+                f"{path}: arrays do not match the {settings.descriptor.name!r} descriptor ({n_feat} features)"
+            )
         model = SvmModel(
-            settings.svm, float(header["gamma"]), len(classes), arrays["feature_min"], arrays["feature_scale"], sv,
-            arrays["pair_coef"], arrays["intercept"], arrays.get("linear_w"),
+            settings.svm,
+            float(header["gamma"]),
+            len(classes),
+            arrays["feature_min"],
+            arrays["feature_scale"],
+            sv,
+            arrays["pair_coef"],
+            arrays["intercept"],
+            arrays.get("linear_w"),
         )
         return cls(settings, classes, model, header.get("training", {}))
 
@@ -194,12 +296,20 @@ def _settings_from_dict(data: dict, path: Path) -> DetectorSettings:
         raise ModelError(f"{path}: model settings not understood ({err}); retrain it") from None
 
 
-def group_trunk_windows(windows: WindowResult, rgb: NDArray[np.uint8], trunk_index: int, settings: DetectorSettings,
-                        stamp_ns: int, classes: tuple[str, ...]) -> list[TrunkDetection]:
+def group_trunk_windows(
+    windows: WindowResult,
+    rgb: NDArray[np.uint8],
+    trunk_index: int,
+    settings: DetectorSettings,
+    stamp_ns: int,
+    classes: tuple[str, ...],
+    scan=None,
+) -> list[TrunkDetection]:
     """Trunk windows -> trunk instances: windows whose centre columns lie within
     ``column_gap_px`` of each other form one trunk; its column is the score-weighted mean centre,
-    refined to the middle of the strongest pair of vertical edges; its base is the bottom of
-    its lowest window when the window below it is floor (4 classes) or not a trunk."""
+    refined by ``scan`` (the detector's fine horizontal scan) when given, else to the middle of
+    the strongest pair of vertical edges; its base is the bottom of its lowest window when the
+    window below it is floor (4 classes) or not a trunk."""
     kp = settings.keypoints
     is_trunk = windows.classes == trunk_index
     if not np.any(is_trunk):
@@ -214,18 +324,24 @@ def group_trunk_windows(windows: WindowResult, rgb: NDArray[np.uint8], trunk_ind
             groups[-1].append(int(idx))
         else:
             groups.append([int(idx)])
-    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if settings.grouping.refine_axis else None
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if (settings.grouping.refine_axis and scan is None) else None
     floor_index = classes.index("floor") if "floor" in classes else None
+    scanned = scan([corners[g] for g in groups]) if scan is not None else [None] * len(groups)
     out = []
-    for g in groups:
+    for g, refined in zip(groups, scanned, strict=True):
+        if scan is not None and refined is None:
+            continue  # no sideways shift of these windows scores as a trunk
         w = np.maximum(scores[g], 1e-6)
         u = float(np.sum(centres_u[g] * w) / np.sum(w))
+        score = float(scores[g].max())
         top = int(corners[g, 0].min())
         bottom = int(corners[g, 0].max()) + kp.window_height_px
-        if gray is not None:
+        if refined is not None:
+            u, score = refined
+        elif gray is not None:
             u = _refine_axis(gray, u, top, bottom, kp.window_width_px)
         v_base = _base_row(windows, corners[g], bottom, trunk_index, floor_index, kp, rgb.shape[0])
-        out.append(TrunkDetection(stamp_ns=stamp_ns, u_px=u, v_base_px=v_base, score=float(scores[g].max()), cls="trunk"))
+        out.append(TrunkDetection(stamp_ns=stamp_ns, u_px=u, v_base_px=v_base, score=score, cls="trunk"))
     return out
 
 
@@ -251,12 +367,21 @@ def _refine_axis(gray: NDArray[np.uint8], u: float, top: int, bottom: int, width
     return c0 + 0.5 * (left + best_j) + 1.0
 
 
-def _base_row(windows: WindowResult, corners: NDArray[np.int64], bottom: int, trunk_index: int, floor_index: int | None,
-              kp: KeypointSettings, height: int) -> float | None:
+def _base_row(
+    windows: WindowResult,
+    corners: NDArray[np.int64],
+    bottom: int,
+    trunk_index: int,
+    floor_index: int | None,
+    kp: KeypointSettings,
+    height: int,
+) -> float | None:
     if bottom >= height:
         return None
     lowest = corners[np.argmax(corners[:, 0])]
-    below = (np.abs(windows.corners_rc[:, 1] - lowest[1]) <= kp.spacing_px // 2) & (windows.corners_rc[:, 0] > lowest[0])
+    below = (np.abs(windows.corners_rc[:, 1] - lowest[1]) <= kp.spacing_px // 2) & (
+        windows.corners_rc[:, 0] > lowest[0]
+    )
     if not np.any(below):
         return float(bottom) if floor_index is None else None
     nearest = np.argmin(np.where(below, windows.corners_rc[:, 0], np.iinfo(np.int64).max))

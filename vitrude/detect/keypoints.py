@@ -77,7 +77,9 @@ def lattice_keypoints(gray: NDArray[np.uint8], settings: KeypointSettings = Keyp
     return windows_at(centres, (h, w), settings)
 
 
-def windows_at(centres_rc: NDArray[np.int64], shape_hw: tuple[int, int], settings: KeypointSettings = KeypointSettings()) -> NDArray[np.int64]:
+def windows_at(
+    centres_rc: NDArray[np.int64], shape_hw: tuple[int, int], settings: KeypointSettings = KeypointSettings()
+) -> NDArray[np.int64]:
     """Top-left corners of windows centred on ``centres_rc``, shifted inside the image, unique."""
     h, w = shape_hw
     wh, ww = settings.window_height_px, settings.window_width_px

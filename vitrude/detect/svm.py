@@ -72,7 +72,9 @@ class SvmModel:
     def scale(self, features: NDArray, dtype=np.float64) -> NDArray:
         """svm-scale: map each feature to [-1, 1] with the training set's min and max."""
         x = np.asarray(features, dtype=dtype)
-        return (x - self.feature_min.astype(dtype)) * self.feature_scale.astype(dtype) - dtype(1.0) * (self.feature_scale > 0).astype(dtype)
+        return (x - self.feature_min.astype(dtype)) * self.feature_scale.astype(dtype) - dtype(1.0) * (
+            self.feature_scale > 0
+        ).astype(dtype)
 
     def decision_ovo(self, features: NDArray, dtype=np.float64) -> NDArray:
         """(N, P) one-vs-one decision values; positive favours the first class of the pair."""
@@ -136,7 +138,9 @@ def fit_scaling(features: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDA
     return lo, scale
 
 
-def train_svm(features: NDArray, labels: NDArray[np.int64], n_classes: int, settings: SvmSettings) -> tuple[SvmModel, object]:
+def train_svm(
+    features: NDArray, labels: NDArray[np.int64], n_classes: int, settings: SvmSettings
+) -> tuple[SvmModel, object]:
     """Fit an SVC; returns our model and the scikit-learn estimator (for cross-checks only)."""
     from sklearn.svm import SVC
 
@@ -149,8 +153,13 @@ def train_svm(features: NDArray, labels: NDArray[np.int64], n_classes: int, sett
     xs = (x - lo) * scale - (scale > 0)
     gamma = settings.gamma if settings.gamma is not None else 1.0 / x.shape[1]
     svc = SVC(
-        kernel=settings.kernel, C=settings.C, gamma=gamma, coef0=settings.coef0, degree=settings.degree,
-        decision_function_shape="ovo", cache_size=1000,
+        kernel=settings.kernel,
+        C=settings.C,
+        gamma=gamma,
+        coef0=settings.coef0,
+        degree=settings.degree,
+        decision_function_shape="ovo",
+        cache_size=1000,
     )
     svc.fit(xs, y)
     return model_from_svc(svc, settings, gamma, n_classes, lo, scale), svc
@@ -171,8 +180,22 @@ def model_from_svc(svc, settings: SvmSettings, gamma: float, n_classes: int, lo,
         coef[sj, p] = dual[i, sj]
     # scikit-learn stores -rho as intercept_; for two classes it flips the sign of its public
     # attributes and decision_function so that positive means classes_[1]. Undo that.
-    intercept = np.asarray(svc._intercept_, dtype=np.float64) if hasattr(svc, "_intercept_") else np.asarray(svc.intercept_, dtype=np.float64)
+    intercept = (
+        np.asarray(svc._intercept_, dtype=np.float64)
+        if hasattr(svc, "_intercept_")
+        else np.asarray(svc.intercept_, dtype=np.float64)
+    )
     if n_classes == 2 and hasattr(svc, "_dual_coef_"):
         coef[:, 0] = np.asarray(svc._dual_coef_, dtype=np.float64)[0]
     linear_w = coef.T @ sv if settings.kernel == "linear" else None
-    return SvmModel(settings, float(gamma), n_classes, np.asarray(lo, np.float64), np.asarray(scale, np.float64), sv, coef, intercept, linear_w)
+    return SvmModel(
+        settings,
+        float(gamma),
+        n_classes,
+        np.asarray(lo, np.float64),
+        np.asarray(scale, np.float64),
+        sv,
+        coef,
+        intercept,
+        linear_w,
+    )

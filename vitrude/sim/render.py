@@ -105,7 +105,13 @@ class Renderer:
         self.ray_sec = np.sqrt(1 + self.ray_m**2)
         grid = rays_base.reshape(k.height_px, k.width_px, 3)[2::4, 2::4]
         grid_hl = np.hypot(grid[..., 0], grid[..., 1]) + np.float32(1e-9)
-        self._sky_grid = {"bx": grid[..., 0] / grid_hl, "by": grid[..., 1] / grid_hl, "hl": grid_hl, "dz": grid[..., 2], "shape": grid.shape[:2]}
+        self._sky_grid = {
+            "bx": grid[..., 0] / grid_hl,
+            "by": grid[..., 1] / grid_hl,
+            "hl": grid_hl,
+            "dz": grid[..., 2],
+            "shape": grid.shape[:2],
+        }
         self.tex: TextureSet = build_textures(camera.profile, render.cloud_cover, rng)
         self.sun = sun_direction(render.time_of_day_h)
         self.sun_strength = 0.35 + 0.65 * min(1.0, self.sun[2] / 0.5)
@@ -143,7 +149,9 @@ class Renderer:
         tangent = np.column_stack([np.ones(len(pl)), slope])
         self._row_tangent = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
         bark = np.mean([t.mean(axis=(0, 1)) for t in self.tex.bark], axis=0)
-        self._arm_colour = tuple(float(v) for v in bark * 0.75 * (self.ambient + 0.25 * self.sun_strength) * self.light_tint)
+        self._arm_colour = tuple(
+            float(v) for v in bark * 0.75 * (self.ambient + 0.25 * self.sun_strength) * self.light_tint
+        )
 
     def _prepare_canopy(self) -> None:
         """Canopy segments, and blocks of up to _CANOPY_BLOCK consecutive segments of a row that
@@ -257,7 +265,7 @@ class Renderer:
                 pieces.append([lo, hi, k * h, lo, 0.0])
                 outside.append(not 0 <= k < cfg.n_terraces)
             pieces.append([hi, hi + b, k * h, hi, h / b])
-            outside.append(not 0 <= k < cfg.n_terraces - 1)
+            outside.append(not 0 <= k < cfg.n_terraces)  # the top terrace has its bank too
         top_c = (j0 + 2) * p + p / 2 + b / 2
         pieces.append([top_c, 1e6, (j0 + 3) * h, top_c, 0.8 * h / p])  # the hill above
         outside.append(True)

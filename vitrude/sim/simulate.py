@@ -232,7 +232,9 @@ def write_simulation(
         (staging / "truth").mkdir()
         if labels:
             (staging / "truth" / "labels").mkdir()
-        n_frames = _write_bag_and_visibility(sim, bag, staging / "truth" / "visible.csv", fmt, workers, on_frame, labels)
+        n_frames = _write_bag_and_visibility(
+            sim, bag, staging / "truth" / "visible.csv", fmt, workers, on_frame, labels
+        )
         _write_truth_files(sim, staging / "truth")
         (staging / "scene.yaml").write_text(_scene_yaml(sim.scene), encoding="utf-8")
         for path in existing:

@@ -115,7 +115,9 @@ class World:
         """dz/dc of the headland ramps, which join the alley centres of consecutive terraces."""
         return self.config.bank_height_m / self.config.terrace_pitch_m
 
-    def surface_height_m(self, x_m: NDArray[np.float64] | float, y_m: NDArray[np.float64] | float) -> NDArray[np.float64]:
+    def surface_height_m(
+        self, x_m: NDArray[np.float64] | float, y_m: NDArray[np.float64] | float
+    ) -> NDArray[np.float64]:
         """Ground height (m) at map points: terraces between the row ends, ramps in the headlands.
         Both agree on every alley centre line, so a robot leaving an alley climbs smoothly."""
         x = np.asarray(x_m, dtype=np.float64)

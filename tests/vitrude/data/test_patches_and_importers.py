@@ -26,8 +26,14 @@ def test_dataset_round_trip_and_errors(small_dataset, tmp_path):
 
 
 def test_a_source_in_two_splits_is_refused(small_dataset):
-    bad = PatchDataset("bad", small_dataset.classes, small_dataset.patches[:2], small_dataset.labels[:2],
-                       np.array(["img1", "img1"]), np.array(["train", "test"]))
+    bad = PatchDataset(
+        "bad",
+        small_dataset.classes,
+        small_dataset.patches[:2],
+        small_dataset.labels[:2],
+        np.array(["img1", "img1"]),
+        np.array(["train", "test"]),
+    )
     with pytest.raises(DatasetError, match="in both"):
         bad.check_sources_disjoint()
 
@@ -72,7 +78,9 @@ def test_import_class_folders_and_yolo(tmp_path):
     for cls in ("trunk", "others"):
         (tmp_path / "folders" / cls).mkdir(parents=True)
         for i in range(6):
-            cv2.imwrite(str(tmp_path / "folders" / cls / f"{cls}{i}.png"), rng.integers(0, 255, (90, 28, 3), dtype=np.uint8))
+            cv2.imwrite(
+                str(tmp_path / "folders" / cls / f"{cls}{i}.png"), rng.integers(0, 255, (90, 28, 3), dtype=np.uint8)
+            )
     folders = import_dataset("folders", tmp_path / "folders")
     assert len(folders) == 12 and set(folders.labels.tolist()) == {0, 1}
     yolo = tmp_path / "yolo"

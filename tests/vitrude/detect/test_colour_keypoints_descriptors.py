@@ -92,7 +92,7 @@ def test_patch_descriptors_equal_frame_windows():
     for name in ("by-colour", "plus-colour"):
         s = DescriptorSettings(name=name)
         frame = window_descriptors(code_maps(rgb, s), corners, (100, 30), s)
-        patches = np.stack([cut_patch(rgb, int(t), int(l)) for t, l in corners])
+        patches = np.stack([cut_patch(rgb, int(top), int(left)) for top, left in corners])
         assert np.allclose(patch_descriptors(patches, 2, s), frame)
 
 

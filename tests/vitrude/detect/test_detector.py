@@ -13,7 +13,9 @@ from vitrude.detect.svm import SvmSettings
 def trained(small_dataset):
     train = small_dataset.subset("train")
     settings = DetectorSettings(descriptor=DescriptorSettings(name="plus-colour"), svm=SvmSettings("linear"))
-    return TrunkDetector.fit(train.patches, train.labels, train.classes, train.margin_px, settings, {"dataset": "tiny_4"})
+    return TrunkDetector.fit(
+        train.patches, train.labels, train.classes, train.margin_px, settings, {"dataset": "tiny_4"}
+    )
 
 
 def test_small_dataset_is_balanced_and_split_by_source(small_dataset):
@@ -25,7 +27,9 @@ def test_small_dataset_is_balanced_and_split_by_source(small_dataset):
 
 def test_detector_classifies_held_out_patches(trained, small_dataset):
     test = small_dataset.subset("test")
-    predicted, score = trained.predict_features(patch_descriptors(test.patches, test.margin_px, trained.settings.descriptor))
+    predicted, score = trained.predict_features(
+        patch_descriptors(test.patches, test.margin_px, trained.settings.descriptor)
+    )
     accuracy = np.mean(predicted == test.labels)
     from vitrude.detect.baseline import mean_colour_baseline
 

@@ -73,6 +73,8 @@ def test_float32_path_is_exact_enough_for_poly_coef0_100():
     p32, d32 = model.predict(x, np.float32)
     assert np.array_equal(p32, p64)
     assert np.abs(d32 - d64).max() < 1e-3 * max(1.0, np.abs(d64).max())
-    naive = (model.gamma * (model.scale(x).astype(np.float32) @ model.support_vectors.T.astype(np.float32)) + np.float32(100)) ** 3
+    naive = (
+        model.gamma * (model.scale(x).astype(np.float32) @ model.support_vectors.T.astype(np.float32)) + np.float32(100)
+    ) ** 3
     exact = (model.gamma * (model.scale(x) @ model.support_vectors.T) + 100.0) ** 3
     assert np.abs(naive - exact).max() > 1e-2  # the naive float32 kernel really is off
