@@ -162,7 +162,13 @@ def _frame_candidates(
         for row in visible:
             for side in (-1, 1):
                 top = int(rng.integers(0, h - WINDOW_HEIGHT_PX + 1))
-                left = int(np.clip(row["u_px"] + side * rng.uniform(0.5, 1.0) * WINDOW_WIDTH_PX - WINDOW_WIDTH_PX / 2, 0, w - WINDOW_WIDTH_PX))
+                left = int(
+                    np.clip(
+                        row["u_px"] + side * rng.uniform(0.5, 1.0) * WINDOW_WIDTH_PX - WINDOW_WIDTH_PX / 2,
+                        0,
+                        w - WINDOW_WIDTH_PX,
+                    )
+                )
                 corners.append((top, left))
     for top, left in corners:
         cls = _window_class(labels, int(top), int(left), four, hard)

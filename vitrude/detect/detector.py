@@ -44,6 +44,7 @@ class GroupingSettings:
     column_gap_px: int = 20  # windows whose centres are closer than this in u belong together
     refine_axis: bool = True  # re-centre each trunk by a fine horizontal scan of the classifier
     scan_step_px: int = 3  # the fine scan's step; it covers +- half a window width
+    merge_px: float = 6.0  # instances closer than this after refinement are one trunk
 
 
 @dataclass(frozen=True)
@@ -324,7 +325,7 @@ def group_trunk_windows(
             groups[-1].append(int(idx))
         else:
             groups.append([int(idx)])
-    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if (settings.grouping.refine_axis and scan is None) else None
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if settings.grouping.refine_axis else None
     floor_index = classes.index("floor") if "floor" in classes else None
     scanned = scan([corners[g] for g in groups]) if scan is not None else [None] * len(groups)
     out = []
@@ -338,11 +339,21 @@ def group_trunk_windows(
         bottom = int(corners[g, 0].max()) + kp.window_height_px
         if refined is not None:
             u, score = refined
-        elif gray is not None:
-            u = _refine_axis(gray, u, top, bottom, kp.window_width_px)
+        if gray is not None:
+            u = _refine_axis(gray, u, top, bottom, kp.window_width_px // 2)
         v_base = _base_row(windows, corners[g], bottom, trunk_index, floor_index, kp, rgb.shape[0])
         out.append(TrunkDetection(stamp_ns=stamp_ns, u_px=u, v_base_px=v_base, score=score, cls="trunk"))
-    return out
+    return _suppress_duplicates(out, settings.grouping.merge_px)
+
+
+def _suppress_duplicates(detections: list[TrunkDetection], merge_px: float) -> list[TrunkDetection]:
+    """Neighbouring lattice columns often refine onto the same trunk: keep the strongest of
+    the instances closer than ``merge_px`` to each other; left to right."""
+    kept: list[TrunkDetection] = []
+    for d in sorted(detections, key=lambda d: -d.score):
+        if all(abs(d.u_px - k.u_px) >= merge_px for k in kept):
+            kept.append(d)
+    return sorted(kept, key=lambda d: d.u_px)
 
 
 def _refine_axis(gray: NDArray[np.uint8], u: float, top: int, bottom: int, width: int) -> float:
