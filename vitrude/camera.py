@@ -162,3 +162,64 @@ def bearing_from_pixel(
     y = (np.asarray(v_px, dtype=np.float64) - k.cy_px) / k.fy_px
     rays = np.stack([x, y, np.ones_like(x)], axis=-1) @ camera.mount.rotation_base_optical.T
     return np.arctan2(rays[..., 1], rays[..., 0])
+
+
+def ground_point_from_pixel(u_px: float, v_px: float, camera: Camera) -> NDArray[np.float64] | None:
+    """Where the ray through pixel (u, v) meets flat ground (z = 0 of base_link): (x, y) metres
+    in base_link, or None when the ray does not go down (at or above the horizon)."""
+    k = camera.intrinsics
+    ray = camera.mount.rotation_base_optical @ np.array([(u_px - k.cx_px) / k.fx_px, (v_px - k.cy_px) / k.fy_px, 1.0])
+    if ray[2] >= -1e-9:
+        return None
+    origin = camera.mount.translation_base_m
+    t = -origin[2] / ray[2]
+    point = origin + t * ray
+    return point[:2]
+
+
+def bearing_observation(
+    detection,
+    camera: Camera,
+    sigma_u_px: float = 3.0,
+    sigma_v_px: float = 6.0,
+    ground_slope_rad: float = 0.05,
+):
+    """A :class:`BearingObservation` from a :class:`TrunkDetection`.
+
+    Bearing (base frame, CCW+): with a range, the direction from the base_link origin to the
+    trunk's ground point; without one, of the vertical plane through the trunk's column seen
+    from the camera centre (the mount offset then adds an error of about offset / distance).
+    sigma_rad = sigma_u / fx.
+
+    Range: when the base row is seen and its ray meets the ground ahead, the distance from the
+    base_link origin to that ground point, assuming the ground is locally flat. Its sigma
+    combines the base-row uncertainty ``sigma_v_px`` (propagated through the ray) with a local
+    ground slope of ``ground_slope_rad`` (terraces are flat, but not perfectly): honest, and it
+    grows quickly with distance.
+    """
+    from vitrude.records import BearingObservation
+
+    k = camera.intrinsics
+    v_ref = detection.v_base_px if detection.v_base_px is not None else k.cy_px
+    sigma_rad = sigma_u_px / k.fx_px
+    ground = ground_point_from_pixel(detection.u_px, v_ref, camera) if detection.v_base_px is not None else None
+    if ground is None:
+        bearing = float(bearing_from_pixel(detection.u_px, v_ref, camera))
+        return BearingObservation(detection.stamp_ns, bearing, sigma_rad, None, None, float(detection.score))
+    range_m = float(np.hypot(*ground))
+    bearing = float(np.arctan2(ground[1], ground[0]))
+    # range sensitivity to the base row, by central difference
+    up = ground_point_from_pixel(detection.u_px, v_ref - 1.0, camera)
+    down = ground_point_from_pixel(detection.u_px, v_ref + 1.0, camera)
+    if up is None or down is None:
+        dr_dv = range_m  # at the horizon: the range is unbounded
+    else:
+        dr_dv = abs(float(np.hypot(*up)) - float(np.hypot(*down))) / 2.0
+    height = camera.mount.z_m
+    # a slope s tilts the ground: at distance r the ground is r*s higher or lower, which moves
+    # the intersection by about r * (r * s / h)
+    slope_term = range_m * range_m * np.tan(ground_slope_rad) / height
+    range_sigma = float(np.hypot(dr_dv * sigma_v_px, slope_term))
+    return BearingObservation(
+        detection.stamp_ns, bearing, sigma_rad, range_m, max(range_sigma, 1e-3), float(detection.score)
+    )

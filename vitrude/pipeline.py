@@ -1,8 +1,10 @@
 """Where the detector, the bags and (later) slam meet: bag or images in, results folder out.
 
 ``detect_to_folder`` runs a trained detector over a bag, an image or a folder of images and
-writes ``detections.csv`` (one row per trunk instance) and annotated images like the paper's
-Fig. 7 (red: sky windows, green: trunk windows, blue: floor windows; yellow lines: trunk axes).
+writes ``detections.csv`` (one row per trunk instance; for a bag with CameraInfo and a
+/tf_static mount also its bearing in base_link and, when its base is seen, a flat-ground range
+with their sigmas) and annotated images like the paper's Fig. 7 (red: sky windows, green:
+trunk windows, blue: floor windows; yellow lines: trunk axes).
 """
 
 from __future__ import annotations
@@ -20,6 +22,10 @@ from numpy.typing import NDArray
 from vitrude.errors import ImageDecodeError, VitrudeError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+# spread of the window-based base row against the truth on the simulated default run (px)
+BASE_ROW_SIGMA_PX = 17.0
+# spread of the detected trunk column as a bearing on the same run: 0.53 deg at fx = 500 px
+BEARING_SIGMA_PX = 5.0
 
 
 def _images_of(source: Path) -> list[Path]:
@@ -34,6 +40,21 @@ def _is_bag(source: Path) -> bool:
     if source.is_file():
         return source.suffix in (".bag", ".mcap", ".db3")
     return bag_storage_kind(source) == "ros2-folder" and (source / "metadata.yaml").exists()
+
+
+def camera_of_bag(source: Path, image_topic: str | None):
+    """The camera (intrinsics from CameraInfo, mount from /tf_static) of a bag, or None."""
+    from vitrude.bags import BagReader, TopicChoice
+    from vitrude.camera import Camera
+
+    if not _is_bag(source):
+        return None
+    with BagReader(source, TopicChoice(image=image_topic)) as reader:
+        intrinsics = reader.camera_intrinsics()
+        mount = reader.camera_mount()
+    if intrinsics is None or mount is None:
+        return None
+    return Camera(intrinsics, mount)
 
 
 def _iter_source(source: Path, image_topic: str | None) -> Iterator[tuple[str, int, NDArray[np.uint8]]]:
@@ -62,6 +83,17 @@ def _visible_by_stamp(truth_dir: Path) -> dict[int, Any]:
     return {int(s): visible[stamps == s] for s in np.unique(stamps)}
 
 
+def _bearing_columns(detection, camera) -> list[str]:
+    """bearing_rad, sigma_rad, range_m, range_sigma_m of a detection ('' when unknown)."""
+    if camera is None:
+        return ["", "", "", ""]
+    from vitrude.camera import bearing_observation
+
+    obs = bearing_observation(detection, camera, sigma_u_px=BEARING_SIGMA_PX, sigma_v_px=BASE_ROW_SIGMA_PX)
+    rng = ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
+    return [f"{obs.bearing_rad:.5f}", f"{obs.sigma_rad:.5f}", *rng]
+
+
 def detect_to_folder(
     source: Path,
     model: Path,
@@ -81,6 +113,7 @@ def detect_to_folder(
     if not source.exists():
         raise VitrudeError(f"{source}: no such bag, image or folder")
     detector = TrunkDetector.load(model)
+    camera = camera_of_bag(source, image_topic)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "detections.csv"
     tmp = csv_path.with_name(".detections.csv.partial")
@@ -94,7 +127,19 @@ def detect_to_folder(
     try:
         with tmp.open("w", newline="", encoding="utf-8") as fh:
             writer = csv.writer(fh)
-            writer.writerow(["source", "stamp_ns", "u_px", "v_base_px", "score"])
+            writer.writerow(
+                [
+                    "source",
+                    "stamp_ns",
+                    "u_px",
+                    "v_base_px",
+                    "score",
+                    "bearing_rad",
+                    "sigma_rad",
+                    "range_m",
+                    "range_sigma_m",
+                ]
+            )
             for name, stamp, rgb in _iter_source(source, image_topic):
                 found, windows = detector.detect_with_windows(rgb, stamp)
                 if truth is not None and scores is not None:
@@ -116,6 +161,7 @@ def detect_to_folder(
                             f"{d.u_px:.1f}",
                             "" if d.v_base_px is None else f"{d.v_base_px:.1f}",
                             f"{d.score:.4f}",
+                            *_bearing_columns(d, camera),
                         ]
                     )
                 if not bag or (annotate_every and n_images % annotate_every == 0):

@@ -381,14 +381,17 @@ def _refine_axis(gray: NDArray[np.uint8], u: float, top: int, bottom: int, width
 def _base_row(
     windows: WindowResult,
     corners: NDArray[np.int64],
-    bottom: int,
+    lowest_bottom: int,
     trunk_index: int,
     floor_index: int | None,
     kp: KeypointSettings,
     height: int,
 ) -> float | None:
-    if bottom >= height:
+    if lowest_bottom >= height:
         return None
+    # the base lies about mid-way down the lowest trunk window (measured on the default run:
+    # its bottom is 51 px below the true base, robust spread 17 px)
+    bottom = lowest_bottom - kp.window_height_px // 2
     lowest = corners[np.argmax(corners[:, 0])]
     below = (np.abs(windows.corners_rc[:, 1] - lowest[1]) <= kp.spacing_px // 2) & (
         windows.corners_rc[:, 0] > lowest[0]

@@ -1,0 +1,45 @@
+import math
+
+import numpy as np
+import pytest
+
+from vitrude.camera import Camera, CameraIntrinsics, CameraMount, bearing_observation, project_optical
+from vitrude.records import TrunkDetection
+
+CAMERA = Camera(CameraIntrinsics(), CameraMount(x_m=0.2, y_m=0.05, z_m=0.6, yaw_deg=15.0, pitch_deg=8.0))
+
+
+def _detection_of(trunk_xy, with_base=True):
+    m = CAMERA.mount
+    base = np.array([[trunk_xy[0], trunk_xy[1], 0.0]]) - m.translation_base_m
+    u, v = project_optical(base @ m.rotation_base_optical, CAMERA.intrinsics)[0]
+    return TrunkDetection(stamp_ns=7, u_px=float(u), v_base_px=float(v) if with_base else None, score=1.0)
+
+
+@pytest.mark.parametrize("trunk_xy", [(2.0, 1.1), (4.0, -0.9), (1.5, 0.6), (8.0, 2.5)])
+def test_noise_free_detection_gives_true_bearing_and_range(trunk_xy):
+    obs = bearing_observation(_detection_of(trunk_xy), CAMERA)
+    assert obs.bearing_rad == pytest.approx(math.atan2(trunk_xy[1], trunk_xy[0]), abs=1e-9)
+    assert obs.range_m == pytest.approx(math.hypot(*trunk_xy), abs=1e-9)
+    assert obs.sigma_rad == pytest.approx(3.0 / 500.0)
+
+
+def test_range_sigma_grows_with_distance():
+    sigmas = [bearing_observation(_detection_of((d, 0.8)), CAMERA).range_sigma_m for d in (1.5, 3.0, 6.0, 12.0)]
+    assert all(a < b for a, b in zip(sigmas, sigmas[1:], strict=False))
+    # a camera 0.6 m up: a 3 degree ground slope alone moves a base point 1.7 m away by ~0.24 m
+    assert 0.15 < sigmas[0] < 0.3 and sigmas[-1] > 5.0
+    flat = bearing_observation(_detection_of((1.5, 0.8)), CAMERA, ground_slope_rad=0.0).range_sigma_m
+    assert 0.01 < flat < 0.1  # the base-row term only: 6 px at ~250 px/m
+
+
+def test_without_base_row_only_a_bearing():
+    obs = bearing_observation(_detection_of((3.0, 1.0), with_base=False), CAMERA)
+    assert obs.range_m is None and obs.range_sigma_m is None
+    # seen from the camera centre: off by about the mount offset over the distance
+    assert abs(obs.bearing_rad - math.atan2(1.0, 3.0)) < 0.08
+
+
+def test_base_row_above_the_horizon_gives_no_range():
+    det = TrunkDetection(stamp_ns=1, u_px=320.0, v_base_px=10.0, score=1.0)
+    assert bearing_observation(det, CAMERA).range_m is None
