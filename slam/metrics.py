@@ -1,0 +1,206 @@
+"""Trajectory and map scores in plain numpy (scipy for the assignment).
+
+- ATE: absolute trajectory error of positions after associating stamps and, optionally, the
+  SE(2) alignment (rotation + translation, no scale) that minimises it (Umeyama in 2-D).
+- RPE per travelled distance: the relative pose error over segments of ``delta_m`` of path,
+  pairs chosen as evo does (``filter_pairs_by_path``, consecutive segments).
+- Map scores: one-to-one matching of estimated to true trunks within a radius; precision,
+  recall, RMSE of the matched, and NEES (mean squared Mahalanobis error; 2 when covariances
+  are honest for 2-D positions).
+
+Cross-checked against evo in the tests (evo is GPL: tests only, never imported here).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam.errors import RecordError
+from slam.types import Trajectory2D, TrunkMap
+
+
+@dataclass(frozen=True)
+class Alignment2D:
+    """x_ref = R(yaw) x_est + t."""
+
+    yaw_rad: float
+    t_m: NDArray[np.float64]
+
+    def apply_xy(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        return xy @ np.array([[c, s], [-s, c]]) + self.t_m
+
+    def apply_poses(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = poses.copy()
+        out[:, :2] = self.apply_xy(poses[:, :2])
+        out[:, 2] = np.angle(np.exp(1j * (poses[:, 2] + self.yaw_rad)))
+        return out
+
+
+IDENTITY = Alignment2D(0.0, np.zeros(2))
+
+
+@dataclass(frozen=True)
+class AteResult:
+    rmse_m: float
+    mean_m: float
+    median_m: float
+    max_m: float
+    n_poses: int
+    alignment: Alignment2D
+    errors_m: NDArray[np.float64]
+
+
+def associate(
+    estimate: Trajectory2D, reference: Trajectory2D, max_dt_ns: int = 0
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Indices (i_est, i_ref) of poses with matching stamps (nearest within ``max_dt_ns``)."""
+    ref = reference.stamps_ns
+    j = np.clip(np.searchsorted(ref, estimate.stamps_ns), 0, len(ref) - 1)
+    j_prev = np.clip(j - 1, 0, len(ref) - 1)
+    better_prev = np.abs(ref[j_prev] - estimate.stamps_ns) < np.abs(ref[j] - estimate.stamps_ns)
+    j = np.where(better_prev, j_prev, j)
+    ok = np.abs(ref[j] - estimate.stamps_ns) <= max_dt_ns
+    i = np.nonzero(ok)[0]
+    j = j[ok]
+    # one reference pose per estimate pose and vice versa: keep the first of duplicates
+    _, first = np.unique(j, return_index=True)
+    return i[np.sort(first)], j[np.sort(first)]
+
+
+def umeyama_se2(source_xy: NDArray[np.float64], target_xy: NDArray[np.float64]) -> Alignment2D:
+    """The rotation and translation minimising sum |R s + t - d|^2 (no scale, no reflection)."""
+    if len(source_xy) < 2:
+        raise RecordError("alignment needs at least 2 associated poses")
+    mu_s, mu_t = source_xy.mean(axis=0), target_xy.mean(axis=0)
+    cov = (target_xy - mu_t).T @ (source_xy - mu_s)
+    yaw = math.atan2(cov[1, 0] - cov[0, 1], cov[0, 0] + cov[1, 1])
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s], [s, c]])
+    return Alignment2D(yaw, mu_t - rot @ mu_s)
+
+
+def ate(estimate: Trajectory2D, reference: Trajectory2D, align: bool = True, max_dt_ns: int = 0) -> AteResult:
+    """Absolute trajectory error of positions (metres)."""
+    i, j = associate(estimate, reference, max_dt_ns)
+    if len(i) == 0:
+        raise RecordError("no poses of the estimate have a reference pose at the same stamp")
+    est = estimate.poses_xyyaw[i, :2]
+    ref = reference.poses_xyyaw[j, :2]
+    alignment = umeyama_se2(est, ref) if align else IDENTITY
+    err = np.linalg.norm(alignment.apply_xy(est) - ref, axis=1)
+    return AteResult(
+        float(np.sqrt(np.mean(err**2))),
+        float(err.mean()),
+        float(np.median(err)),
+        float(err.max()),
+        len(err),
+        alignment,
+        err,
+    )
+
+
+def _relative(p: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """p^-1 * q for arrays of poses (N, 3)."""
+    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
+    return np.column_stack([c * dx + s * dy, -s * dx + c * dy, np.angle(np.exp(1j * (q[:, 2] - p[:, 2])))])
+
+
+def pairs_by_path(xy: NDArray[np.float64], delta_m: float) -> list[tuple[int, int]]:
+    """Consecutive index pairs (i, j) whose path length from i first reaches ``delta_m``."""
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    cumulative = np.concatenate([[0.0], np.cumsum(steps)])
+    pairs = []
+    i = 0
+    while True:
+        j = int(np.searchsorted(cumulative, cumulative[i] + delta_m, side="left"))
+        if j >= len(xy):
+            break
+        pairs.append((i, j))
+        i = j
+    return pairs
+
+
+@dataclass(frozen=True)
+class RpeResult:
+    delta_m: float
+    trans_rmse_m: float
+    trans_rmse_pct: float
+    rot_rmse_deg: float
+    n_pairs: int
+
+
+def rpe_per_distance(
+    estimate: Trajectory2D, reference: Trajectory2D, delta_m: float = 10.0, max_dt_ns: int = 0
+) -> RpeResult:
+    """Relative pose error over segments of ``delta_m`` metres of the reference path."""
+    i, j = associate(estimate, reference, max_dt_ns)
+    est, ref = estimate.poses_xyyaw[i], reference.poses_xyyaw[j]
+    pairs = pairs_by_path(ref[:, :2], delta_m)
+    if not pairs:
+        raise RecordError(f"the reference path is shorter than delta_m = {delta_m} m")
+    a, b = np.array(pairs).T
+    rel_ref = _relative(ref[a], ref[b])
+    rel_est = _relative(est[a], est[b])
+    err = _relative(rel_ref, rel_est)
+    trans = np.hypot(err[:, 0], err[:, 1])
+    rmse = float(np.sqrt(np.mean(trans**2)))
+    return RpeResult(
+        delta_m, rmse, 100.0 * rmse / delta_m, float(np.degrees(np.sqrt(np.mean(err[:, 2] ** 2)))), len(pairs)
+    )
+
+
+@dataclass(frozen=True)
+class MapScores:
+    precision: float
+    recall: float
+    rmse_m: float
+    nees: float
+    n_estimated: int
+    n_truth: int
+    n_matched: int
+    matches: NDArray[np.int64]  # (K, 2) rows (estimated index, truth index)
+
+
+def map_scores(
+    estimated: TrunkMap, truth_xy_m: NDArray[np.float64], radius_m: float = 0.5, alignment: Alignment2D = IDENTITY
+) -> MapScores:
+    """One-to-one matching (Hungarian on distance) of estimated to true trunks within a radius."""
+    from scipy.optimize import linear_sum_assignment
+
+    truth = np.asarray(truth_xy_m, np.float64).reshape(-1, 2)
+    est = alignment.apply_xy(estimated.positions_xy_m) if len(estimated) else np.zeros((0, 2))
+    if len(est) == 0 or len(truth) == 0:
+        return MapScores(
+            float("nan"), 0.0, float("nan"), float("nan"), len(est), len(truth), 0, np.zeros((0, 2), np.int64)
+        )
+    dist = np.linalg.norm(est[:, None, :] - truth[None, :, :], axis=2)
+    cost = np.where(dist <= radius_m, dist, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    ok = dist[rows, cols] <= radius_m
+    rows, cols = rows[ok], cols[ok]
+    d = est[rows] - truth[cols]
+    rmse = float(np.sqrt(np.mean(np.sum(d**2, axis=1)))) if len(rows) else float("nan")
+    c, s = math.cos(alignment.yaw_rad), math.sin(alignment.yaw_rad)
+    rot = np.array([[c, -s], [s, c]])
+    nees_terms = []
+    for k, r in enumerate(rows):
+        cov = rot @ estimated.covariances[r] @ rot.T
+        if np.all(np.isfinite(cov)) and np.linalg.det(cov) > 0:
+            nees_terms.append(float(d[k] @ np.linalg.solve(cov, d[k])))
+    n = len(rows)
+    return MapScores(
+        n / len(est),
+        n / len(truth),
+        rmse,
+        float(np.mean(nees_terms)) if nees_terms else float("nan"),
+        len(est),
+        len(truth),
+        n,
+        np.column_stack([rows, cols]).astype(np.int64),
+    )

@@ -1,0 +1,97 @@
+"""slam.metrics against known answers and against evo (GPL, used in tests only)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from slam.io import write_tum
+from slam.metrics import ate, map_scores, pairs_by_path, rpe_per_distance, umeyama_se2
+from slam.types import Trajectory2D, TrunkMap
+
+
+def _loop(n=600, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 2 * np.pi, n)
+    ref = np.column_stack([20 * np.cos(t), 8 * np.sin(t), t + np.pi / 2])
+    est = ref.copy()
+    est[:, :2] += np.cumsum(rng.normal(0, 0.02, (n, 2)), axis=0)
+    est[:, 2] += np.cumsum(rng.normal(0, 0.002, n))
+    stamps = 1_700_000_000_000_000_000 + np.arange(n, dtype=np.int64) * 50_000_000
+    return Trajectory2D(stamps, est), Trajectory2D(stamps, ref)
+
+
+def _transform(traj, yaw, t):
+    c, s = math.cos(yaw), math.sin(yaw)
+    p = traj.poses_xyyaw.copy()
+    p[:, :2] = p[:, :2] @ np.array([[c, s], [-s, c]]) + t
+    p[:, 2] += yaw
+    return Trajectory2D(traj.stamps_ns, p)
+
+
+def test_alignment_recovers_a_rigid_transform_exactly():
+    _est, ref = _loop()
+    moved = _transform(ref, 0.7, np.array([3.0, -5.0]))
+    result = ate(moved, ref, align=True)
+    assert result.rmse_m < 1e-9
+    assert ate(moved, ref, align=False).rmse_m > 3.0
+    a = umeyama_se2(moved.poses_xyyaw[:, :2], ref.poses_xyyaw[:, :2])
+    assert a.yaw_rad == pytest.approx(-0.7)
+
+
+def test_ate_matches_evo(tmp_path):
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    est, ref = _loop()
+    est = _transform(est, 0.3, np.array([1.0, 2.0]))
+    write_tum(tmp_path / "est.tum", est)
+    write_tum(tmp_path / "ref.tum", ref)
+    e = file_interface.read_tum_trajectory_file(str(tmp_path / "est.tum"))
+    r = file_interface.read_tum_trajectory_file(str(tmp_path / "ref.tum"))
+    r, e = sync.associate_trajectories(r, e)
+    e.align(r, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((r, e))
+    ours = ate(est, ref, align=True)
+    assert ours.rmse_m == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-6)
+    assert ours.max_m == pytest.approx(ape.get_statistic(metrics.StatisticsType.max), rel=1e-6)
+
+
+def test_rpe_matches_evo(tmp_path):
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    est, ref = _loop()
+    write_tum(tmp_path / "est.tum", est)
+    write_tum(tmp_path / "ref.tum", ref)
+    e = file_interface.read_tum_trajectory_file(str(tmp_path / "est.tum"))
+    r = file_interface.read_tum_trajectory_file(str(tmp_path / "ref.tum"))
+    r, e = sync.associate_trajectories(r, e)
+    # our segments follow the reference path; evo picks them on the estimate unless told
+    rpe = metrics.RPE(
+        metrics.PoseRelation.translation_part, 10.0, metrics.Unit.meters, all_pairs=False, pairs_from_reference=True
+    )
+    rpe.process_data((r, e))
+    ours = rpe_per_distance(est, ref, delta_m=10.0)
+    assert ours.n_pairs == len(rpe.error)
+    assert ours.trans_rmse_m == pytest.approx(rpe.get_statistic(metrics.StatisticsType.rmse), rel=1e-5)
+
+
+def test_pairs_by_path_on_a_straight_line():
+    xy = np.column_stack([np.arange(0, 31, 1.0), np.zeros(31)])
+    assert pairs_by_path(xy, 10.0) == [(0, 10), (10, 20), (20, 30)]
+
+
+def test_map_scores_known_answer():
+    truth = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
+    est = TrunkMap(
+        np.arange(4),
+        np.array([[0.05, 0.0], [1.0, 0.1], [2.9, 0.0], [10.0, 10.0]]),
+        np.tile(np.eye(2) * 0.01, (4, 1, 1)),
+        np.ones(4, np.int64),
+    )
+    s = map_scores(est, truth, radius_m=0.3)
+    assert (s.n_matched, s.precision, s.recall) == (3, 0.75, 0.75)
+    assert s.rmse_m == pytest.approx(math.sqrt((0.05**2 + 0.1**2 + 0.1**2) / 3))
+    assert s.nees == pytest.approx((0.0025 + 0.01 + 0.01) / 0.01 / 3)
