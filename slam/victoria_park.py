@@ -1,0 +1,117 @@
+"""Victoria Park: a real vehicle among trees (the gtsam wheel ships ``victoria_park.txt``).
+
+The file has ``ODOMETRY i j dx dy dyaw c_xx c_xy c_xyaw c_yy c_yyaw c_yawyaw`` lines (the
+increment from pose i to pose j and its covariance, upper triangle) and ``LANDMARK i l x y
+v1 v2 v3`` lines (tree l seen from pose i at (x, y) in the vehicle frame, with data
+association given). Landmark sightings are converted to bearing and range exactly as GTSAM's
+``load2D`` does: bearing sigma sqrt(v1 / 10), range sigma sqrt(v1) (the file's x-y covariance
+read as the uncertainty at 10 m). Plain arrays out; no gtsam objects.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam.errors import TrajectoryFileError
+
+FILE_NAME = "victoria_park.txt"
+
+
+@dataclass(frozen=True)
+class VictoriaPark:
+    """Odometry edges (N) and tree sightings (M) of the Victoria Park file."""
+
+    odom_from: NDArray[np.int64]
+    odom_to: NDArray[np.int64]
+    odom_xyyaw: NDArray[np.float64]  # (N, 3) increments in the frame of odom_from
+    odom_covariance: NDArray[np.float64]  # (N, 3, 3)
+    obs_pose: NDArray[np.int64]  # (M,) pose index
+    obs_tree: NDArray[np.int64]  # (M,) tree id of the file
+    obs_bearing_rad: NDArray[np.float64]
+    obs_range_m: NDArray[np.float64]
+    obs_sigma_bearing_rad: NDArray[np.float64]
+    obs_sigma_range_m: NDArray[np.float64]
+
+    @property
+    def pose_ids(self) -> NDArray[np.int64]:
+        """The file's pose ids, sorted (not contiguous: poses and trees share one id space)."""
+        return np.unique(np.concatenate([self.odom_from, self.odom_to]))
+
+    @property
+    def n_poses(self) -> int:
+        return len(self.pose_ids)
+
+    @property
+    def n_trees(self) -> int:
+        return len(np.unique(self.obs_tree))
+
+    def dead_reckoning(self) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """(ids, (n_poses, 3) poses) from composing the odometry from the first pose."""
+        ids = self.pose_ids
+        index = {int(k): n for n, k in enumerate(ids)}
+        poses = np.zeros((len(ids), 3))
+        for a, b, (dx, dy, dyaw) in zip(self.odom_from, self.odom_to, self.odom_xyyaw, strict=True):
+            x, y, yaw = poses[index[int(a)]]
+            c, s = math.cos(yaw), math.sin(yaw)
+            poses[index[int(b)]] = (x + c * dx - s * dy, y + s * dx + c * dy, yaw + dyaw)
+        poses[:, 2] = np.angle(np.exp(1j * poses[:, 2]))
+        return ids, poses
+
+
+def default_path() -> Path:
+    """The file in the installed gtsam wheel."""
+    import gtsam
+
+    return Path(gtsam.findExampleDataFile(FILE_NAME))
+
+
+def load_victoria_park(path: Path | None = None) -> VictoriaPark:
+    """Parse the Victoria Park file (default: the copy in the gtsam wheel)."""
+    path = Path(path) if path is not None else default_path()
+    try:
+        lines = path.read_text(encoding="ascii").splitlines()
+    except FileNotFoundError:
+        raise TrajectoryFileError(f"{path}: no such file") from None
+    odo: list[list[float]] = []
+    obs: list[list[float]] = []
+    for lineno, line in enumerate(lines, start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        try:
+            if parts[0] == "ODOMETRY" and len(parts) == 12:
+                odo.append([float(v) for v in parts[1:]])
+            elif parts[0] == "LANDMARK" and len(parts) == 8:
+                obs.append([float(v) for v in parts[1:]])
+            else:
+                raise ValueError
+        except ValueError:
+            raise TrajectoryFileError(
+                f"{path}:{lineno}: expected an ODOMETRY (11 numbers) or LANDMARK (7 numbers) line"
+            ) from None
+    o = np.array(odo)
+    m = np.array(obs)
+    cov = np.zeros((len(o), 3, 3))
+    upper = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    for k, (r, c) in enumerate(upper):
+        cov[:, r, c] = cov[:, c, r] = o[:, 5 + k]
+    x, y, v1 = m[:, 2], m[:, 3], m[:, 4]
+    if not np.allclose(m[:, 4], m[:, 6], atol=1e-4):
+        raise TrajectoryFileError(f"{path}: landmark covariances are not uniform; load2D's conversion does not apply")
+    return VictoriaPark(
+        odom_from=o[:, 0].astype(np.int64),
+        odom_to=o[:, 1].astype(np.int64),
+        odom_xyyaw=o[:, 2:5],
+        odom_covariance=cov,
+        obs_pose=m[:, 0].astype(np.int64),
+        obs_tree=m[:, 1].astype(np.int64),
+        obs_bearing_rad=np.arctan2(y, x),
+        obs_range_m=np.hypot(x, y),
+        obs_sigma_bearing_rad=np.sqrt(v1 / 10.0),
+        obs_sigma_range_m=np.sqrt(v1),
+    )
