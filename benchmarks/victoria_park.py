@@ -1,0 +1,154 @@
+"""Victoria Park (real: a vehicle among trees; gtsam's victoria_park.txt): slam on real data.
+
+Case (a) only so far: range + bearing with the file's associations, the file's noise models,
+a tight prior on pose 0; LandmarkSlam (iSAM2, one update per pose, then an LM polish) beside a
+bare gtsam iSAM2 loop over the same factors, timed in the same run. Cases (b) bearing-only and
+(c) own data association are not written yet (issue 4).
+
+    python benchmarks/victoria_park.py --out DIR
+writes DIR/summary.json, DIR/a/trajectory.tum (one row per pose, timestamp = the pose's id in
+seconds) and DIR/a/trunks.csv.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import gtsam
+
+from slam.graph import (
+    between_factor,
+    landmark_from_observation,
+    landmark_key,
+    observation_factor,
+    pose_key,
+    prior_factor,
+)
+from slam.io import format_trunk_map_csv, write_tum
+from slam.smoother import LandmarkSlam, SlamSettings
+from slam.types import Trajectory2D, TrunkMap
+from slam.victoria_park import load_victoria_park
+
+KNOWN_OPTIMUM = 2339.22
+
+
+def observations_by_pose(vp) -> dict[int, list[int]]:
+    out: dict[int, list[int]] = {}
+    for k, p in enumerate(vp.obs_pose):
+        out.setdefault(int(p), []).append(k)
+    return out
+
+
+def run_ours(vp) -> tuple[object, float]:
+    t0 = time.perf_counter()
+    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
+    slam.add_first_pose(0)
+    by_pose = observations_by_pose(vp)
+    for b, inc, cov in zip(vp.odom_to, vp.odom_xyyaw, vp.odom_covariance, strict=True):
+        slam.add_odometry(int(b), inc, cov)
+        for k in by_pose.get(int(b), []):
+            slam.add_observation(
+                int(vp.obs_tree[k]),
+                vp.obs_bearing_rad[k],
+                vp.obs_sigma_bearing_rad[k],
+                vp.obs_range_m[k],
+                vp.obs_sigma_range_m[k],
+            )
+        slam.update()
+    est = slam.estimate(polish=True)
+    return est, time.perf_counter() - t0
+
+
+def run_bare(vp) -> tuple[float, float]:
+    """The same factors in a plain gtsam iSAM2 loop, then the same LM polish."""
+    t0 = time.perf_counter()
+    isam = gtsam.ISAM2(gtsam.ISAM2Params())
+    graph = gtsam.NonlinearFactorGraph()
+    new = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    prior = prior_factor(0, (0, 0, 0), (1e-6, 1e-6, 1e-8))
+    new.add(prior)
+    graph.add(prior)
+    values.insert(pose_key(0), gtsam.Pose2())
+    current = gtsam.Pose2()
+    seen: set[int] = set()
+    by_pose = observations_by_pose(vp)
+    for a, b, inc, cov in zip(vp.odom_from, vp.odom_to, vp.odom_xyyaw, vp.odom_covariance, strict=True):
+        f = between_factor(int(a), int(b), inc, cov)
+        new.add(f)
+        graph.add(f)
+        pose = current.compose(f.measured())
+        values.insert(pose_key(int(b)), pose)
+        for k in by_pose.get(int(b), []):
+            j = int(vp.obs_tree[k])
+            g = observation_factor(
+                int(b),
+                j,
+                vp.obs_bearing_rad[k],
+                vp.obs_sigma_bearing_rad[k],
+                vp.obs_range_m[k],
+                vp.obs_sigma_range_m[k],
+                "none",
+                1.0,
+            )
+            new.add(g)
+            graph.add(g)
+            if j not in seen:
+                seen.add(j)
+                xy = landmark_from_observation(
+                    (pose.x(), pose.y(), pose.theta()), vp.obs_bearing_rad[k], vp.obs_range_m[k]
+                )
+                values.insert(landmark_key(j), gtsam.Point2(*xy))
+        isam.update(new, values)
+        new = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        current = isam.calculateEstimatePose2(pose_key(int(b)))
+    result = gtsam.LevenbergMarquardtOptimizer(
+        graph, isam.calculateEstimate(), gtsam.LevenbergMarquardtParams()
+    ).optimize()
+    return float(graph.error(result)), time.perf_counter() - t0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("build/victoria_park"))
+    args = parser.parse_args()
+    vp = load_victoria_park()
+    est, ours_s = run_ours(vp)
+    bare_chi2, bare_s = run_bare(vp)
+    d = est.diagnostics
+    rows = {
+        "a": {
+            "half_chi2_incremental": d.half_chi2_incremental,
+            "half_chi2_final": d.half_chi2_final,
+            "known_optimum": KNOWN_OPTIMUM,
+            "relative_gap": abs(d.half_chi2_final - KNOWN_OPTIMUM) / KNOWN_OPTIMUM,
+            "time_s": ours_s,
+            "bare_gtsam_time_s": bare_s,
+            "bare_gtsam_half_chi2": bare_chi2,
+            "time_ratio": ours_s / bare_s,
+            "n_poses": int(len(est.pose_ids)),
+            "n_trees": int(len(est.landmark_ids)),
+        }
+    }
+    out = args.out / "a"
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / "trajectory.tum", Trajectory2D(est.pose_ids * 1_000_000_000, est.poses_xyyaw))
+    (out / "trunks.csv").write_text(
+        format_trunk_map_csv(TrunkMap(est.landmark_ids, est.landmarks_xy_m, est.landmark_covariances))
+    )
+    (args.out / "summary.json").write_text(json.dumps(rows, indent=2))
+    r = rows["a"]
+    print("| case | 0.5 chi2 after iSAM2 | after LM polish | known optimum | gap | ours s | bare gtsam s | ratio |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print(
+        f"| a (range+bearing, file's ids) | {r['half_chi2_incremental']:.2f} | {r['half_chi2_final']:.2f} | {KNOWN_OPTIMUM} | "
+        f"{100 * r['relative_gap']:.3f} % | {ours_s:.1f} | {bare_s:.1f} | {r['time_ratio']:.2f} |"
+    )
+
+
+if __name__ == "__main__":
+    main()

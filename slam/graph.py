@@ -1,0 +1,90 @@
+"""Keys, noise models and factors of the landmark graph (GTSAM). gtsam objects stay in slam.
+
+Poses are ``X(i)``, trunks ``L(j)``. Noise models are diagonal Gaussians, optionally wrapped in
+a robust kernel (Huber by default for observations; odometry and priors stay Gaussian).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+RobustKernel = Literal["none", "huber", "cauchy"]
+
+
+def pose_key(i: int) -> int:
+    return gtsam.symbol("x", int(i))
+
+
+def landmark_key(j: int) -> int:
+    return gtsam.symbol("l", int(j))
+
+
+def gaussian(sigmas: NDArray[np.float64] | list[float]) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, np.float64))
+
+
+def gaussian_from_covariance(covariance: NDArray[np.float64]) -> gtsam.noiseModel.Base:
+    """A Gaussian from a full covariance; diagonal when the off-diagonal terms are zero."""
+    cov = np.asarray(covariance, np.float64)
+    if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0:
+        return gaussian(np.sqrt(np.diag(cov)))
+    return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+
+def robust(model: gtsam.noiseModel.Base, kernel: RobustKernel, k: float) -> gtsam.noiseModel.Base:
+    """Wrap ``model`` in a robust kernel with threshold ``k`` (in sigmas)."""
+    if kernel == "none":
+        return model
+    estimator = (
+        gtsam.noiseModel.mEstimator.Huber.Create(k)
+        if kernel == "huber"
+        else gtsam.noiseModel.mEstimator.Cauchy.Create(k)
+    )
+    return gtsam.noiseModel.Robust.Create(estimator, model)
+
+
+def pose2(xyyaw: NDArray[np.float64] | tuple[float, float, float]) -> gtsam.Pose2:
+    x, y, yaw = (float(v) for v in xyyaw)
+    return gtsam.Pose2(x, y, yaw)
+
+
+def between_factor(i: int, j: int, increment_xyyaw, covariance) -> gtsam.BetweenFactorPose2:
+    return gtsam.BetweenFactorPose2(
+        pose_key(i), pose_key(j), pose2(increment_xyyaw), gaussian_from_covariance(covariance)
+    )
+
+
+def prior_factor(i: int, pose_xyyaw, sigmas) -> gtsam.PriorFactorPose2:
+    return gtsam.PriorFactorPose2(pose_key(i), pose2(pose_xyyaw), gaussian(sigmas))
+
+
+def observation_factor(
+    i: int,
+    j: int,
+    bearing_rad: float,
+    sigma_rad: float,
+    range_m: float | None,
+    range_sigma_m: float | None,
+    kernel: RobustKernel,
+    k: float,
+):
+    """BearingRangeFactor2D when a range is given, else BearingFactor2D."""
+    if range_m is not None and range_sigma_m is not None:
+        model = robust(gaussian([sigma_rad, range_sigma_m]), kernel, k)
+        return gtsam.BearingRangeFactor2D(
+            pose_key(i), landmark_key(j), gtsam.Rot2(float(bearing_rad)), float(range_m), model
+        )
+    model = robust(gaussian([sigma_rad]), kernel, k)
+    return gtsam.BearingFactor2D(pose_key(i), landmark_key(j), gtsam.Rot2(float(bearing_rad)), model)
+
+
+def landmark_from_observation(pose_xyyaw, bearing_rad: float, range_m: float) -> NDArray[np.float64]:
+    """(2,) map position of a landmark seen at (bearing, range) from a pose."""
+    x, y, yaw = (float(v) for v in pose_xyyaw)
+    a = yaw + bearing_rad
+    return np.array([x + range_m * math.cos(a), y + range_m * math.sin(a)])

@@ -1,0 +1,45 @@
+"""Delayed landmark initialisation for bearing-only observations: triangulation with a parallax
+gate and an in-front check. Plain numpy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def triangulate(poses_xyyaw: NDArray[np.float64], bearings_rad: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """Least-squares intersection of the bearing rays (map frame) from ``poses``: (2,) or None
+    when the rays are (nearly) parallel."""
+    poses = np.asarray(poses_xyyaw, np.float64).reshape(-1, 3)
+    angles = poses[:, 2] + np.asarray(bearings_rad, np.float64)
+    # each ray: points p with n . p = n . origin, n the ray's normal
+    normals = np.column_stack([-np.sin(angles), np.cos(angles)])
+    a = normals
+    b = np.sum(normals * poses[:, :2], axis=1)
+    ata = a.T @ a
+    if np.linalg.cond(ata) > 1e8:
+        return None
+    return np.linalg.solve(ata, a.T @ b)
+
+
+def parallax_rad(poses_xyyaw: NDArray[np.float64], bearings_rad: NDArray[np.float64]) -> float:
+    """The largest angle between any two rays (map frame)."""
+    angles = np.asarray(poses_xyyaw)[:, 2] + np.asarray(bearings_rad)
+    diff = np.abs(np.angle(np.exp(1j * (angles[:, None] - angles[None, :]))))
+    return float(diff.max())
+
+
+def in_front_of_all(
+    point_xy: NDArray[np.float64],
+    poses_xyyaw: NDArray[np.float64],
+    bearings_rad: NDArray[np.float64],
+    max_angle_rad: float = math.radians(30),
+) -> bool:
+    """Whether the point lies ahead along every ray (not behind a camera), within an angle."""
+    poses = np.asarray(poses_xyyaw, np.float64)
+    d = point_xy[None, :] - poses[:, :2]
+    to_point = np.arctan2(d[:, 1], d[:, 0])
+    err = np.abs(np.angle(np.exp(1j * (to_point - poses[:, 2] - np.asarray(bearings_rad)))))
+    return bool(np.all(err < max_angle_rad) and np.all(np.hypot(d[:, 0], d[:, 1]) > 1e-3))

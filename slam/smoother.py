@@ -1,0 +1,234 @@
+"""LandmarkSlam: iSAM2 over poses and landmarks with known associations, batch LM polish.
+
+In the pattern of GTSAM's ``Pose2ISAM2Example``: each new pose is initialised from the current
+estimate of the previous pose composed with the odometry increment; observations of a mapped
+landmark are added as factors; a landmark seen with a range is initialised from its first
+sighting; a bearing-only landmark waits until it triangulates (at least ``min_sightings``
+rays, ``min_parallax_deg`` between them, in front of every ray) and then enters with a weak
+prior and all its buffered observations. ``result`` runs a final Levenberg-Marquardt polish.
+
+Data association (which detection is which trunk) is not here yet: callers give landmark ids.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from slam.errors import SlamError
+from slam.graph import (
+    RobustKernel,
+    between_factor,
+    gaussian,
+    landmark_from_observation,
+    landmark_key,
+    observation_factor,
+    pose2,
+    pose_key,
+    prior_factor,
+)
+from slam.landmarks import in_front_of_all, parallax_rad, triangulate
+
+
+@dataclass(frozen=True)
+class SlamSettings:
+    robust_kernel: RobustKernel = "huber"
+    robust_k: float = 1.345
+    first_pose_sigmas: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
+    landmark_prior_sigma_m: float | None = 50.0  # weak prior on each new landmark (None: none)
+    min_sightings: int = 3
+    min_parallax_deg: float = 5.0
+    relinearize_threshold: float = 0.01
+    polish_max_iterations: int = 100
+
+
+@dataclass
+class SlamDiagnostics:
+    n_poses: int = 0
+    n_landmarks: int = 0
+    n_odometry_factors: int = 0
+    n_observation_factors: int = 0
+    n_pending_bearing_only: int = 0
+    update_times_s: list[float] = field(default_factory=list)
+    half_chi2_incremental: float = float("nan")
+    half_chi2_final: float = float("nan")
+    polish_time_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class SlamEstimate:
+    """Poses (ids, (N, 3)) and landmarks (ids, (M, 2), (M, 2, 2) covariances)."""
+
+    pose_ids: NDArray[np.int64]
+    poses_xyyaw: NDArray[np.float64]
+    landmark_ids: NDArray[np.int64]
+    landmarks_xy_m: NDArray[np.float64]
+    landmark_covariances: NDArray[np.float64]
+    diagnostics: SlamDiagnostics
+
+
+class LandmarkSlam:
+    """Incremental landmark SLAM with known associations (see the module docstring)."""
+
+    def __init__(self, settings: SlamSettings = SlamSettings()) -> None:
+        self.settings = settings
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(settings.relinearize_threshold)
+        self.isam = gtsam.ISAM2(params)
+        self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the final polish
+        self._new = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self._last_pose_id: int | None = None
+        self._last_pose = gtsam.Pose2()
+        self._pose_ids: list[int] = []
+        self._pose_set: set[int] = set()
+        self._landmarks: set[int] = set()
+        self._pending: dict[int, list[tuple[int, float, float]]] = {}
+        self.diagnostics = SlamDiagnostics()
+
+    # ---- building ----------------------------------------------------------------------------
+    def _add(self, factor) -> None:
+        self._new.add(factor)
+        self.graph.add(factor)
+
+    def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0)) -> None:
+        if self._last_pose_id is not None:
+            raise SlamError("the first pose was already added")
+        self._add(prior_factor(pose_id, pose_xyyaw, self.settings.first_pose_sigmas))
+        self._new_values.insert(pose_key(pose_id), pose2(pose_xyyaw))
+        self._last_pose_id, self._last_pose = pose_id, pose2(pose_xyyaw)
+        self._pose_ids.append(pose_id)
+        self._pose_set.add(pose_id)
+
+    def add_odometry(self, pose_id: int, increment_xyyaw, covariance) -> None:
+        """A new pose ``pose_id``, the given increment after the previous pose."""
+        if self._last_pose_id is None:
+            raise SlamError("add_first_pose before odometry")
+        if pose_id in self._pose_set:
+            raise SlamError(f"pose {pose_id} was already added")
+        self._add(between_factor(self._last_pose_id, pose_id, increment_xyyaw, covariance))
+        predicted = self._last_pose.compose(pose2(increment_xyyaw))
+        self._new_values.insert(pose_key(pose_id), predicted)
+        self._last_pose_id, self._last_pose = pose_id, predicted
+        self._pose_ids.append(pose_id)
+        self._pose_set.add(pose_id)
+        self.diagnostics.n_odometry_factors += 1
+
+    def add_observation(
+        self,
+        landmark_id: int,
+        bearing_rad: float,
+        sigma_rad: float,
+        range_m: float | None = None,
+        range_sigma_m: float | None = None,
+    ) -> None:
+        """An observation of ``landmark_id`` from the latest pose."""
+        i = self._last_pose_id
+        if i is None:
+            raise SlamError("add a pose before observations")
+        s = self.settings
+        factor = observation_factor(
+            i, landmark_id, bearing_rad, sigma_rad, range_m, range_sigma_m, s.robust_kernel, s.robust_k
+        )
+        if landmark_id in self._landmarks:
+            self._add(factor)
+            self.diagnostics.n_observation_factors += 1
+            return
+        if range_m is not None:
+            self._start_landmark(
+                landmark_id, landmark_from_observation(self._pose_array(self._last_pose), bearing_rad, range_m)
+            )
+            self._add(factor)
+            self.diagnostics.n_observation_factors += 1
+            return
+        self._pending.setdefault(landmark_id, []).append((i, float(bearing_rad), float(sigma_rad)))
+
+    def _start_landmark(self, landmark_id: int, xy: NDArray[np.float64]) -> None:
+        self._new_values.insert(landmark_key(landmark_id), gtsam.Point2(float(xy[0]), float(xy[1])))
+        if self.settings.landmark_prior_sigma_m is not None:
+            sigma = self.settings.landmark_prior_sigma_m
+            self._add(
+                gtsam.PriorFactorPoint2(
+                    landmark_key(landmark_id), gtsam.Point2(float(xy[0]), float(xy[1])), gaussian([sigma, sigma])
+                )
+            )
+        self._landmarks.add(landmark_id)
+        self.diagnostics.n_landmarks += 1
+
+    @staticmethod
+    def _pose_array(p: gtsam.Pose2) -> NDArray[np.float64]:
+        return np.array([p.x(), p.y(), p.theta()])
+
+    def _try_triangulate(self) -> None:
+        if not self._pending:
+            return
+        s = self.settings
+        for landmark_id in list(self._pending):
+            rays = self._pending[landmark_id]
+            if len(rays) < s.min_sightings:
+                continue
+            poses = np.array([self._pose_array(self._estimate_pose(i)) for i, _b, _s in rays])
+            bearings = np.array([b for _i, b, _s in rays])
+            if parallax_rad(poses, bearings) < math.radians(s.min_parallax_deg):
+                continue
+            point = triangulate(poses, bearings)
+            if point is None or not in_front_of_all(point, poses, bearings):
+                continue
+            self._start_landmark(landmark_id, point)
+            for i, b, sig in rays:
+                self._add(observation_factor(i, landmark_id, b, sig, None, None, s.robust_kernel, s.robust_k))
+                self.diagnostics.n_observation_factors += 1
+            del self._pending[landmark_id]
+
+    def _estimate_pose(self, i: int) -> gtsam.Pose2:
+        key = pose_key(i)
+        if self._new_values.exists(key):
+            return self._new_values.atPose2(key)
+        return self.isam.calculateEstimatePose2(key)
+
+    def update(self) -> None:
+        """Hand the pending factors and values to iSAM2."""
+        self._try_triangulate()
+        t0 = time.perf_counter()
+        self.isam.update(self._new, self._new_values)
+        self.diagnostics.update_times_s.append(time.perf_counter() - t0)
+        self._new = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        if self._last_pose_id is not None:
+            self._last_pose = self.isam.calculateEstimatePose2(pose_key(self._last_pose_id))
+
+    # ---- results -----------------------------------------------------------------------------
+    def estimate(self, polish: bool = True) -> SlamEstimate:
+        """Current estimate; with ``polish`` a batch LM run over every factor first."""
+        if self._new.size() or self._new_values.size():
+            self.update()
+        values = self.isam.calculateEstimate()
+        d = self.diagnostics
+        d.half_chi2_incremental = float(self.graph.error(values))
+        if polish:
+            t0 = time.perf_counter()
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(self.settings.polish_max_iterations)
+            values = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params).optimize()
+            d.polish_time_s = time.perf_counter() - t0
+        d.half_chi2_final = float(self.graph.error(values))
+        d.n_poses = len(self._pose_ids)
+        d.n_pending_bearing_only = len(self._pending)
+        pose_ids = np.array(self._pose_ids, np.int64)
+        poses = np.array([self._pose_array(values.atPose2(pose_key(i))) for i in pose_ids])
+        lm_ids = np.array(sorted(self._landmarks), np.int64)
+        lms = np.array([values.atPoint2(landmark_key(j)) for j in lm_ids]).reshape(-1, 2)
+        covs = self._landmark_covariances(values, lm_ids)
+        return SlamEstimate(pose_ids, poses, lm_ids, lms, covs, d)
+
+    def _landmark_covariances(self, values: gtsam.Values, ids: NDArray[np.int64]) -> NDArray[np.float64]:
+        try:
+            marginals = gtsam.Marginals(self.graph, values)
+            return np.array([marginals.marginalCovariance(landmark_key(int(j))) for j in ids]).reshape(-1, 2, 2)
+        except RuntimeError:
+            return np.full((len(ids), 2, 2), np.nan)

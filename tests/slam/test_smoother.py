@@ -1,0 +1,108 @@
+import math
+
+import numpy as np
+import pytest
+
+from slam.errors import SlamError
+from slam.landmarks import in_front_of_all, parallax_rad, triangulate
+from slam.smoother import LandmarkSlam, SlamSettings
+
+POSES = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.1], [2.0, 0.2, 0.2]])
+LANDMARKS = {7: np.array([3.0, 2.0]), 9: np.array([2.5, -1.5])}
+
+
+def _bearing(pose, point):
+    d = point - pose[:2]
+    return math.atan2(d[1], d[0]) - pose[2]
+
+
+def _increment(a, b):
+    c, s = math.cos(a[2]), math.sin(a[2])
+    d = b[:2] - a[:2]
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], b[2] - a[2]])
+
+
+def _run(settings, with_range):
+    slam = LandmarkSlam(settings)
+    slam.add_first_pose(0, POSES[0])
+    for i, pose in enumerate(POSES):
+        if i > 0:
+            slam.add_odometry(i, _increment(POSES[i - 1], pose), np.diag([1e-4, 1e-4, 1e-5]))
+        for j, point in LANDMARKS.items():
+            rng = float(np.hypot(*(point - pose[:2]))) if with_range else None
+            slam.add_observation(j, _bearing(pose, point), 0.01, rng, 0.05 if with_range else None)
+        slam.update()
+    return slam.estimate(polish=True)
+
+
+@pytest.mark.parametrize("with_range", [False, True])
+def test_noise_free_observations_recover_landmarks_to_1e_6(with_range):
+    est = _run(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None, min_parallax_deg=2.0), with_range)
+    assert est.landmark_ids.tolist() == [7, 9]
+    for j, xy in zip(est.landmark_ids, est.landmarks_xy_m, strict=True):
+        assert xy == pytest.approx(LANDMARKS[int(j)], abs=1e-6)
+    assert est.poses_xyyaw == pytest.approx(POSES, abs=1e-6)
+    assert est.diagnostics.half_chi2_final < 1e-9
+    assert np.all(np.linalg.eigvalsh(est.landmark_covariances) > 0)
+
+
+def test_bearing_only_landmark_waits_for_parallax():
+    slam = LandmarkSlam(SlamSettings(min_parallax_deg=45.0))
+    slam.add_first_pose(0)
+    slam.add_observation(7, 0.5, 0.01)
+    slam.update()
+    est = slam.estimate(polish=False)
+    assert len(est.landmark_ids) == 0 and est.diagnostics.n_pending_bearing_only == 1
+
+
+def test_triangulation_helpers():
+    poses = POSES
+    bearings = np.array([_bearing(p, LANDMARKS[7]) for p in poses])
+    assert triangulate(poses, bearings) == pytest.approx(LANDMARKS[7], abs=1e-9)
+    assert parallax_rad(poses, bearings) > math.radians(5)
+    assert in_front_of_all(LANDMARKS[7], poses, bearings)
+    assert not in_front_of_all(-LANDMARKS[7], poses, bearings)
+    assert triangulate(poses[:1].repeat(2, axis=0), bearings[:1].repeat(2)) is None  # one ray twice
+
+
+def test_errors():
+    slam = LandmarkSlam()
+    with pytest.raises(SlamError, match="add_first_pose before odometry"):
+        slam.add_odometry(1, (1, 0, 0), np.eye(3))
+    slam.add_first_pose(0)
+    with pytest.raises(SlamError, match="already added"):
+        slam.add_first_pose(0)
+
+
+def test_victoria_park_first_500_poses_reach_the_batch_optimum():
+    """A smaller version of benchmarks/victoria_park.py case (a): iSAM2 + LM polish equals a
+    batch LM started from the iSAM2 solution's own optimum (0.5 chi2 does not move)."""
+    import gtsam
+
+    from slam.victoria_park import load_victoria_park
+
+    vp = load_victoria_park()
+    keep = vp.odom_to <= 500
+    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
+    slam.add_first_pose(0)
+    by_pose: dict[int, list[int]] = {}
+    for k, p in enumerate(vp.obs_pose):
+        by_pose.setdefault(int(p), []).append(k)
+    for _a, b, inc, cov in zip(
+        vp.odom_from[keep], vp.odom_to[keep], vp.odom_xyyaw[keep], vp.odom_covariance[keep], strict=True
+    ):
+        slam.add_odometry(int(b), inc, cov)
+        for k in by_pose.get(int(b), []):
+            slam.add_observation(
+                int(vp.obs_tree[k]),
+                vp.obs_bearing_rad[k],
+                vp.obs_sigma_bearing_rad[k],
+                vp.obs_range_m[k],
+                vp.obs_sigma_range_m[k],
+            )
+        slam.update()
+    est = slam.estimate(polish=True)
+    d = est.diagnostics
+    assert d.half_chi2_final <= d.half_chi2_incremental + 1e-9
+    again = gtsam.LevenbergMarquardtOptimizer(slam.graph, slam.isam.calculateEstimate()).optimize()
+    assert slam.graph.error(again) == pytest.approx(d.half_chi2_final, rel=1e-6)
