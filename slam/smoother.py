@@ -43,7 +43,7 @@ class SlamSettings:
     landmark_prior_sigma_m: float | None = 50.0  # weak prior on each new landmark (None: none)
     min_sightings: int = 3
     min_parallax_deg: float = 5.0
-    relinearize_threshold: float = 0.01
+    relinearize_threshold: float = 0.1  # GTSAM's default
     polish_max_iterations: int = 100
 
 
