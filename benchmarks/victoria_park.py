@@ -1,13 +1,16 @@
 """Victoria Park (real: a vehicle among trees; gtsam's victoria_park.txt): slam on real data.
 
-Case (a) only so far: range + bearing with the file's associations, the file's noise models,
-a tight prior on pose 0; LandmarkSlam (iSAM2, one update per pose, then an LM polish) beside a
-bare gtsam iSAM2 loop over the same factors, timed in the same run. Cases (b) bearing-only and
-(c) own data association are not written yet (issue 4).
+Case (a): range + bearing with the file's associations, the file's noise models, a tight prior
+on pose 0; LandmarkSlam (iSAM2, one update per pose, then an LM polish) beside a bare gtsam
+iSAM2 loop over the same factors, timed in the same run.
+Case (b): bearing only with the file's associations: delayed initialisation (>= 3 sightings,
+5 deg parallax), Huber kernel, weak (50 m) landmark priors, bearing sigma 0.05 rad (the file's
+0.2 rad is ~4x pessimistic: the robust spread of the residuals at the optimum is 0.034 rad).
+Case (c), our own data association, is not written yet (issue 4).
 
     python benchmarks/victoria_park.py --out DIR
-writes DIR/summary.json, DIR/a/trajectory.tum (one row per pose, timestamp = the pose's id in
-seconds) and DIR/a/trunks.csv.
+writes DIR/summary.json and, per case, DIR/<case>/trajectory.tum (one row per pose, timestamp =
+the pose's id in seconds) and DIR/<case>/trunks.csv.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from slam.graph import (
     prior_factor,
 )
 from slam.io import format_trunk_map_csv, write_tum
+from slam.metrics import ate
 from slam.smoother import LandmarkSlam, SlamSettings
 from slam.types import Trajectory2D, TrunkMap
 from slam.victoria_park import load_victoria_park
@@ -60,6 +64,29 @@ def run_ours(vp) -> tuple[object, float]:
         slam.update()
     est = slam.estimate(polish=True)
     return est, time.perf_counter() - t0
+
+
+def run_bearing_only(vp, sigma_rad: float = 0.05) -> tuple[object, float]:
+    t0 = time.perf_counter()
+    slam = LandmarkSlam(
+        SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_sightings=3, min_parallax_deg=5.0)
+    )
+    slam.add_first_pose(0)
+    by_pose = observations_by_pose(vp)
+    for b, inc, cov in zip(vp.odom_to, vp.odom_xyyaw, vp.odom_covariance, strict=True):
+        slam.add_odometry(int(b), inc, cov)
+        for k in by_pose.get(int(b), []):
+            slam.add_observation(int(vp.obs_tree[k]), vp.obs_bearing_rad[k], sigma_rad)
+        slam.update()
+    return slam.estimate(polish=True), time.perf_counter() - t0
+
+
+def write_case(out: Path, est) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / "trajectory.tum", Trajectory2D(est.pose_ids * 1_000_000_000, est.poses_xyyaw))
+    (out / "trunks.csv").write_text(
+        format_trunk_map_csv(TrunkMap(est.landmark_ids, est.landmarks_xy_m, est.landmark_covariances))
+    )
 
 
 def run_bare(vp) -> tuple[float, float]:
@@ -119,6 +146,7 @@ def main() -> None:
     vp = load_victoria_park()
     est, ours_s = run_ours(vp)
     bare_chi2, bare_s = run_bare(vp)
+    est_b, b_s = run_bearing_only(vp)
     d = est.diagnostics
     rows = {
         "a": {
@@ -134,19 +162,32 @@ def main() -> None:
             "n_trees": int(len(est.landmark_ids)),
         }
     }
-    out = args.out / "a"
-    out.mkdir(parents=True, exist_ok=True)
-    write_tum(out / "trajectory.tum", Trajectory2D(est.pose_ids * 1_000_000_000, est.poses_xyyaw))
-    (out / "trunks.csv").write_text(
-        format_trunk_map_csv(TrunkMap(est.landmark_ids, est.landmarks_xy_m, est.landmark_covariances))
-    )
+    traj_a = Trajectory2D(est.pose_ids * 1_000_000_000, est.poses_xyyaw)
+    rms_b = ate(Trajectory2D(est_b.pose_ids * 1_000_000_000, est_b.poses_xyyaw), traj_a, align=False)
+    rows["b"] = {
+        "pose_rms_vs_a_m": rms_b.rmse_m,
+        "pose_max_vs_a_m": rms_b.max_m,
+        "time_s": b_s,
+        "n_trees": int(len(est_b.landmark_ids)),
+        "n_never_triangulated": est_b.diagnostics.n_pending_bearing_only,
+        "half_chi2_final": est_b.diagnostics.half_chi2_final,
+    }
+    write_case(args.out / "a", est)
+    write_case(args.out / "b", est_b)
     (args.out / "summary.json").write_text(json.dumps(rows, indent=2))
-    r = rows["a"]
+    r, rb = rows["a"], rows["b"]
     print("| case | 0.5 chi2 after iSAM2 | after LM polish | known optimum | gap | ours s | bare gtsam s | ratio |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     print(
         f"| a (range+bearing, file's ids) | {r['half_chi2_incremental']:.2f} | {r['half_chi2_final']:.2f} | {KNOWN_OPTIMUM} | "
         f"{100 * r['relative_gap']:.3f} % | {ours_s:.1f} | {bare_s:.1f} | {r['time_ratio']:.2f} |"
+    )
+    print()
+    print("| case | pose RMS vs (a) m | max m | trees mapped | never triangulated | time s |")
+    print("|---|---:|---:|---:|---:|---:|")
+    print(
+        f"| b (bearing only, file's ids) | {rb['pose_rms_vs_a_m']:.3f} | {rb['pose_max_vs_a_m']:.2f} | {rb['n_trees']} | "
+        f"{rb['n_never_triangulated']} | {rb['time_s']:.1f} |"
     )
 
 
