@@ -14,10 +14,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vitrude.detect.descriptors import DescriptorSettings
-from vitrude.detect.detector import DetectorSettings, TrunkDetector
-from vitrude.detect.svm import SvmSettings
-from vitrude.evaluate import KERNEL_CONFIGS, KERNEL_LABELS, median_frame_time_s, read_paper_tables
+from vitrude.detect.detector import TrunkDetector, paper_configurations
+from vitrude.evaluate import median_frame_time_s, read_paper_tables
 from vitrude.tables import ensure_dataset, timing_frames
 
 
@@ -37,25 +35,22 @@ def main() -> None:
         name = f"RGB_{n_classes}"
         data = ensure_dataset(name, args.datasets, args.cache, workers=2).subset("train")
         frames = timing_frames(name, args.cache, args.frames)
-        for descriptor in ("by-colour", "plus-colour"):
-            for kernel, coef0 in KERNEL_CONFIGS:
-                settings = DetectorSettings(
-                    descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0)
-                )  # type: ignore[arg-type]
-                det = TrunkDetector.fit(data.patches, data.labels, data.classes, data.margin_px, settings)
-                sec, windows = median_frame_time_s(det, frames, repeats=2)
-                label = KERNEL_LABELS[(kernel, coef0)]
-                theirs = [
-                    float(paper[(f"{cam}_{n_classes}", descriptor, label)]["sec_per_frame"])
-                    for cam in ("NoIRI", "NoIRF", "RGB")
-                ]
-                speed = min(theirs) / sec
-                worst = min(worst, speed)
-                print(
-                    f"| {n_classes} | {descriptor} | {label} | {windows:.0f} | {1000 * sec:.1f} | "
-                    f"{', '.join(f'{t:.3f}' for t in theirs)} | {speed:.0f}x |",
-                    flush=True,
-                )
+        for settings in paper_configurations():
+            descriptor = settings.descriptor.name
+            det = TrunkDetector.fit(data.patches, data.labels, data.classes, data.margin_px, settings)
+            sec, windows = median_frame_time_s(det, frames, repeats=2)
+            label = settings.svm.label
+            theirs = [
+                float(paper[(f"{cam}_{n_classes}", descriptor, label)]["sec_per_frame"])
+                for cam in ("NoIRI", "NoIRF", "RGB")
+            ]
+            speed = min(theirs) / sec
+            worst = min(worst, speed)
+            print(
+                f"| {n_classes} | {descriptor} | {label} | {windows:.0f} | {1000 * sec:.1f} | "
+                f"{', '.join(f'{t:.3f}' for t in theirs)} | {speed:.0f}x |",
+                flush=True,
+            )
     print(f"\nsmallest speed-up over the paper: {worst:.0f}x (target 10x)")
 
 

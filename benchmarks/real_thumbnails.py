@@ -19,10 +19,9 @@ import numpy as np
 from vitrude.data.importers import import_dataset
 from vitrude.data.patches import PatchDataset
 from vitrude.detect.baseline import mean_colour_baseline
-from vitrude.detect.descriptors import DescriptorSettings, patch_descriptors
-from vitrude.detect.detector import DetectorSettings, TrunkDetector
-from vitrude.detect.svm import SvmSettings
-from vitrude.evaluate import KERNEL_CONFIGS, KERNEL_LABELS, confusion_matrix
+from vitrude.detect.descriptors import patch_descriptors
+from vitrude.detect.detector import TrunkDetector, paper_configurations
+from vitrude.evaluate import confusion_matrix
 
 THUMBS = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vine-trunk-thumbnails"
 
@@ -66,23 +65,20 @@ def main() -> None:
     ]
     train = splits["train"]
     best = 0.0
-    for descriptor in ("by-colour", "plus-colour"):
-        for kernel, coef0 in KERNEL_CONFIGS:
-            settings = DetectorSettings(
-                descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0)
-            )  # type: ignore[arg-type]
-            det = TrunkDetector.fit(train.patches, train.labels, train.classes, train.margin_px, settings)
-            accs = {}
-            for split in ("test", "valid"):
-                d = splits[split]
-                pred, _ = det.predict_features(patch_descriptors(d.patches, d.margin_px, settings.descriptor))
-                cm = confusion_matrix(d.labels, pred, 2)
-                accs[split] = (100 * np.trace(cm) / cm.sum(), cm)
-            cm = accs["test"][1]
-            best = max(best, accs["test"][0])
-            row = f"| {descriptor} | {KERNEL_LABELS[(kernel, coef0)]} | {accs['test'][0]:.1f} | {accs['valid'][0]:.1f} | {cm[0, 0]}/{cm[0, 1]}/{cm[1, 1]}/{cm[1, 0]} |"
-            print(row, flush=True)
-            lines.append(row)
+    for settings in paper_configurations():
+        descriptor = settings.descriptor.name
+        det = TrunkDetector.fit(train.patches, train.labels, train.classes, train.margin_px, settings)
+        accs = {}
+        for split in ("test", "valid"):
+            d = splits[split]
+            pred, _ = det.predict_features(patch_descriptors(d.patches, d.margin_px, settings.descriptor))
+            cm = confusion_matrix(d.labels, pred, 2)
+            accs[split] = (100 * np.trace(cm) / cm.sum(), cm)
+        cm = accs["test"][1]
+        best = max(best, accs["test"][0])
+        row = f"| {descriptor} | {settings.svm.label} | {accs['test'][0]:.1f} | {accs['valid'][0]:.1f} | {cm[0, 0]}/{cm[0, 1]}/{cm[1, 1]}/{cm[1, 0]} |"
+        print(row, flush=True)
+        lines.append(row)
     for split in ("test", "valid"):
         d = splits[split]
         base = 100 * np.mean(mean_colour_baseline(train.patches, train.labels, d.patches, d.margin_px) == d.labels)

@@ -32,52 +32,23 @@ from slam.graph import (
 )
 from slam.io import format_trunk_map_csv, write_tum
 from slam.metrics import ate
-from slam.smoother import LandmarkSlam, SlamSettings
+from slam.smoother import SlamSettings
 from slam.types import Trajectory2D, TrunkMap
-from slam.victoria_park import load_victoria_park
+from slam.victoria_park import load_victoria_park, run_landmark_slam
 
 KNOWN_OPTIMUM = 2339.22
 
 
-def observations_by_pose(vp) -> dict[int, list[int]]:
-    out: dict[int, list[int]] = {}
-    for k, p in enumerate(vp.obs_pose):
-        out.setdefault(int(p), []).append(k)
-    return out
-
-
 def run_ours(vp) -> tuple[object, float]:
     t0 = time.perf_counter()
-    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
-    slam.add_first_pose(0)
-    by_pose = observations_by_pose(vp)
-    for b, inc, cov in zip(vp.odom_to, vp.odom_xyyaw, vp.odom_covariance, strict=True):
-        slam.add_odometry(int(b), inc, cov)
-        for k in by_pose.get(int(b), []):
-            slam.add_observation(
-                int(vp.obs_tree[k]),
-                vp.obs_bearing_rad[k],
-                vp.obs_sigma_bearing_rad[k],
-                vp.obs_range_m[k],
-                vp.obs_sigma_range_m[k],
-            )
-        slam.update()
-    est = slam.estimate(polish=True)
-    return est, time.perf_counter() - t0
+    slam = run_landmark_slam(vp, SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
+    return slam.estimate(polish=True), time.perf_counter() - t0
 
 
 def run_bearing_only(vp, sigma_rad: float = 0.05) -> tuple[object, float]:
     t0 = time.perf_counter()
-    slam = LandmarkSlam(
-        SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_sightings=3, min_parallax_deg=5.0)
-    )
-    slam.add_first_pose(0)
-    by_pose = observations_by_pose(vp)
-    for b, inc, cov in zip(vp.odom_to, vp.odom_xyyaw, vp.odom_covariance, strict=True):
-        slam.add_odometry(int(b), inc, cov)
-        for k in by_pose.get(int(b), []):
-            slam.add_observation(int(vp.obs_tree[k]), vp.obs_bearing_rad[k], sigma_rad)
-        slam.update()
+    settings = SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_sightings=3, min_parallax_deg=5.0)
+    slam = run_landmark_slam(vp, settings, with_range=False, bearing_sigma_rad=sigma_rad)
     return slam.estimate(polish=True), time.perf_counter() - t0
 
 
@@ -102,7 +73,7 @@ def run_bare(vp) -> tuple[float, float]:
     values.insert(pose_key(0), gtsam.Pose2())
     current = gtsam.Pose2()
     seen: set[int] = set()
-    by_pose = observations_by_pose(vp)
+    by_pose = vp.observations_by_pose()
     for a, b, inc, cov in zip(vp.odom_from, vp.odom_to, vp.odom_xyyaw, vp.odom_covariance, strict=True):
         f = between_factor(int(a), int(b), inc, cov)
         new.add(f)

@@ -50,6 +50,13 @@ class VictoriaPark:
     def n_trees(self) -> int:
         return len(np.unique(self.obs_tree))
 
+    def observations_by_pose(self) -> dict[int, list[int]]:
+        """pose id -> indices of the sightings made from it."""
+        out: dict[int, list[int]] = {}
+        for k, p in enumerate(self.obs_pose):
+            out.setdefault(int(p), []).append(k)
+        return out
+
     def dead_reckoning(self) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
         """(ids, (n_poses, 3) poses) from composing the odometry from the first pose."""
         ids = self.pose_ids
@@ -61,6 +68,38 @@ class VictoriaPark:
             poses[index[int(b)]] = (x + c * dx - s * dy, y + s * dx + c * dy, yaw + dyaw)
         poses[:, 2] = np.angle(np.exp(1j * poses[:, 2]))
         return ids, poses
+
+
+def run_landmark_slam(
+    vp: VictoriaPark,
+    settings,
+    with_range: bool = True,
+    bearing_sigma_rad: float | None = None,
+    last_pose: int | None = None,
+):
+    """Feed the file to a LandmarkSlam (one iSAM2 update per pose) with the file's associations:
+    range + bearing with the file's sigmas, or bearing only (``with_range=False``, with
+    ``bearing_sigma_rad`` instead of the file's when given); poses up to ``last_pose``.
+    Returns the LandmarkSlam, ready for ``estimate``."""
+    from slam.smoother import LandmarkSlam
+
+    slam = LandmarkSlam(settings)
+    slam.add_first_pose(int(vp.odom_from[0]))
+    by_pose = vp.observations_by_pose()
+    for b, inc, cov in zip(vp.odom_to, vp.odom_xyyaw, vp.odom_covariance, strict=True):
+        if last_pose is not None and b > last_pose:
+            break
+        slam.add_odometry(int(b), inc, cov)
+        for k in by_pose.get(int(b), []):
+            sigma = vp.obs_sigma_bearing_rad[k] if bearing_sigma_rad is None else bearing_sigma_rad
+            if with_range:
+                slam.add_observation(
+                    int(vp.obs_tree[k]), vp.obs_bearing_rad[k], sigma, vp.obs_range_m[k], vp.obs_sigma_range_m[k]
+                )
+            else:
+                slam.add_observation(int(vp.obs_tree[k]), vp.obs_bearing_rad[k], sigma)
+        slam.update()
+    return slam
 
 
 def default_path() -> Path:

@@ -463,10 +463,9 @@ class BagReader:
         except Exception as err:
             raise BagError(f"{self.path}: the bag is damaged ({_short(err)})") from None
 
-    def frames(self) -> Iterator[Frame]:
-        """Decoded frames of the image topic in time order (corrupt ones skipped and counted)."""
-        topic = self.image_topic()
-        assert topic is not None
+    def _stamped(self, topic: str) -> Iterator[tuple[str, int, Any]]:
+        """(msgtype, header stamp, message) of a topic in time order: a repeated stamp is skipped
+        and counted, a stamp that goes backwards is an error."""
         last = -1
         for _topic, msgtype, bag_ns, msg in self._messages([topic]):
             stamp = _stamp_ns(msg.header.stamp) or bag_ns
@@ -478,6 +477,13 @@ class BagReader:
                     f"{self.path}: {topic}: stamps go backwards ({stamp} ns after {last} ns); the bag's header stamps are unsorted"
                 )
             last = stamp
+            yield msgtype, stamp, msg
+
+    def frames(self) -> Iterator[Frame]:
+        """Decoded frames of the image topic in time order (corrupt ones skipped and counted)."""
+        topic = self.image_topic()
+        assert topic is not None
+        for msgtype, stamp, msg in self._stamped(topic):
             try:
                 image = decode_image(msg, msgtype)
             except ImageDecodeError as err:
@@ -495,17 +501,7 @@ class BagReader:
         """Odometry records of the odometry topic in time order."""
         topic = self.odometry_topic()
         assert topic is not None
-        last = -1
-        for _topic, _type, bag_ns, msg in self._messages([topic]):
-            stamp = _stamp_ns(msg.header.stamp) or bag_ns
-            if stamp == last:
-                self.stats.duplicate_stamps += 1
-                continue
-            if stamp < last:
-                raise BagError(
-                    f"{self.path}: {topic}: stamps go backwards ({stamp} ns after {last} ns); the bag's header stamps are unsorted"
-                )
-            last = stamp
+        for _msgtype, stamp, msg in self._stamped(topic):
             self.stats.odometry += 1
             yield odometry_from_msg(msg, stamp)
 

@@ -44,6 +44,36 @@ def load_yaml_mapping(path: Path) -> dict[str, Any]:
     return data
 
 
+DATASETS_DIR = Path(__file__).resolve().parents[1] / "datasets"
+
+
+def resolve_recipe(name_or_path: str, folder: Path, what: str) -> Path:
+    """A recipe name (looked up as ``folder/NAME.yaml``) or a YAML path -> the file to read."""
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"{what} file {path} does not exist")
+        return path
+    candidate = folder / f"{name_or_path}.yaml"
+    if not candidate.is_file():
+        known = ", ".join(sorted(p.stem for p in folder.glob("*.yaml"))) or "none"
+        raise ConfigError(f"unknown {what} {name_or_path!r}: give a YAML file or one of: {known}")
+    return candidate
+
+
+def load_recipe(cls: type[T], path: Path, overrides: Mapping[str, Any] | None = None) -> T:
+    """Build ``cls`` from the YAML file ``path`` (its name defaults to the file's stem),
+    ``overrides`` merged in; errors name the file and the key."""
+    data = load_yaml_mapping(path)
+    data.setdefault("name", path.stem)
+    if overrides:
+        data = merge_overrides(data, overrides)
+    try:
+        return from_mapping(cls, data)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 

@@ -15,14 +15,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 PAPER_TABLES_CSV = Path(__file__).resolve().parents[1] / "datasets" / "paper" / "tables_paper.csv"
-KERNEL_CONFIGS: tuple[tuple[str, float], ...] = (("linear", 0.0), ("rbf", 0.0), ("poly", 0.0), ("poly", 100.0))
-KERNEL_LABELS = {
-    ("linear", 0.0): "LINEAR",
-    ("rbf", 0.0): "RBF",
-    ("poly", 0.0): "POLY_C_0",
-    ("poly", 100.0): "POLY_C_100",
-}
-CAMERA_OF_DATASET = {"NoIRI": "NoIR without filter", "NoIRF": "NoIR with filter", "RGB": "RGB"}
 
 
 def confusion_matrix(truth: NDArray[np.int64], predicted: NDArray[np.int64], n_classes: int) -> NDArray[np.int64]:

@@ -108,7 +108,6 @@ def dead_reckoning_in_map(odom_xyyaw: NDArray[np.float64], start_pose_map: NDArr
 
 def plot_scene_top_view(sim: Simulation, path: Path, title: str | None = None) -> None:
     """Top view of a simulated run: terraces, trunks, masts, the route, dead reckoning, GNSS."""
-    from vitrude.sim.sensors import local_to_geodetic  # noqa: F401  (keeps import graph explicit)
     from vitrude.sim.world import KIND_MAST
 
     plt = _pyplot()

@@ -19,19 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from vitrude.data.patches import PatchDataset, load_dataset, save_dataset
-from vitrude.evaluate import (
-    KERNEL_CONFIGS,
-    KERNEL_LABELS,
-    confusion_matrix,
-    median_frame_time_s,
-    paper_row,
-    read_paper_tables,
-)
+from vitrude.evaluate import confusion_matrix, median_frame_time_s, paper_row, read_paper_tables
 
 log = logging.getLogger(__name__)
 
 PAPER_DATASETS: tuple[str, ...] = ("NoIRI_2", "NoIRF_2", "RGB_2", "NoIRI_4", "NoIRF_4", "RGB_4")
-DESCRIPTOR_ORDER: tuple[str, ...] = ("by-colour", "plus-colour")
 
 
 @dataclass
@@ -83,9 +75,8 @@ def reproduce_tables(
 ) -> tuple[list[TableRow], dict[str, float]]:
     """All rows for the datasets in ``only``, and the baseline accuracy per dataset."""
     from vitrude.detect.baseline import mean_colour_baseline
-    from vitrude.detect.descriptors import DescriptorSettings
-    from vitrude.detect.detector import DetectorSettings, TrunkDetector
-    from vitrude.detect.svm import SvmSettings
+    from vitrude.detect.descriptors import patch_descriptors
+    from vitrude.detect.detector import TrunkDetector, paper_configurations
 
     paper = read_paper_tables()
     rows: list[TableRow] = []
@@ -96,42 +87,35 @@ def reproduce_tables(
         predicted = mean_colour_baseline(train.patches, train.labels, test.patches, dataset.margin_px)
         baseline[name] = 100.0 * float(np.mean(predicted == test.labels))
         frames = timing_frames(name, cache_dir)
-        for descriptor in DESCRIPTOR_ORDER:
-            for kernel, coef0 in KERNEL_CONFIGS:
-                settings = DetectorSettings(
-                    descriptor=DescriptorSettings(name=descriptor), svm=SvmSettings(kernel=kernel, coef0=coef0)
-                )  # type: ignore[arg-type]
-                detector = TrunkDetector.fit(
-                    train.patches,
-                    train.labels,
-                    dataset.classes,
-                    dataset.margin_px,
-                    settings,
-                    {"dataset": name, "fingerprint": train.fingerprint()},
-                )
-                from vitrude.detect.descriptors import patch_descriptors
-
-                pred, _ = detector.predict_features(
-                    patch_descriptors(test.patches, test.margin_px, settings.descriptor)
-                )
-                cm = confusion_matrix(test.labels, pred, len(dataset.classes))
-                counts = paper_row(cm, dataset.classes)
-                sec, windows = median_frame_time_s(detector, frames)
-                label = KERNEL_LABELS[(kernel, coef0)]
-                row = TableRow(
-                    name,
-                    descriptor,
-                    label,
-                    counts,
-                    counts["accuracy_pct"],
-                    sec,
-                    windows,
-                    detector.model.n_support_vectors,
-                    paper.get((name, descriptor, label), {}),
-                )
-                rows.append(row)
-                if on_row is not None:
-                    on_row(row)
+        for settings in paper_configurations():
+            descriptor = settings.descriptor.name
+            detector = TrunkDetector.fit(
+                train.patches,
+                train.labels,
+                dataset.classes,
+                dataset.margin_px,
+                settings,
+                {"dataset": name, "fingerprint": train.fingerprint()},
+            )
+            pred, _ = detector.predict_features(patch_descriptors(test.patches, test.margin_px, settings.descriptor))
+            cm = confusion_matrix(test.labels, pred, len(dataset.classes))
+            counts = paper_row(cm, dataset.classes)
+            sec, windows = median_frame_time_s(detector, frames)
+            label = settings.svm.label
+            row = TableRow(
+                name,
+                descriptor,
+                label,
+                counts,
+                counts["accuracy_pct"],
+                sec,
+                windows,
+                detector.model.n_support_vectors,
+                paper.get((name, descriptor, label), {}),
+            )
+            rows.append(row)
+            if on_row is not None:
+                on_row(row)
     return rows, baseline
 
 

@@ -79,28 +79,10 @@ def test_victoria_park_first_500_poses_reach_the_batch_optimum():
     batch LM started from the iSAM2 solution's own optimum (0.5 chi2 does not move)."""
     import gtsam
 
-    from slam.victoria_park import load_victoria_park
+    from slam.victoria_park import load_victoria_park, run_landmark_slam
 
     vp = load_victoria_park()
-    keep = vp.odom_to <= 500
-    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
-    slam.add_first_pose(0)
-    by_pose: dict[int, list[int]] = {}
-    for k, p in enumerate(vp.obs_pose):
-        by_pose.setdefault(int(p), []).append(k)
-    for _a, b, inc, cov in zip(
-        vp.odom_from[keep], vp.odom_to[keep], vp.odom_xyyaw[keep], vp.odom_covariance[keep], strict=True
-    ):
-        slam.add_odometry(int(b), inc, cov)
-        for k in by_pose.get(int(b), []):
-            slam.add_observation(
-                int(vp.obs_tree[k]),
-                vp.obs_bearing_rad[k],
-                vp.obs_sigma_bearing_rad[k],
-                vp.obs_range_m[k],
-                vp.obs_sigma_range_m[k],
-            )
-        slam.update()
+    slam = run_landmark_slam(vp, SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None), last_pose=500)
     est = slam.estimate(polish=True)
     d = est.diagnostics
     assert d.half_chi2_final <= d.half_chi2_incremental + 1e-9

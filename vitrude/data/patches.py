@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vitrude.detect.keypoints import WINDOW_HEIGHT_PX, WINDOW_WIDTH_PX
-from vitrude.errors import ConfigError, VitrudeError
+from vitrude.errors import VitrudeError
 
 DATASET_FORMAT = "vitrude-patch-dataset"
 DATASET_VERSION = 1
@@ -168,9 +168,3 @@ def cut_patch(image: NDArray[np.uint8], top: int, left: int, margin_px: int = PA
     rows = np.clip(np.arange(top - margin_px, top + WINDOW_HEIGHT_PX + margin_px), 0, h - 1)
     cols = np.clip(np.arange(left - margin_px, left + WINDOW_WIDTH_PX + margin_px), 0, w - 1)
     return image[rows[:, None], cols[None, :]]
-
-
-def class_index(classes: tuple[str, ...], name: str) -> int:
-    if name not in classes:
-        raise ConfigError(f"class {name!r} is not one of {classes}")
-    return classes.index(name)

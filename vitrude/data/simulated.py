@@ -26,10 +26,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vitrude.config import from_mapping, load_yaml_mapping, require
+from vitrude.config import DATASETS_DIR, require, resolve_recipe
+from vitrude.config import load_recipe as load_recipe_file
 from vitrude.data.patches import CLASSES_2, CLASSES_4, PATCH_MARGIN_PX, DatasetError, PatchDataset, cut_patch
 from vitrude.detect.keypoints import WINDOW_HEIGHT_PX, WINDOW_WIDTH_PX, lattice_keypoints
-from vitrude.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -64,26 +64,12 @@ class DatasetRecipe:
 
 
 def recipes_dir() -> Path:
-    return Path(__file__).resolve().parents[2] / "datasets" / "paper"
-
-
-def available_recipes() -> list[str]:
-    return sorted(p.stem for p in recipes_dir().glob("*.yaml"))
+    return DATASETS_DIR / "paper"
 
 
 def load_recipe(name_or_path: str) -> DatasetRecipe:
     """A recipe by name (``RGB_4``) from ``datasets/paper`` or from a YAML path."""
-    path = Path(name_or_path)
-    if path.suffix not in (".yaml", ".yml"):
-        path = recipes_dir() / f"{name_or_path}.yaml"
-        if not path.is_file():
-            raise ConfigError(f"unknown dataset recipe {name_or_path!r}; known: {', '.join(available_recipes())}")
-    data = load_yaml_mapping(path)
-    data.setdefault("name", path.stem)
-    try:
-        return from_mapping(DatasetRecipe, data)
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
+    return load_recipe_file(DatasetRecipe, resolve_recipe(name_or_path, recipes_dir(), "dataset recipe"))
 
 
 def simulation_for(

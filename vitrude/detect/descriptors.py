@@ -23,7 +23,6 @@ from vitrude.detect.colour import N_COLOURS, QUANTISER_VERSION, colour_classes
 from vitrude.detect.lbp import lbp_codes, n_codes
 
 DescriptorName = Literal["by-colour", "plus-colour"]
-DESCRIPTORS: tuple[str, ...] = ("by-colour", "plus-colour")
 
 
 @dataclass(frozen=True)

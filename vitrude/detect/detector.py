@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vitrude.detect.descriptors import DescriptorSettings, code_maps, patch_descriptors, window_descriptors
+from vitrude.detect.descriptors import CodeMaps, DescriptorSettings, code_maps, patch_descriptors, window_descriptors
 from vitrude.detect.keypoints import KeypointSettings, lattice_keypoints
 from vitrude.detect.svm import SvmModel, SvmSettings, train_svm
 from vitrude.errors import VitrudeError
@@ -53,6 +53,24 @@ class DetectorSettings:
     keypoints: KeypointSettings = field(default_factory=KeypointSettings)
     svm: SvmSettings = field(default_factory=SvmSettings)
     grouping: GroupingSettings = field(default_factory=GroupingSettings)
+
+
+PAPER_KERNELS: tuple[SvmSettings, ...] = (
+    SvmSettings("linear"),
+    SvmSettings("rbf"),
+    SvmSettings("poly", 0.0),
+    SvmSettings("poly", 100.0),
+)
+
+
+def paper_configurations() -> list[DetectorSettings]:
+    """The paper's 8 detector configurations per dataset, in its tables' order: by colour then
+    plus colour, each with LINEAR, RBF, POLY_C_0, POLY_C_100."""
+    return [
+        DetectorSettings(descriptor=DescriptorSettings(name=name), svm=kernel)
+        for name in ("by-colour", "plus-colour")
+        for kernel in PAPER_KERNELS
+    ]
 
 
 @dataclass(frozen=True)
@@ -116,17 +134,21 @@ class TrunkDetector:
 
     def classify_windows(self, rgb: NDArray[np.uint8]) -> WindowResult:
         """Every keypoint window of an RGB frame with its class and trunk score."""
+        return self._classify(rgb)[0]
+
+    def _classify(self, rgb: NDArray[np.uint8]) -> tuple[WindowResult, CodeMaps | None]:
+        """The classified keypoint windows and the frame's code maps (None without keypoints)."""
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        corners = lattice_keypoints(gray, self.settings.keypoints)
         kp = self.settings.keypoints
+        corners = lattice_keypoints(gray, kp)
         if len(corners) == 0:
-            return WindowResult(corners, np.zeros(0, np.int64), np.zeros(0))
+            return WindowResult(corners, np.zeros(0, np.int64), np.zeros(0)), None
         maps = code_maps(rgb, self.settings.descriptor, gray)
         features = window_descriptors(
             maps, corners, (kp.window_height_px, kp.window_width_px), self.settings.descriptor
         )
         classes, score = self.predict_features(features)
-        return WindowResult(corners, classes, score)
+        return WindowResult(corners, classes, score), maps
 
     def detect(self, frame: Frame | NDArray[np.uint8], stamp_ns: int | None = None) -> list[TrunkDetection]:
         """Trunk instances in one frame, left to right."""
@@ -138,17 +160,9 @@ class TrunkDetector:
         self, rgb: NDArray[np.uint8], stamp_ns: int = 0
     ) -> tuple[list[TrunkDetection], WindowResult]:
         """Trunk instances and the classified keypoint windows they came from."""
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        kp = self.settings.keypoints
-        corners = lattice_keypoints(gray, kp)
-        if len(corners) == 0:
-            return [], WindowResult(corners, np.zeros(0, np.int64), np.zeros(0))
-        maps = code_maps(rgb, self.settings.descriptor, gray)
-        features = window_descriptors(
-            maps, corners, (kp.window_height_px, kp.window_width_px), self.settings.descriptor
-        )
-        classes, score = self.predict_features(features)
-        windows = WindowResult(corners, classes, score)
+        windows, maps = self._classify(rgb)
+        if maps is None:
+            return [], windows
         scan = (
             (lambda groups: self._fine_scan(maps, rgb.shape[:2], groups))
             if self.settings.grouping.refine_axis

@@ -38,13 +38,6 @@ class KeypointSettings:
     min_edge_fraction: float = 0.03
 
 
-def sobel_magnitude(gray: NDArray[np.uint8]) -> NDArray[np.float32]:
-    """(H, W) Sobel gradient magnitude (3 x 3), grey levels per pixel."""
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
-    return cv2.magnitude(gx, gy)
-
-
 def sobel_l1(gray: NDArray[np.uint8]) -> NDArray[np.int16]:
     """(H, W) |Sobel x| + |Sobel y| (3 x 3) in 16-bit integers: the edge strength used for the
     keypoints (the L1 magnitude: cheaper than the L2 one and as good for a threshold)."""

@@ -175,5 +175,7 @@ def lbp_codes(gray: NDArray, points: int = 8, radius: float = 2.0, method: LbpMe
         image = image.astype(np.float64)
     codes = _lbp_default(np.ascontiguousarray(image), points, float(radius))
     if method == "nri_uniform":
-        return _UNIFORM_LUTS.setdefault(points, uniform_lut(points).astype(np.uint16))[codes]
+        if points not in _UNIFORM_LUTS:
+            _UNIFORM_LUTS[points] = uniform_lut(points).astype(np.uint16)
+        return _UNIFORM_LUTS[points][codes]
     return codes

@@ -25,7 +25,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 KernelName = Literal["linear", "rbf", "poly"]
-KERNELS: tuple[str, ...] = ("linear", "rbf", "poly")
 
 
 @dataclass(frozen=True)

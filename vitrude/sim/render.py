@@ -39,8 +39,6 @@ ID_CORDON = -3  # the cordon arms along the wire at the top of each vine
 # material labels per pixel (the segmentation truth the patch datasets are cut with)
 MATERIALS: tuple[str, ...] = ("sky", "floor", "bank", "distant", "canopy", "trunk", "mast", "cordon")
 M_SKY, M_FLOOR, M_BANK, M_DISTANT, M_CANOPY, M_TRUNK, M_MAST, M_CORDON = range(8)
-_SKY = ID_BACKGROUND
-_CANOPY_ID = ID_CANOPY
 _PLANT_TEX_COLS = 24
 _CANOPY_BLOCK = 4  # canopy segments merged into one quad far from the camera
 _CANOPY_LOD_M = 7.0  # blocks closer than this are drawn segment by segment
@@ -224,7 +222,7 @@ class Renderer:
         colour, kind = self._shade_background(cam_pos, hit_r, piece, geometry, sun_gain, t_s)
         image = colour.reshape(self.height, self.width, 3)
         bg_depth = hit_r.reshape(self.height, self.width)
-        ids = np.full((self.height, self.width), _SKY, np.int32)
+        ids = np.full((self.height, self.width), ID_BACKGROUND, np.int32)
         visible = self._draw_objects(image, ids, bg_depth, cam_pos, r_world_opt, sun_gain)
         labels = self._labels(kind, ids)
         return RenderedFrame(self._sensor(image, yaw_rate_rps, rng), visible, ids, labels)
@@ -530,7 +528,7 @@ class Renderer:
             else:
                 c0, c1 = canopy["cols"][i]
                 tex = self._canopy_tex[canopy["texture"][i]][:, c0:c1]
-                self._composite(image, ids, bg_depth, tex, canopy["quad"][i], depth, _CANOPY_ID, rgb_gain=light)
+                self._composite(image, ids, bg_depth, tex, canopy["quad"][i], depth, ID_CANOPY, rgb_gain=light)
                 wire = canopy["wire"][i]
                 if wire is not None:
                     cv2.line(image, wire[0], wire[1], wire_colour, 1)

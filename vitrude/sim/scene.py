@@ -7,16 +7,14 @@ name in ``datasets/scenes``; a path to a YAML file works too.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from vitrude.camera import CameraIntrinsics, CameraMount
-from vitrude.config import from_mapping, load_yaml_mapping, merge_overrides, require
-from vitrude.errors import ConfigError
+from vitrude.config import DATASETS_DIR, load_recipe, require, resolve_recipe
 
 CameraProfile = Literal["rgb", "noir", "noir-filter"]
-CAMERA_PROFILES: tuple[str, ...] = ("rgb", "noir", "noir-filter")
 
 
 @dataclass(frozen=True)
@@ -185,41 +183,9 @@ class SceneConfig:
 
 def scenes_dir() -> Path:
     """The folder of the bundled scene recipes (``datasets/scenes`` beside the package)."""
-    return Path(__file__).resolve().parents[2] / "datasets" / "scenes"
-
-
-def available_scenes() -> list[str]:
-    """Names of the bundled scene recipes."""
-    return sorted(p.stem for p in scenes_dir().glob("*.yaml"))
-
-
-def resolve_scene_path(name_or_path: str) -> Path:
-    """A scene name (``default``) or a YAML path -> the file to read."""
-    path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") or path.exists():
-        if not path.is_file():
-            raise ConfigError(f"scene file {path} does not exist")
-        return path
-    candidate = scenes_dir() / f"{name_or_path}.yaml"
-    if not candidate.is_file():
-        known = ", ".join(available_scenes()) or "none"
-        raise ConfigError(f"unknown scene {name_or_path!r}: give a YAML file or one of: {known}")
-    return candidate
+    return DATASETS_DIR / "scenes"
 
 
 def load_scene(name_or_path: str = "default", overrides: dict[str, Any] | None = None) -> SceneConfig:
     """Read a scene recipe, apply ``overrides`` (a nested mapping), validate everything."""
-    path = resolve_scene_path(name_or_path)
-    data = load_yaml_mapping(path)
-    data.setdefault("name", path.stem)
-    if overrides:
-        data = merge_overrides(data, overrides)
-    try:
-        return from_mapping(SceneConfig, data)
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
-
-
-def with_duration(scene: SceneConfig, duration_s: float | None) -> SceneConfig:
-    """A copy of ``scene`` with another duration (None keeps the route's own length)."""
-    return replace(scene, duration_s=duration_s) if duration_s is not None else scene
+    return load_recipe(SceneConfig, resolve_recipe(name_or_path, scenes_dir(), "scene"), overrides)

@@ -179,12 +179,3 @@ def local_to_geodetic(
     lat = origin_lat_deg + np.degrees(xy_m[:, 1] / EARTH_RADIUS_M)
     lon = origin_lon_deg + np.degrees(xy_m[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(origin_lat_deg))))
     return lat, lon
-
-
-def geodetic_to_local(
-    lat_deg: NDArray[np.float64], lon_deg: NDArray[np.float64], origin_lat_deg: float, origin_lon_deg: float
-) -> NDArray[np.float64]:
-    """Inverse of :func:`local_to_geodetic`: (N, 2) east/north metres."""
-    y = np.radians(np.asarray(lat_deg) - origin_lat_deg) * EARTH_RADIUS_M
-    x = np.radians(np.asarray(lon_deg) - origin_lon_deg) * EARTH_RADIUS_M * math.cos(math.radians(origin_lat_deg))
-    return np.stack([x, y], axis=1)

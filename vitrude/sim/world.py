@@ -85,9 +85,6 @@ class World:
     canopy: tuple[CanopySegment, ...]
 
     # ---- terrace geometry -------------------------------------------------------------------
-    def terrace_height_m(self, k: int | NDArray[np.int64]) -> NDArray[np.float64]:
-        return np.asarray(k, dtype=np.float64) * self.config.bank_height_m
-
     def alley_c_m(self, k: int) -> float:
         """Contour coordinate of the centre of terrace k's alley."""
         return k * self.config.terrace_pitch_m
