@@ -74,15 +74,6 @@ def _iter_source(source: Path, image_topic: str | None) -> Iterator[tuple[str, i
         yield path.name, 0, cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def _visible_by_stamp(truth_dir: Path) -> dict[int, Any]:
-    path = Path(truth_dir) / "visible.csv"
-    if not path.is_file():
-        raise VitrudeError(f"{path}: no visibility truth (give the truth/ folder of a simulated run)")
-    visible = np.genfromtxt(path, delimiter=",", names=True)
-    stamps = visible["stamp_ns"].astype(np.int64)
-    return {int(s): visible[stamps == s] for s in np.unique(stamps)}
-
-
 def _bearing_columns(detection, camera) -> list[str]:
     """bearing_rad, sigma_rad, range_m, range_sigma_m of a detection ('' when unknown)."""
     if camera is None:
@@ -118,7 +109,11 @@ def detect_to_folder(
     csv_path = out / "detections.csv"
     tmp = csv_path.with_name(".detections.csv.partial")
     n_images = n_det = 0
-    truth = _visible_by_stamp(truth_dir) if truth_dir is not None else None
+    truth, no_rows = None, None
+    if truth_dir is not None:
+        from vitrude.sim.simulate import read_visible_by_stamp
+
+        truth, no_rows = read_visible_by_stamp(truth_dir)
     scores = InstanceScores() if truth is not None else None
     matched_truth = 0
     bag = _is_bag(source)
@@ -146,7 +141,7 @@ def detect_to_folder(
                     rows = truth.get(stamp)
                     matched_truth += rows is not None
                     if rows is None:  # no trunk in view in this frame
-                        rows = next(iter(truth.values()))[:0]
+                        rows = no_rows
                     scores.add_frame(
                         np.array([d.u_px for d in found]),
                         rows["u_px"],

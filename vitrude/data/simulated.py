@@ -168,14 +168,11 @@ def build_simulated_dataset(
 ) -> PatchDataset:
     """Build the dataset of ``recipe`` (simulating its run first if it is not cached)."""
     from vitrude.bags import BagReader
+    from vitrude.sim.simulate import read_visible_by_stamp
 
     folder = simulation_for(recipe, cache_dir, workers, on_frame)
     bag = next(folder.glob("*.mcap"))
-    visible = np.genfromtxt(folder / "truth" / "visible.csv", delimiter=",", names=True)
-    by_stamp: dict[int, NDArray] = {}
-    stamps = visible["stamp_ns"].astype(np.int64)
-    for s in np.unique(stamps):
-        by_stamp[int(s)] = visible[stamps == s]
+    by_stamp, no_rows = read_visible_by_stamp(folder / "truth")
     four = recipe.classes == 4
     # internal class codes -> dataset labels
     to_label = {_TRUNK: 0, _SKY: 1, _FLOOR: 2, _OTHER: 3} if four else {_TRUNK: 0, _SKY: 1, _FLOOR: 1, _OTHER: 1}
@@ -187,7 +184,7 @@ def build_simulated_dataset(
             labels = cv2.imread(str(folder / "truth" / "labels" / f"{frame.stamp_ns}.png"), cv2.IMREAD_UNCHANGED)
             if labels is None:
                 raise DatasetError(f"{folder}: no label mask for frame {frame.stamp_ns}")
-            rows = by_stamp.get(frame.stamp_ns, visible[:0])
+            rows = by_stamp.get(frame.stamp_ns, no_rows)
             for cls, top, left in _frame_candidates(frame.image, labels, rows, four, rng, recipe.hard_negatives):
                 candidates.append((i, to_label[cls], top, left))
             frame_stamps.append(frame.stamp_ns)

@@ -25,7 +25,7 @@ from slam.io import format_tum
 from slam.types import Trajectory2D
 from vitrude.bags import TOPIC_GROUND_TRUTH, TOPIC_ODOM, BagFormat, BagWriter
 from vitrude.config import dump_yaml, from_mapping, to_mapping
-from vitrude.errors import ConfigError, OutputError
+from vitrude.errors import ConfigError, OutputError, VitrudeError
 from vitrude.sim.render import Renderer, VisibleTrunks
 from vitrude.sim.route import Route, build_route
 from vitrude.sim.scene import SceneConfig
@@ -342,6 +342,20 @@ def _write_bag_and_visibility(
         flush_until(writer, np.iinfo(np.int64).max)
     tmp_csv.rename(visible_csv)
     return n_frames
+
+
+def read_visible_by_stamp(truth_dir: Path) -> tuple[dict[int, NDArray], NDArray]:
+    """``truth/visible.csv`` grouped by frame: {stamp_ns: rows} (one pass over the sorted
+    stamps), and an empty table of the same columns for frames with no trunk in view."""
+    path = Path(truth_dir) / "visible.csv"
+    if not path.is_file():
+        raise VitrudeError(f"{path}: no visibility truth (give the truth/ folder of a simulated run)")
+    visible = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True))
+    order = np.argsort(visible["stamp_ns"].astype(np.int64), kind="stable")
+    visible = visible[order]
+    stamps, starts = np.unique(visible["stamp_ns"].astype(np.int64), return_index=True)
+    groups = np.split(visible, starts[1:])
+    return {int(s): g for s, g in zip(stamps, groups, strict=True)}, visible[:0]
 
 
 def _write_truth_files(sim: Simulation, truth_dir: Path) -> None:
