@@ -97,26 +97,57 @@ class InstanceScores:
         truth_u: NDArray[np.float64],
         truth_width: NDArray[np.float64],
         required: NDArray[np.bool_],
+        seen: NDArray[np.bool_] | None = None,
     ) -> None:
+        """Match one frame's detection columns (D,) to its truth trunks (T,): the required
+        trunks first, then the other ``seen`` ones (all when None), each pass one-to-one,
+        nearest first. A trunk that is not seen (hidden behind another trunk or the canopy)
+        explains no detection. ``truth_u`` is (T,) or, for leaning trunks, (D, T): the axis of
+        each trunk at the row each detection was measured at (``truth_axis_columns``)."""
         det = np.asarray(detected_u, np.float64)
         tu = np.asarray(truth_u, np.float64)
         half = np.maximum(np.asarray(truth_width, np.float64) / 2, 1.5)
+        required = np.asarray(required, bool)
+        seen = np.ones(len(half), bool) if seen is None else np.asarray(seen, bool) | required
         self.frames += 1
         self.detections += len(det)
         self.required += int(np.sum(required))
-        if len(det) == 0 or len(tu) == 0:
+        if len(det) == 0 or len(half) == 0:
             return
-        dist = np.abs(det[:, None] - tu[None, :])
-        pairs = sorted((dist[i, j], i, j) for i, j in zip(*np.nonzero(dist <= half[None, :]), strict=True))
+        dist = np.abs(det[:, None] - (tu if tu.ndim == 2 else tu[None, :]))
         used_d: set[int] = set()
-        used_t: set[int] = set()
-        for _d, i, j in pairs:
-            if i in used_d or j in used_t:
-                continue
-            used_d.add(i)
-            used_t.add(j)
-            self.detections_matched += 1
-            self.required_matched += bool(required[j])
+        for candidates in (required, seen & ~required):
+            within = (dist <= half[None, :]) & candidates[None, :]
+            used_t: set[int] = set()
+            for _d, i, j in sorted((dist[i, j], i, j) for i, j in zip(*np.nonzero(within), strict=True)):
+                if i in used_d or j in used_t:
+                    continue
+                used_d.add(i)
+                used_t.add(j)
+                self.detections_matched += 1
+                self.required_matched += bool(required[j])
+
+
+def truth_axis_columns(visible_rows, detected_v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(D, T) the column of each truth trunk's axis at each detection's row (NaN rows: the
+    trunk's ``u_px`` at mid-height), on the line through its base and top; truth files without
+    ``u_base_px`` give ``u_px`` everywhere."""
+    v = np.asarray(detected_v, np.float64)[:, None]
+    u_mid = np.asarray(visible_rows["u_px"], np.float64)[None, :]
+    names = visible_rows.dtype.names or ()
+    if "u_base_px" not in names:
+        return np.broadcast_to(u_mid, (len(v), u_mid.shape[1])).copy()
+    ub, ut = visible_rows["u_base_px"][None, :], visible_rows["u_top_px"][None, :]
+    vb, vt = visible_rows["v_base_px"][None, :], visible_rows["v_top_px"][None, :]
+    dv = np.where(np.abs(vt - vb) < 1e-6, 1e-6, vt - vb)
+    on_axis = ub + (v - vb) * (ut - ub) / dv
+    return np.where(np.isnan(v), u_mid, on_axis)
+
+
+def seen_trunks(visible_rows, max_occluded: float = 0.9) -> NDArray[np.bool_]:
+    """Which rows of a frame's visibility truth can explain a detection: at least
+    1 - ``max_occluded`` of the trunk's pixels are in the image."""
+    return visible_rows["occluded_fraction"] <= max_occluded
 
 
 def required_trunks(

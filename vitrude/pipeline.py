@@ -97,7 +97,7 @@ def detect_to_folder(
     """Run the detector; returns (images, trunk instances, InstanceScores or None). With
     ``truth_dir`` (a simulated run's truth/), detections are scored against visible.csv."""
     from vitrude.detect.detector import TrunkDetector
-    from vitrude.evaluate import InstanceScores, required_trunks
+    from vitrude.evaluate import InstanceScores, required_trunks, seen_trunks, truth_axis_columns
     from vitrude.plot import annotate_windows, save_image
 
     source, out = Path(source), Path(out)
@@ -144,9 +144,10 @@ def detect_to_folder(
                         rows = no_rows
                     scores.add_frame(
                         np.array([d.u_px for d in found]),
-                        rows["u_px"],
+                        truth_axis_columns(rows, np.array([np.nan if d.v_px is None else d.v_px for d in found])),
                         rows["width_px"],
                         required_trunks(rows, rgb.shape[0]),
+                        seen_trunks(rows),
                     )
                 for d in found:
                     writer.writerow(

@@ -74,7 +74,8 @@ WINDOW_COLOURS = {"sky": (230, 40, 40), "trunk": (40, 220, 40), "floor": (40, 90
 
 def annotate_windows(rgb: NDArray[np.uint8], windows, classes: tuple[str, ...], detections=()) -> NDArray[np.uint8]:
     """The paper's Fig. 7: window rectangles coloured by class (red sky, green trunk, blue
-    floor; others not drawn), and a yellow line on each detected trunk axis."""
+    floor; others not drawn), and a yellow line on each detected trunk axis (a cross where its column
+    was measured, a circle at its base row)."""
     import cv2
 
     out = np.ascontiguousarray(rgb.copy())
@@ -94,6 +95,8 @@ def annotate_windows(rgb: NDArray[np.uint8], windows, classes: tuple[str, ...], 
     for d in detections:
         u = int(round(d.u_px))
         cv2.line(out, (u, 0), (u, h - 1), (255, 230, 0), 1)
+        if d.v_px is not None:  # where the column was measured on the fitted axis
+            cv2.drawMarker(out, (u, int(d.v_px)), (255, 230, 0), cv2.MARKER_TILTED_CROSS, 9, 2)
         if d.v_base_px is not None:
             cv2.circle(out, (u, int(d.v_base_px)), 4, (255, 230, 0), 2)
     return out

@@ -51,13 +51,15 @@ class Frame:
 
 @dataclass(frozen=True)
 class TrunkDetection:
-    """A trunk found in a frame: the column of its axis, its base row if seen, score and class."""
+    """A trunk found in a frame: the column ``u_px`` of its axis at row ``v_px`` (trunks lean:
+    the column depends on the row; None when unknown), its base row if seen, score and class."""
 
     stamp_ns: int
     u_px: float
     v_base_px: float | None
     score: float
     cls: str = "trunk"
+    v_px: float | None = None
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.u_px):

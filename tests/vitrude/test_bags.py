@@ -58,7 +58,17 @@ def test_truth_files_are_complete(tiny_run):
     tum = np.loadtxt(out.truth_dir / "trajectory.tum")
     assert tum.shape == (len(sim.odometry.stamps_ns), 8)
     vis = np.genfromtxt(out.truth_dir / "visible.csv", delimiter=",", names=True)
-    assert vis.dtype.names == ("stamp_ns", "trunk_id", "u_px", "v_base_px", "v_top_px", "width_px", "occluded_fraction")
+    assert vis.dtype.names == (
+        "stamp_ns",
+        "trunk_id",
+        "u_px",
+        "v_base_px",
+        "v_top_px",
+        "width_px",
+        "occluded_fraction",
+        "u_base_px",
+        "u_top_px",
+    )
     assert len(np.unique(vis["stamp_ns"])) == len(sim.frame_stamps_ns)
     assert (out.bag.parent / "scene.yaml").read_text().count("seed:") == 1
 

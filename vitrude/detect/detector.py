@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.detect.axis import band_votes, fit_axis
 from vitrude.detect.descriptors import CodeMaps, DescriptorSettings, code_maps, patch_descriptors, window_descriptors
 from vitrude.detect.keypoints import KeypointSettings, lattice_keypoints
 from vitrude.detect.svm import SvmModel, SvmSettings, train_svm
@@ -44,7 +45,9 @@ class GroupingSettings:
     column_gap_px: int = 20  # windows whose centres are closer than this in u belong together
     refine_axis: bool = True  # re-centre each trunk by a fine horizontal scan of the classifier
     scan_step_px: int = 3  # the fine scan's step; it covers +- half a window width
-    merge_px: float = 6.0  # instances closer than this after refinement are one trunk
+    merge_px: float = 10.0  # instances closer than this after refinement are one trunk
+    axis_search_px: int = 20  # the edge-pair axis fit looks this far either side of the scan's column
+    require_axis: bool = True  # drop instances whose axis no two bands of edges agree on
 
 
 @dataclass(frozen=True)
@@ -322,9 +325,11 @@ def group_trunk_windows(
 ) -> list[TrunkDetection]:
     """Trunk windows -> trunk instances: windows whose centre columns lie within
     ``column_gap_px`` of each other form one trunk; its column is the score-weighted mean centre,
-    refined by ``scan`` (the detector's fine horizontal scan) when given, else to the middle of
-    the strongest pair of vertical edges; its base is the bottom of its lowest window when the
-    window below it is floor (4 classes) or not a trunk."""
+    refined by ``scan`` (the detector's fine horizontal scan) when given, then (``refine_axis``)
+    by the edge-pair axis fit of :mod:`vitrude.detect.axis` over the group's rows, which also
+    confirms it (``require_axis``); its base is mid-way down its lowest window when the window
+    below it is floor (4 classes) or not a trunk. The column is given at the lowest row of the
+    fitted axis (``TrunkDetection.v_px``), near the base."""
     kp = settings.keypoints
     is_trunk = windows.classes == trunk_index
     if not np.any(is_trunk):
@@ -339,7 +344,8 @@ def group_trunk_windows(
             groups[-1].append(int(idx))
         else:
             groups.append([int(idx)])
-    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if settings.grouping.refine_axis else None
+    grouping = settings.grouping
+    gx = _horizontal_gradient(rgb) if grouping.refine_axis else None
     floor_index = classes.index("floor") if "floor" in classes else None
     scanned = scan([corners[g] for g in groups]) if scan is not None else [None] * len(groups)
     out = []
@@ -351,12 +357,16 @@ def group_trunk_windows(
         score = float(scores[g].max())
         top = int(corners[g, 0].min())
         bottom = int(corners[g, 0].max()) + kp.window_height_px
+        v_px: float | None = None
         if refined is not None:
             u, score = refined
-        if gray is not None:
-            u = _refine_axis(gray, u, top, bottom, kp.window_width_px // 2)
+        axis = fit_axis(band_votes(gx, u, top, bottom, grouping.axis_search_px)) if gx is not None else None
+        if gx is not None and axis is None and grouping.require_axis:
+            continue
         v_base = _base_row(windows, corners[g], bottom, trunk_index, floor_index, kp, rgb.shape[0])
-        out.append(TrunkDetection(stamp_ns=stamp_ns, u_px=u, v_base_px=v_base, score=score, cls="trunk"))
+        if axis is not None:  # the column at the lowest band of the axis (the base row estimate is
+            u, v_px = axis.u_px, axis.v_px  # +- 17 px: extrapolating to it costs 4 points of precision)
+        out.append(TrunkDetection(stamp_ns=stamp_ns, u_px=u, v_base_px=v_base, score=score, cls="trunk", v_px=v_px))
     return _suppress_duplicates(out, settings.grouping.merge_px)
 
 
@@ -370,26 +380,9 @@ def _suppress_duplicates(detections: list[TrunkDetection], merge_px: float) -> l
     return sorted(kept, key=lambda d: d.u_px)
 
 
-def _refine_axis(gray: NDArray[np.uint8], u: float, top: int, bottom: int, width: int) -> float:
-    """The middle of the strongest rising/falling edge pair near column ``u``, else ``u``."""
-    h, w = gray.shape
-    c0, c1 = int(max(0, u - width)), int(min(w, u + width))
-    if c1 - c0 < 6:
-        return u
-    band = gray[max(0, top) : min(h, bottom), c0:c1].astype(np.float32)
-    profile = np.diff(band.mean(axis=0))
-    if len(profile) < 4:
-        return u
-    left = int(np.argmax(np.abs(profile)))
-    sign = np.sign(profile[left])
-    best, best_j = 0.0, None
-    for j in range(len(profile)):
-        if np.sign(profile[j]) == -sign and 3 <= abs(j - left) <= 2 * width:
-            if abs(profile[j]) > best:
-                best, best_j = abs(profile[j]), j
-    if best_j is None or best < 0.3 * abs(profile[left]):
-        return u
-    return c0 + 0.5 * (left + best_j) + 1.0
+def _horizontal_gradient(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """(H, W) 3 x 3 Sobel x of the grey image, float32."""
+    return cv2.Sobel(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cv2.CV_32F, 1, 0, ksize=3)
 
 
 def _base_row(

@@ -55,6 +55,8 @@ class VisibleTrunks:
     v_top_px: NDArray[np.float64]
     width_px: NDArray[np.float64]
     occluded_fraction: NDArray[np.float64]
+    u_base_px: NDArray[np.float64]  # the axis at the base and at the top (trunks lean)
+    u_top_px: NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -586,6 +588,8 @@ class Renderer:
             "u_px": mid_px[:, 0],
             "v_base_px": _project(base_o[:, None, :], k)[:, 0, 1],
             "v_top_px": _project(top_o[:, None, :], k)[:, 0, 1],
+            "u_base_px": _project(base_o[:, None, :], k)[:, 0, 0],
+            "u_top_px": _project(top_o[:, None, :], k)[:, 0, 0],
             "width_px": k.fx_px * pl.diameter_m[sel] / mid_o[:, 2],
             "arms": self._cordon_arms(sel, cam, r_opt_world),
             "shading": shading.astype(np.float32),
@@ -732,10 +736,19 @@ class Renderer:
             pid = int(plants["id"][i])
             visible = min(int(counts[pid]), n_total)
             rows.append(
-                (pid, u, plants["v_base_px"][i], plants["v_top_px"][i], plants["width_px"][i], 1.0 - visible / n_total)
+                (
+                    pid,
+                    u,
+                    plants["v_base_px"][i],
+                    plants["v_top_px"][i],
+                    plants["width_px"][i],
+                    1.0 - visible / n_total,
+                    plants["u_base_px"][i],
+                    plants["u_top_px"][i],
+                )
             )
         rows.sort()
-        arr = np.array(rows, dtype=np.float64).reshape(-1, 6)
+        arr = np.array(rows, dtype=np.float64).reshape(-1, 8)
         return VisibleTrunks(
             trunk_id=arr[:, 0].astype(np.int64),
             u_px=arr[:, 1],
@@ -743,6 +756,8 @@ class Renderer:
             v_top_px=arr[:, 3],
             width_px=arr[:, 4],
             occluded_fraction=arr[:, 5],
+            u_base_px=arr[:, 6],
+            u_top_px=arr[:, 7],
         )
 
     # ---- sensor ------------------------------------------------------------------------------

@@ -315,7 +315,7 @@ def _write_bag_and_visibility(
     n_frames = 0
     tmp_csv = visible_csv.with_name(visible_csv.name + ".partial")
     with BagWriter(bag, fmt) as writer, tmp_csv.open("w", encoding="utf-8") as csv:
-        csv.write("stamp_ns,trunk_id,u_px,v_base_px,v_top_px,width_px,occluded_fraction\n")
+        csv.write("stamp_ns,trunk_id,u_px,v_base_px,v_top_px,width_px,occluded_fraction,u_base_px,u_top_px\n")
         mount = cam.mount
         writer.write_tf_static(
             sim.start_ns, BASE_FRAME, CAMERA_FRAME, mount.translation_base_m, mount.quaternion_xyzw()
@@ -334,7 +334,8 @@ def _write_bag_and_visibility(
             for j in range(len(vis.trunk_id)):
                 csv.write(
                     f"{frame.stamp_ns},{vis.trunk_id[j]},{vis.u_px[j]:.2f},{vis.v_base_px[j]:.2f},"
-                    f"{vis.v_top_px[j]:.2f},{vis.width_px[j]:.2f},{vis.occluded_fraction[j]:.3f}\n"
+                    f"{vis.v_top_px[j]:.2f},{vis.width_px[j]:.2f},{vis.occluded_fraction[j]:.3f},"
+                    f"{vis.u_base_px[j]:.2f},{vis.u_top_px[j]:.2f}\n"
                 )
             n_frames += 1
             if on_frame is not None:

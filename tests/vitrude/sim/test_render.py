@@ -56,6 +56,32 @@ def test_visible_truth_agrees_with_the_id_buffer(sim, renderer):
     assert checked >= 10
 
 
+def test_truth_axis_runs_along_the_rendered_trunk(sim, renderer):
+    """u_base_px/u_top_px give the (leaning) axis: at rows near the base and the top of an
+    unoccluded trunk its pixels straddle the axis column, not the mid-height one."""
+    from vitrude.evaluate import truth_axis_columns
+
+    checked = 0
+    for index in (5, 20, 60, 110):
+        out = _render(sim, renderer, index)
+        vis = out.visible
+        for j in np.nonzero((vis.occluded_fraction < 0.05) & (vis.width_px > 8))[0]:
+            for frac in (0.15, 0.5, 0.85):
+                v = vis.v_base_px[j] + frac * (vis.v_top_px[j] - vis.v_base_px[j])
+                if not 0 <= v < 480:
+                    continue
+                rows = np.zeros(1, [(n, float) for n in ("u_px", "u_base_px", "u_top_px", "v_base_px", "v_top_px")])
+                for n in rows.dtype.names:
+                    rows[n] = getattr(vis, n)[j]
+                u_axis = truth_axis_columns(rows, np.array([v]))[0, 0]
+                cols = np.nonzero(out.ids[int(v)] == vis.trunk_id[j])[0]
+                if len(cols) < 4:
+                    continue  # cordon arm or canopy in front at this row
+                assert abs(0.5 * (cols.min() + cols.max()) - u_axis) <= 2.0, f"frame {index}, trunk {vis.trunk_id[j]}"
+                checked += 1
+    assert checked >= 15
+
+
 def test_occlusion_is_measured(sim, renderer):
     fractions = np.concatenate([_render(sim, renderer, i).visible.occluded_fraction for i in (10, 30, 50, 70)])
     assert (fractions > 0.5).any() and (fractions < 0.05).any()

@@ -1,0 +1,50 @@
+import numpy as np
+
+from vitrude.evaluate import InstanceScores, seen_trunks, truth_axis_columns
+
+_COLUMNS = ("u_px", "v_base_px", "v_top_px", "width_px", "occluded_fraction", "u_base_px", "u_top_px")
+
+
+def _rows(*trunks):
+    rows = np.zeros(len(trunks), [(n, float) for n in _COLUMNS])
+    for i, t in enumerate(trunks):
+        for n, v in zip(_COLUMNS, t, strict=True):
+            rows[n][i] = v
+    return rows
+
+
+def test_a_detection_on_a_near_trunk_is_not_taken_by_a_hidden_one_behind_it():
+    # near trunk at 100 (required), a far one hidden behind it at 101, one half hidden at 140
+    rows = _rows(
+        (100, 400, 100, 20, 0.0, 100, 100),
+        (101, 250, 200, 4, 1.0, 101, 101),
+        (140, 250, 200, 4, 0.5, 140, 140),
+    )
+    required = np.array([True, False, False])
+    s = InstanceScores()
+    s.add_frame(np.array([101.0, 140.5, 300.0]), rows["u_px"], rows["width_px"], required, seen_trunks(rows))
+    assert (s.detections, s.detections_matched, s.required, s.required_matched) == (3, 2, 1, 1)
+    # without the 'seen' rule the hidden trunk would explain the first detection (old behaviour)
+    old = InstanceScores()
+    old.add_frame(np.array([101.0]), rows["u_px"], rows["width_px"], np.array([True, False, False]))
+    assert old.required_matched == 1  # required trunks are matched first in any case
+
+
+def test_one_detection_matches_one_trunk():
+    rows = _rows((100, 400, 100, 20, 0.0, 100, 100))
+    s = InstanceScores()
+    s.add_frame(np.array([99.0, 102.0]), rows["u_px"], rows["width_px"], np.array([True]), seen_trunks(rows))
+    assert s.detections_matched == 1 and s.precision == 0.5 and s.recall == 1.0
+
+
+def test_leaning_trunks_are_scored_at_the_detection_row():
+    # axis from (u 90, v 400) at the base to (u 130, v 100) at the top; mid-height column 110
+    rows = _rows((110, 400, 100, 10, 0.0, 90, 130))
+    at = truth_axis_columns(rows, np.array([400.0, 250.0, np.nan]))
+    np.testing.assert_allclose(at[:, 0], [90.0, 110.0, 110.0])
+    s = InstanceScores()
+    s.add_frame(np.array([91.0]), truth_axis_columns(rows, np.array([400.0])), rows["width_px"], np.array([True]))
+    assert s.required_matched == 1
+    s = InstanceScores()
+    s.add_frame(np.array([91.0]), rows["u_px"], rows["width_px"], np.array([True]))  # at mid-height: 19 px off
+    assert s.required_matched == 0
