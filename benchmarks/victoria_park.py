@@ -6,17 +6,25 @@ iSAM2 loop over the same factors, timed in the same run.
 Case (b): bearing only with the file's associations: delayed initialisation (>= 3 sightings,
 5 deg parallax), Huber kernel, weak (50 m) landmark priors, bearing sigma 0.05 rad (the file's
 0.2 rad is ~4x pessimistic: the robust spread of the residuals at the optimum is 0.034 rad).
-Case (c), our own data association, is not written yet (issue 4).
+Case (c): range + bearing with the tree ids removed: slam.association's front end (continuity
+gates from the sensor's noise, re-observations and loop closures gated with iSAM2's joint
+marginals, Hungarian assignment, tentative tracks of >= 3 sightings) decides the associations
+online, with the noise it assumes (slam.victoria_park.FrontEndNoise: sightings 0.07 rad /
+0.3 m, odometry covariance x9); the map and trajectory written are then solved as in (a) with
+the file's noise models and our associations, so that (c) and (a) differ by the associations
+only. Scored against the file's ids (purity, trees recovered) and (a)'s poses.
 
     python benchmarks/victoria_park.py --out DIR
 writes DIR/summary.json and, per case, DIR/<case>/trajectory.tum (one row per pose, timestamp =
-the pose's id in seconds) and DIR/<case>/trunks.csv.
+the pose's id in seconds) and DIR/<case>/trunks.csv; DIR/c/associations.csv has one row per
+LANDMARK line of the file: measurement_index, trunk_id (empty: rejected or never a trunk).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -30,11 +38,11 @@ from slam.graph import (
     pose_key,
     prior_factor,
 )
-from slam.io import format_trunk_map_csv, write_tum
-from slam.metrics import ate
+from slam.io import atomic_write_text, format_trunk_map_csv, write_tum
+from slam.metrics import association_scores, ate
 from slam.smoother import SlamSettings
 from slam.types import Trajectory2D, TrunkMap
-from slam.victoria_park import load_victoria_park, run_landmark_slam
+from slam.victoria_park import association_ids, load_victoria_park, run_associating_slam, run_landmark_slam
 
 KNOWN_OPTIMUM = 2339.22
 
@@ -50,6 +58,34 @@ def run_bearing_only(vp, sigma_rad: float = 0.05) -> tuple[object, float]:
     settings = SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_sightings=3, min_parallax_deg=5.0)
     slam = run_landmark_slam(vp, settings, with_range=False, bearing_sigma_rad=sigma_rad)
     return slam.estimate(polish=True), time.perf_counter() - t0
+
+
+def run_own_association(vp) -> tuple[object, object, float, float]:
+    """Case (c): (front end, final estimate, front-end seconds, re-solve seconds)."""
+    t0 = time.perf_counter()
+    front = run_associating_slam(vp)
+    front_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    ids = association_ids(front.associations, len(vp.obs_tree))
+    slam = run_landmark_slam(vp, SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None), tree_ids=ids)
+    return front, slam.estimate(polish=True), front_s, time.perf_counter() - t1
+
+
+def near_duplicate_trees(est_a, radius_m: float = 1.05) -> dict[int, int]:
+    """File trees closer than ``radius_m`` to another in (a)'s map: tree -> the lowest id of its group."""
+    xy, ids = est_a.landmarks_xy_m, est_a.landmark_ids
+    group = {int(i): int(i) for i in ids}
+    for a in range(len(ids)):
+        for b in range(a + 1, len(ids)):
+            if math.dist(xy[a], xy[b]) < radius_m:
+                lo = min(group[int(ids[a])], group[int(ids[b])])
+                group[int(ids[a])] = group[int(ids[b])] = lo
+    return group
+
+
+def write_associations(path: Path, ids) -> None:
+    lines = ["measurement_index,trunk_id"] + [f"{k},{'' if t < 0 else t}" for k, t in enumerate(ids)]
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def write_case(out: Path, est) -> None:
@@ -143,8 +179,36 @@ def main() -> None:
         "n_never_triangulated": est_b.diagnostics.n_pending_bearing_only,
         "half_chi2_final": est_b.diagnostics.half_chi2_final,
     }
+    front, est_c, front_s, resolve_s = run_own_association(vp)
+    ids_c = association_ids(front.associations, len(vp.obs_tree))
+    scores = association_scores(ids_c, vp.obs_tree)
+    groups = near_duplicate_trees(est)
+    merged_truth = [groups.get(int(t), int(t)) for t in vp.obs_tree]
+    scores_merged = association_scores(ids_c, merged_truth)
+    rms_c = ate(Trajectory2D(est_c.pose_ids * 1_000_000_000, est_c.poses_xyyaw), traj_a, align=False)
+    fd = front.diagnostics
+    rows["c"] = {
+        "purity": scores.purity,
+        "purity_near_duplicate_trees_as_one": scores_merged.purity,
+        "near_duplicate_tree_groups": sorted(
+            {v for k, v in groups.items() if sum(1 for w in groups.values() if w == v) > 1}
+        ),
+        "trees_with_3_or_more": scores.eligible,
+        "trees_recovered": scores.recovered,
+        "recovered_fraction": scores.recovered_fraction,
+        "n_trunks": scores.n_trunks,
+        "sightings": scores.detections,
+        "sightings_associated": scores.associated,
+        "pose_rms_vs_a_m": rms_c.rmse_m,
+        "pose_max_vs_a_m": rms_c.max_m,
+        "front_end_time_s": front_s,
+        "re_solve_time_s": resolve_s,
+        "front_end": {k: int(v) for k, v in vars(fd).items()},
+    }
     write_case(args.out / "a", est)
     write_case(args.out / "b", est_b)
+    write_case(args.out / "c", est_c)
+    write_associations(args.out / "c" / "associations.csv", ids_c)
     (args.out / "summary.json").write_text(json.dumps(rows, indent=2))
     r, rb = rows["a"], rows["b"]
     print("| case | 0.5 chi2 after iSAM2 | after LM polish | known optimum | gap | ours s | bare gtsam s | ratio |")
@@ -159,6 +223,19 @@ def main() -> None:
     print(
         f"| b (bearing only, file's ids) | {rb['pose_rms_vs_a_m']:.3f} | {rb['pose_max_vs_a_m']:.2f} | {rb['n_trees']} | "
         f"{rb['n_never_triangulated']} | {rb['time_s']:.1f} |"
+    )
+    rc = rows["c"]
+    print()
+    print(
+        "| case | purity | purity (trees < 1.05 m apart as one) | trees recovered (>= 3 sightings) | trunks | "
+        "pose RMS vs (a) m | max m | front end s | re-solve s |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(
+        f"| c (range+bearing, own associations) | {100 * rc['purity']:.2f} % | "
+        f"{100 * rc['purity_near_duplicate_trees_as_one']:.2f} % | {rc['trees_recovered']}/{rc['trees_with_3_or_more']} "
+        f"({100 * rc['recovered_fraction']:.1f} %) | {rc['n_trunks']} | {rc['pose_rms_vs_a_m']:.3f} | "
+        f"{rc['pose_max_vs_a_m']:.2f} | {rc['front_end_time_s']:.1f} | {rc['re_solve_time_s']:.1f} |"
     )
 
 

@@ -7,6 +7,8 @@
 - Map scores: one-to-one matching of estimated to true trunks within a radius; precision,
   recall, RMSE of the matched, and NEES (mean squared Mahalanobis error; 2 when covariances
   are honest for 2-D positions).
+- Association scores: purity of the estimated trunks' detections and the true objects
+  recovered, against known associations (Victoria Park's tree ids, the simulator's truth).
 
 Cross-checked against evo in the tests (evo is GPL: tests only, never imported here).
 """
@@ -203,4 +205,54 @@ def map_scores(
         len(truth),
         n,
         np.column_stack([rows, cols]).astype(np.int64),
+    )
+
+
+@dataclass(frozen=True)
+class AssociationScores:
+    """Estimated associations against true ones.
+
+    purity: of the associated detections, the fraction that belong to the true object most
+    of their estimated trunk's detections belong to. recovered: the true objects with at
+    least ``min_detections`` detections that are the majority object of some estimated trunk.
+    """
+
+    detections: int
+    associated: int
+    purity: float
+    n_trunks: int
+    eligible: int
+    recovered: int
+
+    @property
+    def recovered_fraction(self) -> float:
+        return self.recovered / self.eligible if self.eligible else float("nan")
+
+
+def association_scores(
+    estimated: NDArray[np.int64], truth: NDArray[np.int64], min_detections: int = 3
+) -> AssociationScores:
+    """``estimated`` (N,) trunk id per detection (-1: not associated), ``truth`` (N,) object id."""
+    est = np.asarray(estimated, np.int64)
+    tru = np.asarray(truth, np.int64)
+    if est.shape != tru.shape:
+        raise ValueError(f"association_scores: {est.shape} estimated ids for {tru.shape} true ones")
+    assoc = est >= 0
+    majority_total = 0
+    majority_of: set[int] = set()
+    for t in np.unique(est[assoc]):
+        members = tru[est == t]
+        values, counts = np.unique(members, return_counts=True)
+        majority_total += int(counts.max())
+        majority_of.add(int(values[np.argmax(counts)]))
+    objects, counts = np.unique(tru, return_counts=True)
+    eligible = {int(o) for o, c in zip(objects, counts, strict=True) if c >= min_detections}
+    n_assoc = int(assoc.sum())
+    return AssociationScores(
+        detections=len(est),
+        associated=n_assoc,
+        purity=majority_total / n_assoc if n_assoc else float("nan"),
+        n_trunks=len(np.unique(est[assoc])),
+        eligible=len(eligible),
+        recovered=len(eligible & majority_of),
     )

@@ -7,7 +7,7 @@ sighting; a bearing-only landmark waits until it triangulates (at least ``min_si
 rays, ``min_parallax_deg`` between them, in front of every ray) and then enters with a weak
 prior and all its buffered observations. ``result`` runs a final Levenberg-Marquardt polish.
 
-Data association (which detection is which trunk) is not here yet: callers give landmark ids.
+Callers give landmark ids; :mod:`slam.association` finds them when nobody does.
 """
 
 from __future__ import annotations
@@ -89,7 +89,39 @@ class LandmarkSlam:
         self._pose_set: set[int] = set()
         self._landmarks: set[int] = set()
         self._pending: dict[int, list[tuple[int, float, float]]] = {}
+        self._optimised_pose_id: int | None = None
         self.diagnostics = SlamDiagnostics()
+
+    # ---- state, for a front end --------------------------------------------------------------
+    @property
+    def latest_pose_id(self) -> int:
+        if self._last_pose_id is None:
+            raise SlamError("no pose yet")
+        return self._last_pose_id
+
+    @property
+    def latest_pose_xyyaw(self) -> NDArray[np.float64]:
+        """The latest pose: optimised, or predicted from odometry if added since the update."""
+        return self._pose_array(self._last_pose)
+
+    @property
+    def last_optimised_pose_id(self) -> int | None:
+        """The latest pose iSAM2 has (None before the first update)."""
+        return self._optimised_pose_id
+
+    @property
+    def landmark_ids(self) -> list[int]:
+        return sorted(self._landmarks)
+
+    def pose_xyyaw(self, pose_id: int) -> NDArray[np.float64]:
+        return self._pose_array(self._estimate_pose(pose_id))
+
+    def landmark_xy(self, landmark_id: int) -> NDArray[np.float64]:
+        """A landmark's current estimate (its initial position if added since the update)."""
+        key = landmark_key(landmark_id)
+        if self._new_values.exists(key):
+            return np.asarray(self._new_values.atPoint2(key), float).reshape(2)
+        return np.asarray(self.isam.calculateEstimatePoint2(key), float).reshape(2)
 
     # ---- building ----------------------------------------------------------------------------
     def _add(self, factor) -> None:
@@ -148,6 +180,37 @@ class LandmarkSlam:
             return
         self._pending.setdefault(landmark_id, []).append((i, float(bearing_rad), float(sigma_rad)))
 
+    def add_landmark(
+        self,
+        landmark_id: int,
+        xy: NDArray[np.float64],
+        observations: list[tuple[int, float, float, float | None, float | None]],
+    ) -> None:
+        """A new landmark at ``xy`` with its observations (pose id, bearing, sigma, range or
+        None, range sigma or None) from poses already added."""
+        if landmark_id in self._landmarks or landmark_id in self._pending:
+            raise SlamError(f"landmark {landmark_id} already exists")
+        self._start_landmark(landmark_id, np.asarray(xy, float))
+        self.add_observations(landmark_id, observations)
+
+    def add_observations(
+        self, landmark_id: int, observations: list[tuple[int, float, float, float | None, float | None]]
+    ) -> None:
+        """Observations (pose id, bearing, sigma, range or None, range sigma or None) of a
+        mapped landmark from poses already added."""
+        if landmark_id not in self._landmarks:
+            raise SlamError(f"landmark {landmark_id} is not mapped")
+        s = self.settings
+        for pose_id, bearing, sigma, range_m, range_sigma in observations:
+            if pose_id not in self._pose_set:
+                raise SlamError(f"landmark {landmark_id}: observation from unknown pose {pose_id}")
+            self._add(
+                observation_factor(
+                    pose_id, landmark_id, bearing, sigma, range_m, range_sigma, s.robust_kernel, s.robust_k
+                )
+            )
+            self.diagnostics.n_observation_factors += 1
+
     def _start_landmark(self, landmark_id: int, xy: NDArray[np.float64]) -> None:
         self._new_values.insert(landmark_key(landmark_id), gtsam.Point2(float(xy[0]), float(xy[1])))
         if self.settings.landmark_prior_sigma_m is not None:
@@ -201,6 +264,7 @@ class LandmarkSlam:
         self._new_values = gtsam.Values()
         if self._last_pose_id is not None:
             self._last_pose = self.isam.calculateEstimatePose2(pose_key(self._last_pose_id))
+            self._optimised_pose_id = self._last_pose_id
 
     # ---- results -----------------------------------------------------------------------------
     def estimate(self, polish: bool = True) -> SlamEstimate:

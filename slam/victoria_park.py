@@ -76,13 +76,16 @@ def run_landmark_slam(
     with_range: bool = True,
     bearing_sigma_rad: float | None = None,
     last_pose: int | None = None,
+    tree_ids: NDArray[np.int64] | None = None,
 ):
-    """Feed the file to a LandmarkSlam (one iSAM2 update per pose) with the file's associations:
-    range + bearing with the file's sigmas, or bearing only (``with_range=False``, with
-    ``bearing_sigma_rad`` instead of the file's when given); poses up to ``last_pose``.
-    Returns the LandmarkSlam, ready for ``estimate``."""
+    """Feed the file to a LandmarkSlam (one iSAM2 update per pose): range + bearing with the
+    file's sigmas, or bearing only (``with_range=False``, with ``bearing_sigma_rad`` instead of
+    the file's when given); poses up to ``last_pose``. Associations are the file's, or
+    ``tree_ids`` (one per sighting, -1: leave the sighting out). Returns the LandmarkSlam,
+    ready for ``estimate``."""
     from slam.smoother import LandmarkSlam
 
+    ids = vp.obs_tree if tree_ids is None else np.asarray(tree_ids, np.int64)
     slam = LandmarkSlam(settings)
     slam.add_first_pose(int(vp.odom_from[0]))
     by_pose = vp.observations_by_pose()
@@ -91,15 +94,68 @@ def run_landmark_slam(
             break
         slam.add_odometry(int(b), inc, cov)
         for k in by_pose.get(int(b), []):
+            if ids[k] < 0:
+                continue
             sigma = vp.obs_sigma_bearing_rad[k] if bearing_sigma_rad is None else bearing_sigma_rad
             if with_range:
                 slam.add_observation(
-                    int(vp.obs_tree[k]), vp.obs_bearing_rad[k], sigma, vp.obs_range_m[k], vp.obs_sigma_range_m[k]
+                    int(ids[k]), vp.obs_bearing_rad[k], sigma, vp.obs_range_m[k], vp.obs_sigma_range_m[k]
                 )
             else:
-                slam.add_observation(int(vp.obs_tree[k]), vp.obs_bearing_rad[k], sigma)
+                slam.add_observation(int(ids[k]), vp.obs_bearing_rad[k], sigma)
         slam.update()
     return slam
+
+
+@dataclass(frozen=True)
+class FrontEndNoise:
+    """The noise the associating front end assumes (the file's is about 4x pessimistic for
+    the sightings and, for drift over a loop, optimistic for the odometry: with it, 3-5 % of
+    the true re-observations fall outside a 99 % gate)."""
+
+    bearing_sigma_rad: float = 0.07
+    range_sigma_m: float = 0.3
+    odometry_covariance_scale: float = 9.0
+    sensor_bearing_sigma_rad: float = 0.05  # continuity gates: the sensor alone
+    sensor_range_sigma_m: float = 0.3
+
+
+def run_associating_slam(vp: VictoriaPark, noise: FrontEndNoise = FrontEndNoise(), last_pose: int | None = None):
+    """Feed the file to an AssociatingSlam with the tree ids removed. Returns it (``finish``
+    already called): ``associations`` maps every sighting index to our trunk id or None."""
+    from slam.association import AssociatingSlam, AssociationSettings, Measurement
+    from slam.smoother import LandmarkSlam, SlamSettings
+
+    front = AssociatingSlam(
+        LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None)),
+        AssociationSettings(
+            local_bearing_sigma_rad=noise.sensor_bearing_sigma_rad, local_range_sigma_m=noise.sensor_range_sigma_m
+        ),
+    )
+    front.add_first_pose(int(vp.odom_from[0]))
+    by_pose = vp.observations_by_pose()
+    for b, inc, cov in zip(vp.odom_to, vp.odom_xyyaw, vp.odom_covariance, strict=True):
+        if last_pose is not None and b > last_pose:
+            break
+        front.add_odometry(int(b), inc, cov * noise.odometry_covariance_scale)
+        front.observe(
+            [
+                Measurement(k, vp.obs_bearing_rad[k], noise.bearing_sigma_rad, vp.obs_range_m[k], noise.range_sigma_m)
+                for k in by_pose.get(int(b), [])
+            ]
+        )
+        front.update()
+    front.finish()
+    return front
+
+
+def association_ids(associations: dict[int, int | None], n_sightings: int) -> NDArray[np.int64]:
+    """(n_sightings,) our trunk id per sighting, -1 where rejected or never associated."""
+    ids = np.full(n_sightings, -1, np.int64)
+    for k, t in associations.items():
+        if t is not None:
+            ids[k] = t
+    return ids
 
 
 def default_path() -> Path:

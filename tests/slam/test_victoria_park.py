@@ -52,3 +52,40 @@ def test_bad_file(tmp_path):
     bad.write_text("ODOMETRY 0 1 0.1\n")
     with pytest.raises(TrajectoryFileError, match="vp.txt:1: expected an ODOMETRY"):
         load_victoria_park(bad)
+
+
+def test_own_associations_on_the_first_3000_poses(vp):
+    """Case (c) on the first 3000 poses: the front end's associations against the file's ids.
+    Trees of the file closer than 1.05 m to each other at the file's own solution (4 such
+    pairs; nearest neighbour disagrees with the file for 18-40 % of their sightings even there)
+    are counted as one tree in the second purity."""
+    from slam.metrics import association_scores
+    from slam.smoother import SlamSettings
+    from slam.victoria_park import association_ids, run_associating_slam, run_landmark_slam
+
+    last = 3000
+    front = run_associating_slam(vp, last_pose=last)
+    seen = np.array(sorted(front.associations))
+    assert len(seen) == int(np.sum(vp.obs_pose <= last))
+    ids = association_ids(front.associations, len(vp.obs_tree))[seen]
+    truth = vp.obs_tree[seen]
+    scores = association_scores(ids, truth)
+    assert scores.purity >= 0.96, scores
+    assert scores.recovered_fraction >= 0.85, scores
+    # pairs of file trees closer than 1.05 m at (a)'s solution of the whole file
+    # (benchmarks/victoria_park.py, summary.json: near_duplicate_tree_groups)
+    group = {189: 34, 179: 41, 756: 108, 4985: 4969}
+    merged = association_scores(ids, np.array([group.get(int(t), int(t)) for t in truth]))
+    assert merged.purity >= 0.99, merged
+    # the same run, re-solved with the file's noise and our ids, is near the file's solution
+    est = run_landmark_slam(
+        vp, SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None), last_pose=last
+    ).estimate(polish=True)
+    ours = run_landmark_slam(
+        vp,
+        SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None),
+        last_pose=last,
+        tree_ids=association_ids(front.associations, len(vp.obs_tree)),
+    ).estimate(polish=True)
+    rms = np.sqrt(np.mean(np.sum((ours.poses_xyyaw[:, :2] - est.poses_xyyaw[:, :2]) ** 2, axis=1)))
+    assert rms < 1.0, rms

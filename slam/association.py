@@ -1,0 +1,480 @@
+"""Data association: which detection is which trunk, when nobody says.
+
+Two questions, answered with different evidence:
+
+1. **Continuity** (is this the trunk I saw a moment ago?). Every object seen within the last
+   ``active_keyframes`` keyframes (a mapped trunk or a tentative track) predicts the new
+   detection from its last sighting, moved with the current pose estimate: over a few
+   keyframes the odometry is accurate, so the gate is the sensor's own noise
+   (``local_bearing_sigma_rad``, ``local_range_sigma_m``) plus a little drift per keyframe.
+   Detections and objects are assigned globally per keyframe with the Hungarian method
+   (one detection to at most one object).
+2. **Re-observation** (is this a trunk mapped long ago, a loop closure?). A detection that
+   continues nothing starts a tentative track. When the track has ``min_sightings``
+   sightings it is tested against every mapped trunk not seen in the current keyframe: the
+   latest sighting's squared Mahalanobis distance, with the innovation covariance from
+   iSAM2's *joint* marginal of the last optimised pose and the trunk (their correlation kept:
+   after a long loop both carry the same drift) and the detection's noise, and every earlier
+   sighting's residual. A unique consistent trunk takes over the track's sightings (the loop
+   closes); several consistent trunks make the track ambiguous (its sightings are rejected,
+   counted); none makes it a new trunk: range + bearing at once, bearing only once it
+   triangulates (parallax gate and in front of every ray).
+
+Tracks not seen for ``track_timeout_keyframes`` keyframes are dropped and counted. The row
+structure of a vineyard is not used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+
+from slam.graph import landmark_key, pose_key
+from slam.landmarks import in_front_of_all, parallax_rad, triangulate
+from slam.smoother import LandmarkSlam
+
+_NO_MATCH = 1e9
+
+
+@dataclass(frozen=True)
+class AssociationSettings:
+    gate_probability: float = 0.999  # chi-square gates (2 dof with a range, 1 without)
+    reobservation_gate_probability: float = 0.99999  # loop closures: iSAM2's covariance is optimistic
+    ambiguity_margin: float = 10.0  # a second trunk this close in d2 makes a loop closure ambiguous
+    min_sightings: int = 3
+    min_parallax_deg: float = 5.0  # bearing-only tracks
+    active_keyframes: int = 25  # objects seen this recently are candidates for continuity
+    track_timeout_keyframes: int = 40
+    max_range_m: float = 40.0  # trunks farther than this from the robot are not candidates
+    # the sensor's noise for continuity gates (None: each detection's own sigma)
+    local_bearing_sigma_rad: float | None = None
+    local_range_sigma_m: float | None = None
+    local_drift_m_per_keyframe: float = 0.02  # position drift between sightings
+    single_reobservation: bool = True  # a single detection may re-observe a mapped trunk
+    ray_window: int = 10  # bearing-only objects predict from their latest rays
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One detection from the current keyframe: bearing (rad, robot frame, CCW+) and an
+    optional range (m), with sigmas; ``index`` identifies it for the caller."""
+
+    index: int
+    bearing_rad: float
+    sigma_rad: float
+    range_m: float | None = None
+    range_sigma_m: float | None = None
+
+
+@dataclass
+class AssociationDiagnostics:
+    continued: int = 0  # detections that continued a recently seen trunk or track
+    reobserved: int = 0  # detections matched to a trunk not seen recently
+    new_tracks: int = 0
+    new_trunks: int = 0
+    loop_closures: int = 0  # tracks merged into a trunk mapped earlier
+    ambiguous_tracks: int = 0
+    dropped_tracks: int = 0  # tracks that never became trunks
+    dropped_detections: int = 0
+
+
+@dataclass
+class _Object:
+    """A tentative track (``trunk_id`` None) or a mapped trunk."""
+
+    sightings: list[tuple[int, Measurement]] = field(default_factory=list)  # (pose id, detection)
+    last_keyframe: int = 0
+    trunk_id: int | None = None
+
+
+def gate_chi2(probability: float, dof: int) -> float:
+    """The chi-square quantile of ``probability`` for 1 or 2 degrees of freedom."""
+    if dof == 2:
+        return -2.0 * math.log(1.0 - probability)
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(probability, dof))
+
+
+def _chi2_any(probability: float, dof: int) -> float:
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(probability, dof))
+
+
+def wrap(angle):
+    """Angles to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def predict(
+    pose_xyyaw: NDArray[np.float64], landmark_xy: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Predicted (bearing rad, range m) of a landmark from a pose, with its Jacobians: (2, 3)
+    with respect to the pose in its body frame (GTSAM's Pose2 tangent space) and (2, 2) with
+    respect to the landmark's world position."""
+    x, y, yaw = (float(v) for v in pose_xyyaw)
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = float(landmark_xy[0]) - x, float(landmark_xy[1]) - y
+    px, py = c * dx + s * dy, -s * dx + c * dy  # the landmark in the robot frame
+    q = max(px * px + py * py, 1e-12)
+    r = math.sqrt(q)
+    d_meas_p = np.array([[-py / q, px / q], [px / r, py / r]])
+    d_p_pose = np.array([[-1.0, 0.0, py], [0.0, -1.0, -px]])
+    d_p_lm = np.array([[c, s], [-s, c]])
+    return np.array([math.atan2(py, px), r]), d_meas_p @ d_p_pose, d_meas_p @ d_p_lm
+
+
+def assign(cost: NDArray[np.float64], gate: float) -> list[tuple[int, int]]:
+    """(row, column) pairs of the cheapest one-to-one assignment among the entries below
+    ``gate`` (Hungarian method); rows and columns without such an entry stay unassigned."""
+    if cost.size == 0:
+        return []
+    masked = np.where(cost < gate, cost, _NO_MATCH)
+    rows, cols = linear_sum_assignment(masked)
+    return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if masked[r, c] < gate]
+
+
+def mahalanobis2(
+    m: Measurement, z_pred: NDArray[np.float64], s_state: NDArray[np.float64], r_meas: NDArray[np.float64]
+) -> float:
+    """Squared Mahalanobis distance of a detection to a prediction (bearing only when the
+    detection has no range); ``s_state`` (2, 2) is the prediction's covariance."""
+    if m.range_m is None:
+        nu = np.array([float(wrap(m.bearing_rad - z_pred[0]))])
+        s = s_state[:1, :1] + r_meas[:1, :1]
+    else:
+        nu = np.array([float(wrap(m.bearing_rad - z_pred[0])), m.range_m - z_pred[1]])
+        s = s_state + r_meas
+    return float(nu @ np.linalg.solve(s, nu))
+
+
+def world_point(pose_xyyaw: NDArray[np.float64], m: Measurement, r_meas: NDArray[np.float64]):
+    """A range + bearing detection as a world point (2,) and its (2, 2) covariance."""
+    x, y, yaw = pose_xyyaw
+    a = yaw + m.bearing_rad
+    r = float(m.range_m)  # type: ignore[arg-type]
+    point = np.array([x + r * math.cos(a), y + r * math.sin(a)])
+    j = np.array([[-r * math.sin(a), math.cos(a)], [r * math.cos(a), math.sin(a)]])
+    return point, j @ r_meas @ j.T
+
+
+class AssociatingSlam:
+    """A :class:`LandmarkSlam` fed with detections that carry no trunk ids.
+
+    Per keyframe: ``add_odometry``, then ``observe`` (that keyframe's detections), then
+    ``update``; at the end ``finish`` and ``estimate``. ``associations`` maps every detection
+    index to its trunk id, or None when it was rejected or its track never became a trunk.
+    """
+
+    def __init__(self, slam: LandmarkSlam, settings: AssociationSettings = AssociationSettings()) -> None:
+        self.slam = slam
+        self.settings = settings
+        self.diagnostics = AssociationDiagnostics()
+        self.associations: dict[int, int | None] = {}
+        self._objects: list[_Object] = []
+        self._trunks: dict[int, _Object] = {}
+        self._keyframe = 0
+        self._odo_since_update: list[tuple[gtsam.Pose2, NDArray[np.float64]]] = []
+
+    # ---- the LandmarkSlam side ---------------------------------------------------------------
+    def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0)) -> None:
+        self.slam.add_first_pose(pose_id, pose_xyyaw)
+
+    def add_odometry(self, pose_id: int, increment_xyyaw, covariance) -> None:
+        self.slam.add_odometry(pose_id, increment_xyyaw, covariance)
+        self._odo_since_update.append((gtsam.Pose2(*map(float, increment_xyyaw)), np.asarray(covariance, float)))
+
+    def update(self) -> None:
+        self.slam.update()
+        self._keyframe += 1
+        self._odo_since_update.clear()
+        self._drop_stale_tracks()
+
+    def estimate(self, polish: bool = True):
+        return self.slam.estimate(polish)
+
+    def finish(self) -> None:
+        """Drop the tracks that never became trunks (call before reading ``associations``)."""
+        for obj in [o for o in self._objects if o.trunk_id is None]:
+            self._drop(obj)
+
+    # ---- one keyframe ------------------------------------------------------------------------
+    def observe(self, measurements: list[Measurement]) -> None:
+        """Associate the detections of the latest pose: continue recent objects, start tracks,
+        promote or merge tracks that have enough sightings."""
+        if not measurements:
+            return
+        pose_id = self.slam.latest_pose_id
+        pose = self.slam.latest_pose_xyyaw
+        recent = [o for o in self._objects if self._keyframe - o.last_keyframe <= self.settings.active_keyframes]
+        cost = np.full((len(measurements), len(recent)), _NO_MATCH)
+        for j, obj in enumerate(recent):
+            for i, m in enumerate(measurements):
+                cost[i, j] = self._continuity_cost(obj, pose, m)
+        continued: set[int] = set()
+        touched: list[_Object] = []
+        for i, j in assign(self._gated(cost, measurements, self.settings.gate_probability), _NO_MATCH):
+            continued.add(i)
+            self._attach(recent[j], pose_id, measurements[i])
+            touched.append(recent[j])
+            self.diagnostics.continued += 1
+        seen_now = {o.trunk_id for o in touched if o.trunk_id is not None}
+        rest = [i for i in range(len(measurements)) if i not in continued]
+        if rest and self.settings.single_reobservation:
+            for i, trunk_id in self._reobserve([measurements[i] for i in rest], pose, seen_now):
+                continued.add(rest[i])
+                obj = self._trunks[trunk_id]
+                self._attach(obj, pose_id, measurements[rest[i]])
+                touched.append(obj)
+                self.diagnostics.reobserved += 1
+        for i, m in enumerate(measurements):
+            if i not in continued:
+                obj = _Object()
+                self._objects.append(obj)
+                self._attach(obj, pose_id, m)
+                touched.append(obj)
+                self.diagnostics.new_tracks += 1
+        seen_now = {o.trunk_id for o in touched if o.trunk_id is not None}
+        for obj in list(touched):
+            if obj.trunk_id is None and len(obj.sightings) >= self.settings.min_sightings:
+                self._resolve_track(obj, pose, seen_now)
+
+    def _attach(self, obj: _Object, pose_id: int, m: Measurement) -> None:
+        obj.sightings.append((pose_id, m))
+        obj.last_keyframe = self._keyframe
+        if obj.trunk_id is not None:
+            self.slam.add_observation(obj.trunk_id, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m)
+            self.associations[m.index] = obj.trunk_id
+
+    # ---- continuity --------------------------------------------------------------------------
+    def _local_cov(self, m: Measurement) -> NDArray[np.float64]:
+        s = self.settings
+        sb = s.local_bearing_sigma_rad if s.local_bearing_sigma_rad is not None else m.sigma_rad
+        sr = s.local_range_sigma_m if s.local_range_sigma_m is not None else float(m.range_sigma_m or 1.0)
+        return np.diag([sb * sb, sr * sr])
+
+    def _continuity_cost(self, obj: _Object, pose: NDArray[np.float64], m: Measurement) -> float:
+        """Squared Mahalanobis distance of ``m`` to what ``obj`` predicts from its last sighting."""
+        last_pose_id, last = obj.sightings[-1]
+        r_loc = self._local_cov(m)
+        gap = self._keyframe - obj.last_keyframe + 1
+        drift = (self.settings.local_drift_m_per_keyframe * gap) ** 2 * np.eye(2)
+        if last.range_m is not None and m.range_m is not None:
+            point, cov = world_point(self.slam.pose_xyyaw(last_pose_id), last, self._local_cov(last))
+            z, _h_pose, h_lm = predict(pose, point)
+            return mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
+        anchored = self._bearing_only_point(obj)
+        if anchored is not None:
+            point, cov = anchored
+            z, _h_pose, h_lm = predict(pose, point)
+            return mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
+        return self._ray_cost(obj, pose, m)
+
+    def _bearing_only_point(self, obj: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """A point for a bearing-only object and its (2, 2) covariance from its rays (weak
+        along them when the parallax is small): its estimate if mapped, else the rays'
+        intersection (at least two rays, 1 degree of parallax, in front of every ray)."""
+        poses = np.array([self.slam.pose_xyyaw(p) for p, _m in obj.sightings[-self.settings.ray_window :]])
+        bearings = np.array([m.bearing_rad for _p, m in obj.sightings[-self.settings.ray_window :]])
+        sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in obj.sightings[-self.settings.ray_window :]])
+        if obj.trunk_id is not None:
+            point = self.slam.landmark_xy(obj.trunk_id)
+        else:
+            if len(poses) < 2 or parallax_rad(poses, bearings) < math.radians(1.0):
+                return None
+            point = triangulate(poses, bearings)
+            if point is None or not in_front_of_all(point, poses, bearings):
+                return None
+        angles = poses[:, 2] + bearings
+        normals = np.column_stack([-np.sin(angles), np.cos(angles)])
+        dist = np.maximum(np.hypot(*(point[None, :] - poses[:, :2]).T), 0.1)
+        info = (normals / (dist * sigmas)[:, None]).T @ (normals / (dist * sigmas)[:, None])
+        info += np.eye(2) / self.settings.max_range_m**2  # bounded along the rays
+        return point, np.linalg.inv(info)
+
+    def _ray_cost(self, obj: _Object, pose: NDArray[np.float64], m: Measurement) -> float:
+        """A bearing-only track without a point: the change of the ray's direction in the map,
+        in sigmas (the smallest change continues a track). Rays that clearly diverge (they meet
+        behind a camera or beyond ``max_range_m``, with more parallax than the noise explains)
+        do not match."""
+        last_pose_id, last = obj.sightings[-1]
+        origin = self.slam.pose_xyyaw(last_pose_id)
+        change = float(wrap(origin[2] + last.bearing_rad - pose[2] - m.bearing_rad))
+        sigma = math.sqrt(self._local_cov(m)[0, 0] + self._local_cov(last)[0, 0])
+        if abs(change) > 3.0 * sigma:
+            poses = np.array([origin, pose])
+            bearings = np.array([last.bearing_rad, m.bearing_rad])
+            point = triangulate(poses, bearings)
+            if point is None or not in_front_of_all(point, poses, bearings):
+                return _NO_MATCH
+            if math.hypot(point[0] - pose[0], point[1] - pose[1]) > self.settings.max_range_m:
+                return _NO_MATCH
+        return (change / sigma) ** 2
+
+    def _gated(self, cost: NDArray[np.float64], measurements: list[Measurement], probability: float) -> NDArray:
+        """``cost`` with the entries outside their detection's gate set to no-match."""
+        gates = np.array([gate_chi2(probability, 2 if m.range_m is not None else 1) for m in measurements])
+        return np.where(cost < gates[:, None], cost, _NO_MATCH)
+
+    # ---- re-observation and new trunks -------------------------------------------------------
+    def _resolve_track(self, track: _Object, pose: NDArray[np.float64], seen_now: set[int]) -> None:
+        """A track with enough sightings: merge it into the one mapped trunk it re-observes,
+        reject it when several fit, else make it a new trunk (if it triangulates)."""
+        candidates = [
+            t
+            for t in self.slam.landmark_ids
+            if t not in seen_now and self.slam.isam.valueExists(landmark_key(t)) and self._within_range(t, pose)
+        ]
+        d2 = self._reobservation_costs(track, pose, candidates)
+        fits = [(d, t) for d, t in zip(d2, candidates, strict=True) if d < _NO_MATCH]
+        fits.sort()
+        if fits and (len(fits) == 1 or fits[1][0] - fits[0][0] > self.settings.ambiguity_margin):
+            self._merge(track, self._trunks[fits[0][1]])
+            self.diagnostics.loop_closures += 1
+        elif fits:
+            self.diagnostics.ambiguous_tracks += 1
+            self._drop(track, count=False)
+        else:
+            self._promote(track)
+
+    def _reobserve(self, measurements: list[Measurement], pose, seen_now: set[int]) -> list[tuple[int, int]]:
+        """(detection index, trunk id) of detections that re-observe a mapped trunk not seen in
+        this keyframe: Hungarian over the joint-marginal d2 within the gate, and only where no
+        second trunk comes within ``ambiguity_margin`` of the chosen one."""
+        trunks = [
+            t
+            for t in self.slam.landmark_ids
+            if t not in seen_now and self.slam.isam.valueExists(landmark_key(t)) and self._within_range(t, pose)
+        ]
+        if not trunks:
+            return []
+        cost = np.stack([self._joint_costs(m, pose, trunks) for m in measurements])
+        gated = self._gated(cost, measurements, self.settings.gate_probability)
+        out = []
+        for i, j in assign(gated, _NO_MATCH):
+            others = np.delete(cost[i], j)
+            if len(others) and others.min() < cost[i, j] + self.settings.ambiguity_margin:
+                continue  # left to a track: several sightings decide
+            out.append((i, trunks[j]))
+        return out
+
+    def _within_range(self, trunk_id: int, pose: NDArray[np.float64]) -> bool:
+        xy = self.slam.landmark_xy(trunk_id)
+        return math.hypot(xy[0] - pose[0], xy[1] - pose[1]) <= self.settings.max_range_m
+
+    def _reobservation_costs(self, track: _Object, pose: NDArray[np.float64], trunks: list[int]) -> list[float]:
+        """Per candidate trunk: the sum over the track's sightings of their d2 with iSAM2's
+        joint marginal of the sighting's pose and the trunk (no-match when the sum is beyond
+        the chi-square gate of all the sightings' degrees of freedom)."""
+        if not trunks:
+            return []
+        total = np.zeros(len(trunks))
+        dof = 0
+        latest_pose_id = self.slam.latest_pose_id
+        for pose_id, m in track.sightings:
+            if pose_id == latest_pose_id:
+                total += self._joint_costs(m, pose, trunks)
+            else:
+                total += self._joint_costs(m, self.slam.pose_xyyaw(pose_id), trunks, pose_id)
+            dof += 2 if m.range_m is not None else 1
+        gate = _chi2_any(self.settings.reobservation_gate_probability, dof)
+        return [float(d) if d < gate else _NO_MATCH for d in total]
+
+    @staticmethod
+    def _meas_cov(m: Measurement) -> NDArray[np.float64]:
+        return np.diag([m.sigma_rad**2, (m.range_sigma_m or 1.0) ** 2])
+
+    def _pose_chain(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """How the latest pose depends on the last optimised one: the (3, 3) Jacobian of its
+        tangent with respect to the optimised pose's, and the (3, 3) covariance of the
+        odometry added since, in the latest pose's tangent space (Pose2 adjoints)."""
+        jac, q_acc = np.eye(3), np.zeros((3, 3))
+        for increment, q in self._odo_since_update:
+            a = increment.inverse().AdjointMap()
+            jac = a @ jac
+            q_acc = a @ q_acc @ a.T + q
+        return jac, q_acc
+
+    def _joint_costs(
+        self, m: Measurement, pose: NDArray[np.float64], trunks: list[int], pose_id: int | None = None
+    ) -> NDArray[np.float64]:
+        """d2 of ``m`` (seen from ``pose_id``, an optimised pose, or by default from the latest
+        pose) to each trunk, the innovation covariance from iSAM2's joint marginal of the
+        optimised pose and the trunk, the odometry since (latest pose), the detection's noise."""
+        base = self.slam.last_optimised_pose_id if pose_id is None else pose_id
+        if base is None:
+            return np.full(len(trunks), _NO_MATCH)
+        isam = self.slam.isam
+        base_key = pose_key(base)
+        joint = isam.jointMarginalCovariance([base_key] + [landmark_key(t) for t in trunks])
+        jac, q_acc = self._pose_chain() if pose_id is None else (np.eye(3), np.zeros((3, 3)))
+        p_pose = joint.at(base_key, base_key)
+        out = []
+        for trunk_id in trunks:
+            key = landmark_key(trunk_id)
+            z, h_pose, h_lm = predict(pose, self.slam.landmark_xy(trunk_id))
+            h_base = h_pose @ jac
+            cross = h_base @ joint.at(base_key, key) @ h_lm.T
+            s_state = (
+                h_base @ p_pose @ h_base.T
+                + h_lm @ joint.at(key, key) @ h_lm.T
+                + cross
+                + cross.T
+                + h_pose @ q_acc @ h_pose.T
+            )
+            out.append(mahalanobis2(m, z, s_state, self._meas_cov(m)))
+        return np.array(out)
+
+    def _merge(self, track: _Object, trunk: _Object) -> None:
+        assert trunk.trunk_id is not None
+        self.slam.add_observations(
+            trunk.trunk_id, [(p, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m) for p, m in track.sightings]
+        )
+        for _p, m in track.sightings:
+            self.associations[m.index] = trunk.trunk_id
+        trunk.sightings.extend(track.sightings)
+        trunk.last_keyframe = self._keyframe
+        self._objects.remove(track)
+
+    def _promote(self, track: _Object) -> None:
+        sightings = track.sightings
+        if all(m.range_m is not None for _p, m in sightings):
+            points = [world_point(self.slam.pose_xyyaw(p), m, self._meas_cov(m))[0] for p, m in sightings]
+            xy = np.mean(points, axis=0)
+        else:
+            poses = np.array([self.slam.pose_xyyaw(p) for p, _m in sightings])
+            bearings = np.array([m.bearing_rad for _p, m in sightings])
+            if parallax_rad(poses, bearings) < math.radians(self.settings.min_parallax_deg):
+                return  # wait for more parallax
+            point = triangulate(poses, bearings)
+            if point is None or not in_front_of_all(point, poses, bearings):
+                return
+            xy = point
+        trunk_id = len(self._trunks)
+        self.slam.add_landmark(
+            trunk_id, xy, [(p, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m) for p, m in sightings]
+        )
+        track.trunk_id = trunk_id
+        self._trunks[trunk_id] = track
+        for _p, m in sightings:
+            self.associations[m.index] = trunk_id
+        self.diagnostics.new_trunks += 1
+
+    def _drop(self, track: _Object, count: bool = True) -> None:
+        for _p, m in track.sightings:
+            self.associations.setdefault(m.index, None)
+        self.diagnostics.dropped_detections += len(track.sightings)
+        if count:
+            self.diagnostics.dropped_tracks += 1
+        self._objects.remove(track)
+
+    def _drop_stale_tracks(self) -> None:
+        timeout = self.settings.track_timeout_keyframes
+        for obj in [o for o in self._objects if o.trunk_id is None and self._keyframe - o.last_keyframe > timeout]:
+            self._drop(obj)
