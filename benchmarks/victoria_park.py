@@ -38,7 +38,7 @@ from slam.graph import (
     pose_key,
     prior_factor,
 )
-from slam.io import atomic_write_text, format_trunk_map_csv, write_tum
+from slam.io import atomic_write_text, format_associations_csv, format_trunk_map_csv, write_tum
 from slam.metrics import association_scores, ate
 from slam.smoother import SlamSettings
 from slam.types import Trajectory2D, TrunkMap
@@ -84,8 +84,7 @@ def near_duplicate_trees(est_a, radius_m: float = 1.05) -> dict[int, int]:
 
 
 def write_associations(path: Path, ids) -> None:
-    lines = ["measurement_index,trunk_id"] + [f"{k},{'' if t < 0 else t}" for k, t in enumerate(ids)]
-    atomic_write_text(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, format_associations_csv(ids))
 
 
 def write_case(out: Path, est) -> None:

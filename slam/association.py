@@ -49,6 +49,7 @@ class AssociationSettings:
     min_sightings: int = 3
     min_parallax_deg: float = 5.0  # bearing-only tracks
     active_keyframes: int = 25  # objects seen this recently are candidates for continuity
+    single_ray_active_keyframes: int = 2  # ... and bearing-only tracks of one ray
     track_timeout_keyframes: int = 40
     max_range_m: float = 40.0  # trunks farther than this from the robot are not candidates
     # the sensor's noise for continuity gates (None: each detection's own sigma)
@@ -57,6 +58,7 @@ class AssociationSettings:
     local_drift_m_per_keyframe: float = 0.02  # position drift between sightings
     single_reobservation: bool = True  # a single detection may re-observe a mapped trunk
     ray_window: int = 10  # bearing-only objects predict from their latest rays
+    reobservation_sightings: int = 5  # a track's latest sightings tested against a mapped trunk
 
 
 @dataclass(frozen=True)
@@ -181,6 +183,7 @@ class AssociatingSlam:
         self._trunks: dict[int, _Object] = {}
         self._keyframe = 0
         self._odo_since_update: list[tuple[gtsam.Pose2, NDArray[np.float64]]] = []
+        self._pose_cache: dict[int, NDArray[np.float64]] = {}
 
     # ---- the LandmarkSlam side ---------------------------------------------------------------
     def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0)) -> None:
@@ -192,6 +195,7 @@ class AssociatingSlam:
 
     def update(self) -> None:
         self.slam.update()
+        self._pose_cache.clear()
         self._keyframe += 1
         self._odo_since_update.clear()
         self._drop_stale_tracks()
@@ -212,18 +216,30 @@ class AssociatingSlam:
             return
         pose_id = self.slam.latest_pose_id
         pose = self.slam.latest_pose_xyyaw
-        recent = [o for o in self._objects if self._keyframe - o.last_keyframe <= self.settings.active_keyframes]
-        cost = np.full((len(measurements), len(recent)), _NO_MATCH)
-        for j, obj in enumerate(recent):
-            for i, m in enumerate(measurements):
-                cost[i, j] = self._continuity_cost(obj, pose, m)
+        recent = [o for o in self._objects if self._keyframe - o.last_keyframe <= self._active_for(o)]
+        predictors = [self._predictor(o) for o in recent]
         continued: set[int] = set()
         touched: list[_Object] = []
-        for i, j in assign(self._gated(cost, measurements, self.settings.gate_probability), _NO_MATCH):
-            continued.add(i)
-            self._attach(recent[j], pose_id, measurements[i])
-            touched.append(recent[j])
-            self.diagnostics.continued += 1
+        # objects that predict a point first (mapped trunks, tracks that triangulate or have a
+        # range), then bearing-only tracks of one ray: a lone ray fits too much to compete
+        for tier in (
+            [j for j, p in enumerate(predictors) if p is not None],
+            [j for j, p in enumerate(predictors) if p is None],
+        ):
+            rows = [i for i in range(len(measurements)) if i not in continued]
+            if not tier or not rows:
+                continue
+            cost = np.full((len(rows), len(tier)), _NO_MATCH)
+            for c, j in enumerate(tier):
+                for r, i in enumerate(rows):
+                    cost[r, c] = self._continuity_cost(recent[j], predictors[j], pose, measurements[i])
+            gated = self._gated(cost, [measurements[i] for i in rows], self.settings.gate_probability)
+            for r, c in assign(gated, _NO_MATCH):
+                i, obj = rows[r], recent[tier[c]]
+                continued.add(i)
+                self._attach(obj, pose_id, measurements[i])
+                touched.append(obj)
+                self.diagnostics.continued += 1
         seen_now = {o.trunk_id for o in touched if o.trunk_id is not None}
         rest = [i for i in range(len(measurements)) if i not in continued]
         if rest and self.settings.single_reobservation:
@@ -245,6 +261,13 @@ class AssociatingSlam:
             if obj.trunk_id is None and len(obj.sightings) >= self.settings.min_sightings:
                 self._resolve_track(obj, pose, seen_now)
 
+    def _active_for(self, obj: _Object) -> int:
+        """How many keyframes an unseen object stays a candidate for continuity: a lone ray
+        only ``single_ray_active_keyframes`` (it fits too much to wait for)."""
+        if obj.trunk_id is None and len(obj.sightings) == 1 and obj.sightings[0][1].range_m is None:
+            return self.settings.single_ray_active_keyframes
+        return self.settings.active_keyframes
+
     def _attach(self, obj: _Object, pose_id: int, m: Measurement) -> None:
         obj.sightings.append((pose_id, m))
         obj.last_keyframe = self._keyframe
@@ -259,30 +282,43 @@ class AssociatingSlam:
         sr = s.local_range_sigma_m if s.local_range_sigma_m is not None else float(m.range_sigma_m or 1.0)
         return np.diag([sb * sb, sr * sr])
 
-    def _continuity_cost(self, obj: _Object, pose: NDArray[np.float64], m: Measurement) -> float:
-        """Squared Mahalanobis distance of ``m`` to what ``obj`` predicts from its last sighting."""
+    def _predictor(self, obj: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """What ``obj`` predicts from, computed once per keyframe: (point, its (2, 2)
+        covariance), or None for a bearing-only track whose rays do not meet yet. With a range,
+        the world point of its last sighting; bearing only, its rays' point."""
         last_pose_id, last = obj.sightings[-1]
+        if last.range_m is not None:
+            return world_point(self._pose(last_pose_id), last, self._local_cov(last))
+        return self._bearing_only_point(obj)
+
+    def _continuity_cost(self, obj: _Object, predictor, pose: NDArray[np.float64], m: Measurement) -> float:
+        """Squared Mahalanobis distance of ``m`` to what ``obj`` predicts (``_predictor``)."""
         r_loc = self._local_cov(m)
         gap = self._keyframe - obj.last_keyframe + 1
         drift = (self.settings.local_drift_m_per_keyframe * gap) ** 2 * np.eye(2)
-        if last.range_m is not None and m.range_m is not None:
-            point, cov = world_point(self.slam.pose_xyyaw(last_pose_id), last, self._local_cov(last))
-            z, _h_pose, h_lm = predict(pose, point)
-            return mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
-        anchored = self._bearing_only_point(obj)
-        if anchored is not None:
-            point, cov = anchored
-            z, _h_pose, h_lm = predict(pose, point)
-            return mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
-        return self._ray_cost(obj, pose, m)
+        if predictor is None:
+            return self._ray_cost(obj, pose, m)
+        if (m.range_m is None) != (obj.sightings[-1][1].range_m is None):
+            return _NO_MATCH  # a sensor gives ranges or it does not
+        point, cov = predictor
+        z, _h_pose, h_lm = predict(pose, point)
+        return mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
+
+    def _pose(self, pose_id: int) -> NDArray[np.float64]:
+        """A pose's current estimate, cached until the next update."""
+        cached = self._pose_cache.get(pose_id)
+        if cached is None:
+            cached = self._pose_cache[pose_id] = self.slam.pose_xyyaw(pose_id)
+        return cached
 
     def _bearing_only_point(self, obj: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """A point for a bearing-only object and its (2, 2) covariance from its rays (weak
         along them when the parallax is small): its estimate if mapped, else the rays'
         intersection (at least two rays, 1 degree of parallax, in front of every ray)."""
-        poses = np.array([self.slam.pose_xyyaw(p) for p, _m in obj.sightings[-self.settings.ray_window :]])
-        bearings = np.array([m.bearing_rad for _p, m in obj.sightings[-self.settings.ray_window :]])
-        sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in obj.sightings[-self.settings.ray_window :]])
+        window = obj.sightings[-self.settings.ray_window :]
+        poses = np.array([self._pose(p) for p, _m in window])
+        bearings = np.array([m.bearing_rad for _p, m in window])
+        sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in window])
         if obj.trunk_id is not None:
             point = self.slam.landmark_xy(obj.trunk_id)
         else:
@@ -304,7 +340,7 @@ class AssociatingSlam:
         behind a camera or beyond ``max_range_m``, with more parallax than the noise explains)
         do not match."""
         last_pose_id, last = obj.sightings[-1]
-        origin = self.slam.pose_xyyaw(last_pose_id)
+        origin = self._pose(last_pose_id)
         change = float(wrap(origin[2] + last.bearing_rad - pose[2] - m.bearing_rad))
         sigma = math.sqrt(self._local_cov(m)[0, 0] + self._local_cov(last)[0, 0])
         if abs(change) > 3.0 * sigma:
@@ -325,7 +361,11 @@ class AssociatingSlam:
     # ---- re-observation and new trunks -------------------------------------------------------
     def _resolve_track(self, track: _Object, pose: NDArray[np.float64], seen_now: set[int]) -> None:
         """A track with enough sightings: merge it into the one mapped trunk it re-observes,
-        reject it when several fit, else make it a new trunk (if it triangulates)."""
+        reject it when several fit, else make it a new trunk. A bearing-only track waits until
+        it triangulates."""
+        xy = self._track_point(track)
+        if xy is None:
+            return
         candidates = [
             t
             for t in self.slam.landmark_ids
@@ -341,7 +381,7 @@ class AssociatingSlam:
             self.diagnostics.ambiguous_tracks += 1
             self._drop(track, count=False)
         else:
-            self._promote(track)
+            self._promote(track, xy)
 
     def _reobserve(self, measurements: list[Measurement], pose, seen_now: set[int]) -> list[tuple[int, int]]:
         """(detection index, trunk id) of detections that re-observe a mapped trunk not seen in
@@ -369,7 +409,7 @@ class AssociatingSlam:
         return math.hypot(xy[0] - pose[0], xy[1] - pose[1]) <= self.settings.max_range_m
 
     def _reobservation_costs(self, track: _Object, pose: NDArray[np.float64], trunks: list[int]) -> list[float]:
-        """Per candidate trunk: the sum over the track's sightings of their d2 with iSAM2's
+        """Per candidate trunk: the sum over the track's latest sightings of their d2 with iSAM2's
         joint marginal of the sighting's pose and the trunk (no-match when the sum is beyond
         the chi-square gate of all the sightings' degrees of freedom)."""
         if not trunks:
@@ -377,11 +417,11 @@ class AssociatingSlam:
         total = np.zeros(len(trunks))
         dof = 0
         latest_pose_id = self.slam.latest_pose_id
-        for pose_id, m in track.sightings:
+        for pose_id, m in track.sightings[-self.settings.reobservation_sightings :]:
             if pose_id == latest_pose_id:
                 total += self._joint_costs(m, pose, trunks)
             else:
-                total += self._joint_costs(m, self.slam.pose_xyyaw(pose_id), trunks, pose_id)
+                total += self._joint_costs(m, self._pose(pose_id), trunks, pose_id)
             dof += 2 if m.range_m is not None else 1
         gate = _chi2_any(self.settings.reobservation_gate_probability, dof)
         return [float(d) if d < gate else _NO_MATCH for d in total]
@@ -442,20 +482,29 @@ class AssociatingSlam:
         trunk.last_keyframe = self._keyframe
         self._objects.remove(track)
 
-    def _promote(self, track: _Object) -> None:
+    def _track_point(self, track: _Object) -> NDArray[np.float64] | None:
+        """Where a track's trunk would start: the mean of its range + bearing points, or its
+        rays' intersection (None without ``min_parallax_deg`` or not in front of every ray)."""
         sightings = track.sightings
         if all(m.range_m is not None for _p, m in sightings):
-            points = [world_point(self.slam.pose_xyyaw(p), m, self._meas_cov(m))[0] for p, m in sightings]
-            xy = np.mean(points, axis=0)
-        else:
-            poses = np.array([self.slam.pose_xyyaw(p) for p, _m in sightings])
-            bearings = np.array([m.bearing_rad for _p, m in sightings])
-            if parallax_rad(poses, bearings) < math.radians(self.settings.min_parallax_deg):
-                return  # wait for more parallax
-            point = triangulate(poses, bearings)
-            if point is None or not in_front_of_all(point, poses, bearings):
-                return
-            xy = point
+            return np.mean([world_point(self._pose(p), m, self._meas_cov(m))[0] for p, m in sightings], axis=0)
+        poses = np.array([self._pose(p) for p, _m in sightings])
+        bearings = np.array([m.bearing_rad for _p, m in sightings])
+        if parallax_rad(poses, bearings) < math.radians(self.settings.min_parallax_deg):
+            return None
+        point = triangulate(poses, bearings)
+        if point is None or not in_front_of_all(point, poses, bearings):
+            return None
+        if math.hypot(*(point - poses[-1, :2])) > self.settings.max_range_m:
+            return None  # rays that meet beyond the sensor's range: not one trunk
+        sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in sightings])
+        residual = wrap(np.arctan2(point[1] - poses[:, 1], point[0] - poses[:, 0]) - poses[:, 2] - bearings)
+        if np.any(np.abs(residual) > 3.0 * sigmas):
+            return None  # some ray misses the point: several trunks, or a false detection
+        return point
+
+    def _promote(self, track: _Object, xy: NDArray[np.float64]) -> None:
+        sightings = track.sightings
         trunk_id = len(self._trunks)
         self.slam.add_landmark(
             trunk_id, xy, [(p, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m) for p, m in sightings]

@@ -1,4 +1,5 @@
-"""Trajectory and map files: TUM trajectories (interoperable with evo), trunk maps as CSV.
+"""Trajectory and map files: TUM trajectories (interoperable with evo), trunk maps as CSV and
+GeoJSON, associations as CSV.
 
 TUM format: one pose a line, ``timestamp tx ty tz qx qy qz qw``, timestamp in seconds, ``#``
 comments allowed. Planar poses are written with tz = z (0 unless given) and a rotation about z.
@@ -101,4 +102,66 @@ def format_trunk_map_csv(trunk_map: TrunkMap, kinds: list[str] | None = None) ->
         lines.append(
             f"{trunk_map.ids[i]},{x:.4f},{y:.4f}{kind},{c[0, 0]:.6g},{c[0, 1]:.6g},{c[1, 1]:.6g},{trunk_map.n_observations[i]}"
         )
+    return "\n".join(lines) + "\n"
+
+
+def format_trunk_map_geojson(
+    trunk_map: TrunkMap, origin_lat_lon_deg: tuple[float, float] | None = None, kinds: list[str] | None = None
+) -> str:
+    """GeoJSON FeatureCollection, one Point per trunk. Without an origin the coordinates are
+    local metres (x east, y north; said in the collection's properties); with a geodetic origin
+    (the map frame's (0, 0)), longitude / latitude in degrees (``local_to_geodetic``, the
+    simulator's GNSS uses the same). Each feature carries id, covariance and sightings."""
+    import json
+
+    features = []
+    for i in range(len(trunk_map)):
+        x, y = (float(v) for v in trunk_map.positions_xy_m[i])
+        if origin_lat_lon_deg is None:
+            coords = [x, y]
+        else:
+            lat, lon = local_to_geodetic(np.array([[x, y]]), *origin_lat_lon_deg)
+            coords = [float(lon[0]), float(lat[0])]
+        c = trunk_map.covariances[i]
+        props = {
+            "id": int(trunk_map.ids[i]),
+            "x_m": x,
+            "y_m": y,
+            "cov_xx_m2": float(c[0, 0]),
+            "cov_xy_m2": float(c[0, 1]),
+            "cov_yy_m2": float(c[1, 1]),
+            "n_observations": int(trunk_map.n_observations[i]),
+        }
+        if kinds is not None:
+            props["kind"] = kinds[i]
+        features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": coords}, "properties": props})
+    collection: dict = {"type": "FeatureCollection", "features": features}
+    if origin_lat_lon_deg is None:
+        collection["properties"] = {"coordinates": "local metres (x, y) of the map frame; no geodetic origin given"}
+    else:
+        collection["properties"] = {"origin_lat_lon_deg": list(origin_lat_lon_deg)}
+    return json.dumps(collection, indent=1) + "\n"
+
+
+EARTH_RADIUS_M = 6_378_137.0  # the sphere the simulator's GNSS uses too
+
+
+def local_to_geodetic(
+    xy_m: NDArray[np.float64], origin_lat_deg: float, origin_lon_deg: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(N, 2) local east/north metres -> (N,) latitude and longitude in degrees, equirectangular
+    about the origin on a sphere (metre-level over a vineyard)."""
+    xy = np.asarray(xy_m, np.float64).reshape(-1, 2)
+    lat = origin_lat_deg + np.degrees(xy[:, 1] / EARTH_RADIUS_M)
+    lon = origin_lon_deg + np.degrees(xy[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(origin_lat_deg))))
+    return lat, lon
+
+
+def format_associations_csv(trunk_ids: NDArray[np.int64], stamps_ns: NDArray[np.int64] | None = None) -> str:
+    """One row per observation: measurement_index, (stamp_ns), trunk_id (empty: none)."""
+    header = "measurement_index" + (",stamp_ns" if stamps_ns is not None else "") + ",trunk_id"
+    lines = [header]
+    for k, t in enumerate(np.asarray(trunk_ids, np.int64)):
+        stamp = f",{int(stamps_ns[k])}" if stamps_ns is not None else ""
+        lines.append(f"{k}{stamp},{'' if t < 0 else int(t)}")
     return "\n".join(lines) + "\n"

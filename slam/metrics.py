@@ -27,14 +27,15 @@ from slam.types import Trajectory2D, TrunkMap
 
 @dataclass(frozen=True)
 class Alignment2D:
-    """x_ref = R(yaw) x_est + t."""
+    """x_ref = scale R(yaw) x_est + t (scale 1: SE(2); else Sim(2), as evo's --correct_scale)."""
 
     yaw_rad: float
     t_m: NDArray[np.float64]
+    scale: float = 1.0
 
     def apply_xy(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
         c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
-        return xy @ np.array([[c, s], [-s, c]]) + self.t_m
+        return self.scale * (xy @ np.array([[c, s], [-s, c]])) + self.t_m
 
     def apply_poses(self, poses: NDArray[np.float64]) -> NDArray[np.float64]:
         out = poses.copy()
@@ -74,8 +75,11 @@ def associate(
     return i[np.sort(first)], j[np.sort(first)]
 
 
-def umeyama_se2(source_xy: NDArray[np.float64], target_xy: NDArray[np.float64]) -> Alignment2D:
-    """The rotation and translation minimising sum |R s + t - d|^2 (no scale, no reflection)."""
+def umeyama_se2(
+    source_xy: NDArray[np.float64], target_xy: NDArray[np.float64], with_scale: bool = False
+) -> Alignment2D:
+    """The rotation and translation (and, ``with_scale``, the scale: Umeyama's similarity)
+    minimising sum |c R s + t - d|^2 (no reflection)."""
     if len(source_xy) < 2:
         raise RecordError("alignment needs at least 2 associated poses")
     mu_s, mu_t = source_xy.mean(axis=0), target_xy.mean(axis=0)
@@ -83,17 +87,24 @@ def umeyama_se2(source_xy: NDArray[np.float64], target_xy: NDArray[np.float64]) 
     yaw = math.atan2(cov[1, 0] - cov[0, 1], cov[0, 0] + cov[1, 1])
     c, s = math.cos(yaw), math.sin(yaw)
     rot = np.array([[c, -s], [s, c]])
-    return Alignment2D(yaw, mu_t - rot @ mu_s)
+    scale = 1.0
+    if with_scale:
+        var_s = float(np.sum((source_xy - mu_s) ** 2))
+        scale = float(np.trace(rot.T @ cov)) / var_s if var_s > 0 else 1.0
+    return Alignment2D(yaw, mu_t - scale * rot @ mu_s, scale)
 
 
-def ate(estimate: Trajectory2D, reference: Trajectory2D, align: bool = True, max_dt_ns: int = 0) -> AteResult:
-    """Absolute trajectory error of positions (metres)."""
+def ate(
+    estimate: Trajectory2D, reference: Trajectory2D, align: bool = True, max_dt_ns: int = 0, with_scale: bool = False
+) -> AteResult:
+    """Absolute trajectory error of positions (metres), after an SE(2) alignment (``align``),
+    Sim(2) with ``with_scale`` (bearing-only SLAM cannot observe scale)."""
     i, j = associate(estimate, reference, max_dt_ns)
     if len(i) == 0:
         raise RecordError("no poses of the estimate have a reference pose at the same stamp")
     est = estimate.poses_xyyaw[i, :2]
     ref = reference.poses_xyyaw[j, :2]
-    alignment = umeyama_se2(est, ref) if align else IDENTITY
+    alignment = umeyama_se2(est, ref, with_scale) if align else IDENTITY
     err = np.linalg.norm(alignment.apply_xy(est) - ref, axis=1)
     return AteResult(
         float(np.sqrt(np.mean(err**2))),

@@ -120,16 +120,21 @@ class FrontEndNoise:
     sensor_range_sigma_m: float = 0.3
 
 
-def run_associating_slam(vp: VictoriaPark, noise: FrontEndNoise = FrontEndNoise(), last_pose: int | None = None):
-    """Feed the file to an AssociatingSlam with the tree ids removed. Returns it (``finish``
-    already called): ``associations`` maps every sighting index to our trunk id or None."""
+def run_associating_slam(
+    vp: VictoriaPark, noise: FrontEndNoise = FrontEndNoise(), last_pose: int | None = None, **association
+):
+    """Feed the file to an AssociatingSlam with the tree ids removed (``association``: other
+    AssociationSettings). Returns it (``finish`` already called): ``associations`` maps every
+    sighting index to our trunk id or None."""
     from slam.association import AssociatingSlam, AssociationSettings, Measurement
     from slam.smoother import LandmarkSlam, SlamSettings
 
     front = AssociatingSlam(
         LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None)),
         AssociationSettings(
-            local_bearing_sigma_rad=noise.sensor_bearing_sigma_rad, local_range_sigma_m=noise.sensor_range_sigma_m
+            local_bearing_sigma_rad=noise.sensor_bearing_sigma_rad,
+            local_range_sigma_m=noise.sensor_range_sigma_m,
+            **association,
         ),
     )
     front.add_first_pose(int(vp.odom_from[0]))

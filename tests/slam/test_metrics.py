@@ -39,23 +39,30 @@ def test_alignment_recovers_a_rigid_transform_exactly():
     assert a.yaw_rad == pytest.approx(-0.7)
 
 
-def test_ate_matches_evo(tmp_path):
+@pytest.mark.parametrize("scale", [1.0, 1.03])
+def test_ate_matches_evo(tmp_path, scale):
+    """SE(2) alignment for a rigidly moved estimate; Sim(2) (evo's correct_scale) when it is
+    also scaled."""
     from evo.core import metrics, sync
     from evo.tools import file_interface
 
     est, ref = _loop()
     est = _transform(est, 0.3, np.array([1.0, 2.0]))
+    est = Trajectory2D(est.stamps_ns, np.column_stack([est.poses_xyyaw[:, :2] * scale, est.poses_xyyaw[:, 2]]))
     write_tum(tmp_path / "est.tum", est)
     write_tum(tmp_path / "ref.tum", ref)
     e = file_interface.read_tum_trajectory_file(str(tmp_path / "est.tum"))
     r = file_interface.read_tum_trajectory_file(str(tmp_path / "ref.tum"))
     r, e = sync.associate_trajectories(r, e)
-    e.align(r, correct_scale=False)
+    e.align(r, correct_scale=scale != 1.0)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((r, e))
-    ours = ate(est, ref, align=True)
+    ours = ate(est, ref, align=True, with_scale=scale != 1.0)
     assert ours.rmse_m == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-6)
     assert ours.max_m == pytest.approx(ape.get_statistic(metrics.StatisticsType.max), rel=1e-6)
+    if scale != 1.0:
+        assert ours.alignment.scale == pytest.approx(1 / scale, rel=0.02)
+        assert ate(est, ref, align=True).rmse_m > ours.rmse_m
 
 
 def test_rpe_matches_evo(tmp_path):

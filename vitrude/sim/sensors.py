@@ -19,8 +19,6 @@ from vitrude.sim.route import Route
 from vitrude.sim.scene import GnssConfig, OdometryConfig
 from vitrude.sim.world import World
 
-EARTH_RADIUS_M = 6_378_137.0
-
 
 @dataclass(frozen=True)
 class OdometryStream:
@@ -170,12 +168,3 @@ def simulate_gnss(
     alt = config.origin_alt_m + ground + 0.8 + rng.normal(0, 2 * config.noise_sigma_m, n)
     sigma = np.full(n, math.hypot(config.noise_sigma_m, config.multipath_bias_sigma_m * 0.5))
     return GnssStream(stamps_ns, xy, alt, sigma, status)
-
-
-def local_to_geodetic(
-    xy_m: NDArray[np.float64], origin_lat_deg: float, origin_lon_deg: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Local east/north metres -> latitude, longitude (degrees); equirectangular about the origin."""
-    lat = origin_lat_deg + np.degrees(xy_m[:, 1] / EARTH_RADIUS_M)
-    lon = origin_lon_deg + np.degrees(xy_m[:, 0] / (EARTH_RADIUS_M * math.cos(math.radians(origin_lat_deg))))
-    return lat, lon

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from slam.io import format_tum
+from slam.io import format_tum, local_to_geodetic
 from slam.types import Trajectory2D
 from vitrude.bags import TOPIC_GROUND_TRUTH, TOPIC_ODOM, BagFormat, BagWriter
 from vitrude.config import dump_yaml, from_mapping, to_mapping
@@ -32,7 +32,6 @@ from vitrude.sim.scene import SceneConfig
 from vitrude.sim.sensors import (
     GnssStream,
     OdometryStream,
-    local_to_geodetic,
     sensor_stamps_ns,
     simulate_gnss,
     simulate_odometry,

@@ -1,0 +1,190 @@
+"""The SLAM back end on the simulator's truth (issue 4): bearings of the trunks visible.csv
+says are seen, plus noise and 10 % false bearings, no detector, bearing only, no ids; wheel
+odometry from the run's bag. Scored against truth/: ATE (SE(2)- and Sim(2)-aligned: bearings
+carry no scale, so the odometry's scale error stays) beside dead reckoning's and beside the
+same back end given the true ids, map recall / precision / RMSE (the trunks seen from >= 5
+keyframes), association purity.
+
+    vitrude simulate --scene default --out RUN      # once
+    python benchmarks/sim_bearing_slam.py --run RUN --out DIR
+
+prints a table and writes DIR/summary.json, DIR/trajectory.tum, DIR/trunks.csv and
+DIR/map.png (estimate aligned on the truth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    from slam.association import AssociationSettings
+    from slam.io import format_trunk_map_csv, read_tum, write_tum
+    from slam.localize import LocalizeSettings, localize
+    from slam.metrics import association_scores, ate, map_scores
+    from slam.smoother import SlamSettings
+    from slam.types import Trajectory2D
+    from vitrude.bags import BagReader
+    from vitrude.sim.truth_bearings import (
+        TruthBearingSettings,
+        bearings_from_truth,
+        poses_at,
+        seen_in_visible_csv,
+    )
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path, required=True, help="a `vitrude simulate` output folder")
+    parser.add_argument("--out", type=Path, default=Path("build/sim_bearing_slam"))
+    parser.add_argument("--false-fraction", type=float, default=0.1)
+    parser.add_argument("--sigma-deg", type=float, default=0.5)
+    parser.add_argument("--frames", type=int, default=None, help="only the first N frames (and their odometry)")
+    parser.add_argument("--odometry-scale", type=float, default=9.0, help="odometry covariance multiplier")
+    parser.add_argument(
+        "--min-width-px", type=float, default=TruthBearingSettings.min_width_px, help="nearer trunks only"
+    )
+    args = parser.parse_args()
+    bag = next(args.run.glob("*.mcap"))
+    truth_dir = args.run / "truth"
+    with BagReader(bag) as reader:
+        odometry = list(reader.odometry())
+    truth = read_tum(truth_dir / "trajectory.tum")
+    trunks = np.genfromtxt(truth_dir / "trunks.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    trunk_ids = trunks["id"].astype(np.int64)
+    trunk_xy = np.column_stack([trunks["x_m"], trunks["y_m"]])
+    visible = np.genfromtxt(truth_dir / "visible.csv", delimiter=",", names=True, usecols=(0,))
+    frame_stamps = np.unique(np.atleast_1d(visible["stamp_ns"]).astype(np.int64))
+    if args.frames is not None:
+        frame_stamps = frame_stamps[: args.frames]
+        odometry = [o for o in odometry if o.stamp_ns <= frame_stamps[-1]]
+        truth = Trajectory2D(
+            truth.stamps_ns[truth.stamps_ns <= frame_stamps[-1]], truth.poses_xyyaw[truth.stamps_ns <= frame_stamps[-1]]
+        )
+    bs = TruthBearingSettings(
+        sigma_deg=args.sigma_deg, false_fraction=args.false_fraction, min_width_px=args.min_width_px
+    )
+    seen = seen_in_visible_csv(truth_dir, frame_stamps, bs)
+    true_at_frames = poses_at(truth, frame_stamps)
+    observations, obs_truth = bearings_from_truth(frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs)
+
+    settings = LocalizeSettings(
+        slam=SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0),
+        association=AssociationSettings(max_range_m=12.0, min_parallax_deg=5.0),
+    )
+    settings = dataclasses.replace(settings, odometry_covariance_scale=args.odometry_scale)
+    result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(true_at_frames[0]))
+    oracle = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=obs_truth)
+    est_ate = ate(result.trajectory, truth, align=True)
+    est_sim = ate(result.trajectory, truth, align=True, with_scale=True)
+    oracle_ate = ate(oracle.trajectory, truth, align=True)
+    oracle_sim = ate(oracle.trajectory, truth, align=True, with_scale=True)
+    real = obs_truth >= 0
+    purity = association_scores(result.trunk_ids[real], obs_truth[real])
+    dead = Trajectory2D(
+        np.array([o.stamp_ns for o in odometry], np.int64), np.array([o.pose_odom_base.as_array() for o in odometry])
+    )
+    dead_ate = ate(dead, truth, align=True)
+    dead_sim = ate(dead, truth, align=True, with_scale=True)
+    # the trunks a map should have: seen from >= 5 keyframes
+    kf = set(result.keyframes.stamps_ns.tolist())
+    counts: dict[int, int] = {}
+    for ob, t in zip(observations, obs_truth, strict=True):
+        if t >= 0 and ob.stamp_ns in kf:
+            counts[int(t)] = counts.get(int(t), 0) + 1
+    required = np.array(sorted(t for t, c in counts.items() if c >= 5), np.int64)
+    index = {int(t): k for k, t in enumerate(trunk_ids)}
+    required_xy = trunk_xy[[index[int(t)] for t in required]] if len(required) else np.zeros((0, 2))
+    scores = map_scores(result.trunk_map, required_xy, radius_m=0.3, alignment=est_sim.alignment)
+    oracle_scores = map_scores(oracle.trunk_map, required_xy, radius_m=0.3, alignment=oracle_sim.alignment)
+    false_associated = float(np.mean(result.trunk_ids[~real] >= 0)) if np.any(~real) else 0.0
+    summary = {
+        "bag": str(bag),
+        "frames": len(frame_stamps),
+        "observations": len(observations),
+        "false_observations": int(np.sum(~real)),
+        "sigma_deg": args.sigma_deg,
+        "odometry_covariance_scale": args.odometry_scale,
+        "ate_rmse_m": est_ate.rmse_m,
+        "ate_max_m": est_ate.max_m,
+        "ate_sim2_rmse_m": est_sim.rmse_m,
+        "dead_reckoning_ate_rmse_m": dead_ate.rmse_m,
+        "dead_reckoning_ate_max_m": dead_ate.max_m,
+        "dead_reckoning_ate_sim2_rmse_m": dead_sim.rmse_m,
+        "known_ids_ate_rmse_m": oracle_ate.rmse_m,
+        "known_ids_ate_sim2_rmse_m": oracle_sim.rmse_m,
+        "known_ids_map_recall": oracle_scores.recall,
+        "known_ids_map_rmse_m": oracle_scores.rmse_m,
+        "association_purity": purity.purity,
+        "trunks_recovered": purity.recovered,
+        "trunks_with_3_or_more": purity.eligible,
+        "map_required_trunks": len(required),
+        "map_trunks": len(result.trunk_map),
+        "map_recall": scores.recall,
+        "map_precision": scores.precision,
+        "map_rmse_m": scores.rmse_m,
+        "map_nees": scores.nees,
+        "false_observations_associated": false_associated,
+        "diagnostics": result.diagnostics,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    write_tum(args.out / "trajectory.tum", result.trajectory)
+    (args.out / "trunks.csv").write_text(format_trunk_map_csv(result.trunk_map))
+    _plot(args.out / "map.png", result, truth, dead, est_sim.alignment, dead_sim.alignment, trunk_xy, required_xy)
+    print(
+        f"{bag.name}: {len(frame_stamps)} frames, {len(observations)} bearings ({int(np.sum(~real))} false), "
+        f"{len(required)} trunks seen from >= 5 keyframes, odometry covariance x{args.odometry_scale:g}"
+    )
+    print()
+    print(
+        "| estimate | ATE SE(2) m | ATE Sim(2) m | map recall (0.3 m, Sim(2)) | precision | map RMSE m | purity | time s |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| dead reckoning | {dead_ate.rmse_m:.3f} | {dead_sim.rmse_m:.3f} | | | | | |")
+    print(
+        f"| known ids (no association) | {oracle_ate.rmse_m:.3f} | {oracle_sim.rmse_m:.3f} | "
+        f"{100 * oracle_scores.recall:.1f} % | {100 * oracle_scores.precision:.1f} % | {oracle_scores.rmse_m:.3f} | | "
+        f"{oracle.diagnostics['total_s']:.1f} |"
+    )
+    print(
+        f"| own association | {est_ate.rmse_m:.3f} | {est_sim.rmse_m:.3f} | {100 * scores.recall:.1f} % | "
+        f"{100 * scores.precision:.1f} % | {scores.rmse_m:.3f} | {100 * purity.purity:.1f} % | "
+        f"{result.diagnostics['total_s']:.1f} |"
+    )
+
+
+def _plot(path, result, truth, dead, align_est, align_dead, trunk_xy, required_xy) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(10, 8))
+    ax.scatter(trunk_xy[:, 0], trunk_xy[:, 1], s=3, c="0.8", label="trunks (truth)")
+    ax.scatter(required_xy[:, 0], required_xy[:, 1], s=6, c="0.4", label="trunks a map should have")
+    est_map = align_est.apply_xy(result.trunk_map.positions_xy_m)
+    ax.scatter(est_map[:, 0], est_map[:, 1], s=10, marker="x", c="tab:red", label="trunk map (estimate)")
+    ax.plot(truth.poses_xyyaw[:, 0], truth.poses_xyyaw[:, 1], c="k", lw=1.0, label="truth")
+    dr = align_dead.apply_xy(dead.poses_xyyaw[:, :2])
+    ax.plot(dr[:, 0], dr[:, 1], c="tab:orange", lw=0.8, label="dead reckoning (aligned)")
+    est = align_est.apply_xy(result.trajectory.poses_xyyaw[:, :2])
+    ax.plot(est[:, 0], est[:, 1], c="tab:blue", lw=0.8, ls="--", label="estimate (aligned)")
+    lo, hi = truth.poses_xyyaw[:, :2].min(axis=0) - 8.0, truth.poses_xyyaw[:, :2].max(axis=0) + 8.0
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title("bearing-only SLAM on the simulator's truth bearings")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""Keyframes from a wheel-odometry stream, the odometry between them, and the trajectory at
+every odometry stamp once the keyframes are optimised. Plain numpy.
+
+The odometry stream gives the base pose in the odom frame with its accumulated covariance
+(x, y, yaw in the odom frame). Between two stamps the increment is the relative pose in the
+earlier pose's frame; its covariance is what the stream's covariance gained in between
+(Sigma_j - F Sigma_i F^T, F the Jacobian of composing a pose with a fixed increment),
+rotated into the earlier frame, its negative part dropped and a floor of 1 mm / 0.03 deg added.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam.errors import RecordError
+from slam.types import Odometry, Trajectory2D, wrap_angle_rad
+
+# the smallest increment covariance used (1 mm, 0.03 deg): a stream whose covariance does not
+# grow consistently (Sigma_j < F Sigma_i F^T) must not make the odometry factors rigid
+_MIN_VARIANCES = np.array([1e-6, 1e-6, 2.5e-7])
+
+
+@dataclass(frozen=True)
+class KeyframeSettings:
+    """A frame becomes a keyframe when the robot moved this far or turned this much since the
+    last keyframe."""
+
+    min_distance_m: float = 0.3
+    min_rotation_deg: float = 5.0
+
+
+class OdometryTrack:
+    """An odometry stream as arrays: (N,) stamps, (N, 3) poses, (N, 3, 3) covariances, with
+    interpolation at any stamp inside it."""
+
+    def __init__(self, odometry: Sequence[Odometry]) -> None:
+        if len(odometry) < 2:
+            raise RecordError(f"odometry: need at least 2 messages, got {len(odometry)}")
+        self.stamps_ns = np.array([o.stamp_ns for o in odometry], np.int64)
+        if np.any(np.diff(self.stamps_ns) <= 0):
+            raise RecordError("odometry: stamps must increase")
+        poses = np.array([o.pose_odom_base.as_array() for o in odometry])
+        poses[:, 2] = np.unwrap(poses[:, 2])
+        self.poses = poses
+        self.covariances = np.array([o.covariance for o in odometry])
+        self._stamps = self.stamps_ns.tolist()
+
+    def covers(self, stamp_ns: int) -> bool:
+        return bool(self.stamps_ns[0] <= stamp_ns <= self.stamps_ns[-1])
+
+    def at(self, stamp_ns: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(3,) pose (yaw unwrapped) and (3, 3) covariance at a stamp, linearly interpolated."""
+        if not self.covers(stamp_ns):
+            raise RecordError(f"stamp {stamp_ns} is outside the odometry ({self.stamps_ns[0]}..{self.stamps_ns[-1]})")
+        j = bisect.bisect_left(self._stamps, int(stamp_ns))
+        if self._stamps[j] == stamp_ns:
+            return self.poses[j].copy(), self.covariances[j].copy()
+        i = j - 1
+        w = (stamp_ns - self._stamps[i]) / (self._stamps[j] - self._stamps[i])
+        return (1 - w) * self.poses[i] + w * self.poses[j], (1 - w) * self.covariances[i] + w * self.covariances[j]
+
+
+def relative_pose(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(3,) the pose b in the frame of pose a (x, y, yaw; yaw wrapped)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    d = b[:2] - a[:2]
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], float(wrap_angle_rad(b[2] - a[2]))])
+
+
+def odometry_increment(
+    pose_a: NDArray[np.float64], cov_a: NDArray[np.float64], pose_b: NDArray[np.float64], cov_b: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The increment from a to b in a's frame and its (3, 3) covariance (see the module)."""
+    f = np.array([[1.0, 0.0, -(pose_b[1] - pose_a[1])], [0.0, 1.0, pose_b[0] - pose_a[0]], [0.0, 0.0, 1.0]])
+    gained = cov_b - f @ cov_a @ f.T
+    c, s = math.cos(pose_a[2]), math.sin(pose_a[2])
+    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    local = rot @ (0.5 * (gained + gained.T)) @ rot.T
+    values, vectors = np.linalg.eigh(local)
+    local = vectors @ np.diag(np.maximum(values, 0.0)) @ vectors.T + np.diag(_MIN_VARIANCES)
+    return relative_pose(pose_a, pose_b), local
+
+
+def is_keyframe(last_pose: NDArray[np.float64] | None, pose: NDArray[np.float64], settings: KeyframeSettings) -> bool:
+    if last_pose is None:
+        return True
+    moved = math.hypot(pose[0] - last_pose[0], pose[1] - last_pose[1])
+    turned = abs(float(wrap_angle_rad(pose[2] - last_pose[2])))
+    return moved >= settings.min_distance_m or turned >= math.radians(settings.min_rotation_deg)
+
+
+def trajectory_at_odometry(
+    track: OdometryTrack, keyframe_stamps_ns: NDArray[np.int64], keyframe_poses: NDArray[np.float64]
+) -> Trajectory2D:
+    """The trajectory at every odometry stamp: each stamp takes the optimised pose of the
+    keyframe before it composed with the odometry since, and the correction between that and
+    the next keyframe's optimised pose is blended in linearly over the interval (so the
+    trajectory is continuous). Before the first keyframe: its pose and the odometry before it."""
+    kf_stamps = np.asarray(keyframe_stamps_ns, np.int64)
+    kf_poses = np.asarray(keyframe_poses, np.float64)
+    if len(kf_stamps) == 0:
+        raise RecordError("no keyframes")
+    kf_odom = np.array([track.at(int(s))[0] for s in kf_stamps])
+    out = np.zeros_like(track.poses)
+    k = np.searchsorted(kf_stamps, track.stamps_ns, side="right") - 1
+    for n, stamp in enumerate(track.stamps_ns):
+        i = max(int(k[n]), 0)
+        pose = _compose(kf_poses[i], relative_pose(kf_odom[i], track.poses[n]))
+        if 0 <= k[n] < len(kf_stamps) - 1:
+            j = i + 1
+            w = (stamp - kf_stamps[i]) / (kf_stamps[j] - kf_stamps[i])
+            reached = _compose(kf_poses[i], relative_pose(kf_odom[i], kf_odom[j]))
+            error = np.array([*(kf_poses[j][:2] - reached[:2]), float(wrap_angle_rad(kf_poses[j][2] - reached[2]))])
+            pose = pose + w * error
+        out[n] = pose
+    out[:, 2] = wrap_angle_rad(out[:, 2])
+    return Trajectory2D(track.stamps_ns.copy(), out)
+
+
+def _compose(a: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray[np.float64]:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], a[2] + d[2]])

@@ -1,0 +1,123 @@
+"""Localize a run: wheel odometry + trunk observations (no ids) -> trajectory, trunk map,
+associations. The whole back end in one call, for a recorded run.
+
+Observations are grouped by stamp; a stamp becomes a keyframe when the odometry moved
+``keyframes.min_distance_m`` or turned ``keyframes.min_rotation_deg`` since the last one (the
+observations of the other stamps are skipped and counted). Keyframes are linked by the
+odometry between them; :class:`slam.association.AssociatingSlam` decides which observation is
+which trunk; iSAM2 runs once per keyframe and a batch LM polish at the end.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam.association import AssociatingSlam, AssociationSettings, Measurement
+from slam.errors import RecordError
+from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
+from slam.smoother import LandmarkSlam, SlamSettings
+from slam.types import BearingObservation, Odometry, Trajectory2D, TrunkMap
+
+
+@dataclass(frozen=True)
+class LocalizeSettings:
+    keyframes: KeyframeSettings = field(default_factory=KeyframeSettings)
+    slam: SlamSettings = field(default_factory=SlamSettings)
+    association: AssociationSettings = field(default_factory=AssociationSettings)
+    odometry_covariance_scale: float = 1.0  # > 1 when the odometry's covariance is optimistic
+
+
+@dataclass(frozen=True)
+class SlamResult:
+    """The trajectory at every odometry stamp, the keyframes, the trunk map with covariances,
+    each observation's trunk id (-1: rejected, skipped or never a trunk) and diagnostics."""
+
+    trajectory: Trajectory2D
+    keyframes: Trajectory2D
+    trunk_map: TrunkMap
+    trunk_ids: NDArray[np.int64]  # (n_observations,), in the order given
+    diagnostics: dict
+
+
+def localize(
+    odometry: Sequence[Odometry],
+    observations: Sequence[BearingObservation],
+    settings: LocalizeSettings = LocalizeSettings(),
+    start_pose_xyyaw=(0.0, 0.0, 0.0),
+    known_ids: Sequence[int] | None = None,
+) -> SlamResult:
+    """Run the back end over a recorded run (see the module). The map frame is the pose
+    ``start_pose_xyyaw`` at the first keyframe. ``known_ids`` (one per observation, < 0:
+    leave it out) replaces the data association, e.g. to measure what association costs."""
+    t0 = time.perf_counter()
+    track = OdometryTrack(odometry)
+    by_stamp: dict[int, list[int]] = {}
+    for k, ob in enumerate(observations):
+        by_stamp.setdefault(int(ob.stamp_ns), []).append(k)
+    stamps = sorted(s for s in by_stamp if track.covers(s))
+    outside = sum(len(by_stamp[s]) for s in by_stamp if not track.covers(s))
+    if not stamps:
+        raise RecordError("no observation falls inside the odometry's time span")
+    front = AssociatingSlam(LandmarkSlam(settings.slam), settings.association)
+    kf_stamps: list[int] = []
+    last_pose = last_cov = None
+    skipped = 0
+    for stamp in stamps:
+        pose, cov = track.at(stamp)
+        if not is_keyframe(last_pose, pose, settings.keyframes):
+            skipped += len(by_stamp[stamp])
+            continue
+        n = len(kf_stamps)
+        if last_pose is None:
+            front.add_first_pose(0, start_pose_xyyaw)
+        else:
+            increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
+            front.add_odometry(n, increment, inc_cov * settings.odometry_covariance_scale)
+        if known_ids is None:
+            front.observe([_measurement(k, observations[k]) for k in by_stamp[stamp]])
+        else:
+            for k in by_stamp[stamp]:
+                if known_ids[k] >= 0:
+                    ob = observations[k]
+                    front.slam.add_observation(
+                        int(known_ids[k]), ob.bearing_rad, ob.sigma_rad, ob.range_m, ob.range_sigma_m
+                    )
+                    front.associations[k] = int(known_ids[k])
+        front.update()
+        kf_stamps.append(stamp)
+        last_pose, last_cov = pose, cov
+    front.finish()
+    est = front.estimate(polish=True)
+    kf = Trajectory2D(np.array(kf_stamps, np.int64), est.poses_xyyaw)
+    trunk_ids = np.full(len(observations), -1, np.int64)
+    for k, t in front.associations.items():
+        if t is not None:
+            trunk_ids[k] = t
+    counts = np.array([int(np.sum(trunk_ids == t)) for t in est.landmark_ids], np.int64)
+    trunk_map = TrunkMap(est.landmark_ids, est.landmarks_xy_m, est.landmark_covariances, counts)
+    d = est.diagnostics
+    diagnostics = {
+        "keyframes": len(kf_stamps),
+        "observations": len(observations),
+        "observations_skipped_between_keyframes": skipped,
+        "observations_outside_odometry": outside,
+        "odometry_factors": d.n_odometry_factors,
+        "observation_factors": d.n_observation_factors,
+        "half_chi2_incremental": d.half_chi2_incremental,
+        "half_chi2_final": d.half_chi2_final,
+        "median_update_s": float(np.median(d.update_times_s)) if d.update_times_s else 0.0,
+        "polish_s": d.polish_time_s,
+        "total_s": time.perf_counter() - t0,
+        "association": dict(vars(front.diagnostics)),
+    }
+    trajectory = trajectory_at_odometry(track, kf.stamps_ns, kf.poses_xyyaw)
+    return SlamResult(trajectory, kf, trunk_map, trunk_ids, diagnostics)
+
+
+def _measurement(index: int, ob: BearingObservation) -> Measurement:
+    return Measurement(index, ob.bearing_rad, ob.sigma_rad, ob.range_m, ob.range_sigma_m)

@@ -1,0 +1,163 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from slam.association import AssociationSettings
+from slam.errors import RecordError
+from slam.io import format_associations_csv, format_trunk_map_geojson, local_to_geodetic
+from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
+from slam.localize import LocalizeSettings, localize
+from slam.metrics import association_scores, ate, map_scores
+from slam.smoother import SlamSettings
+from slam.types import BearingObservation, Odometry, Pose2D, Trajectory2D, TrunkMap
+
+
+def _odometry_along(poses, stamps, sigma=(0.01, 0.005, 0.002)):
+    """Odometry records of the given poses with the covariance propagated as a driver does:
+    Sigma_k = F Sigma_(k-1) F^T + G Q G^T (per-step body-frame noise ``sigma``)."""
+    out = []
+    cov = np.diag([1e-6, 1e-6, 1e-8])
+    q = np.diag(np.square(sigma))
+    for k, (p, s) in enumerate(zip(poses, stamps, strict=True)):
+        if k:
+            a = poses[k - 1]
+            f = np.array([[1.0, 0.0, -(p[1] - a[1])], [0.0, 1.0, p[0] - a[0]], [0.0, 0.0, 1.0]])
+            c, sn = math.cos(a[2]), math.sin(a[2])
+            g = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+            cov = f @ cov @ f.T + g @ q @ g.T
+        out.append(Odometry(int(s), Pose2D(*p), cov.copy()))
+    return out
+
+
+def test_increment_and_its_covariance_from_the_accumulated_stream():
+    a = np.array([1.0, 2.0, 0.5])
+    b = np.array([1.5, 2.4, 0.6])
+    cov_a = np.diag([0.01, 0.02, 0.001])
+    q_local = np.diag([1e-4, 4e-5, 1e-5])
+    # the stream's covariance at b: cov_a carried through the increment plus q in a's frame
+    f = np.array([[1.0, 0.0, -(b[1] - a[1])], [0.0, 1.0, b[0] - a[0]], [0.0, 0.0, 1.0]])
+    c, s = math.cos(a[2]), math.sin(a[2])
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    cov_b = f @ cov_a @ f.T + rot @ q_local @ rot.T
+    inc, cov = odometry_increment(a, cov_a, b, cov_b)
+    d = b[:2] - a[:2]
+    np.testing.assert_allclose(inc, [c * d[0] + s * d[1], -s * d[0] + c * d[1], 0.1], atol=1e-12)
+    np.testing.assert_allclose(cov, q_local + np.diag([1e-6, 1e-6, 2.5e-7]), atol=1e-12)  # + the floor
+    # a stream whose covariance does not grow: the floor only, never a negative variance
+    _inc, cov0 = odometry_increment(a, cov_a, b, cov_a)
+    assert np.all(np.linalg.eigvalsh(cov0) > 0) and np.all(np.diag(cov0) < 1e-2)
+
+
+def test_keyframes_by_distance_or_rotation():
+    settings = KeyframeSettings(min_distance_m=0.5, min_rotation_deg=10.0)
+    assert is_keyframe(None, np.zeros(3), settings)
+    assert not is_keyframe(np.zeros(3), np.array([0.3, 0.2, 0.1]), settings)
+    assert is_keyframe(np.zeros(3), np.array([0.5, 0.0, 0.0]), settings)
+    assert is_keyframe(np.zeros(3), np.array([0.0, 0.0, math.radians(11)]), settings)
+
+
+def test_trajectory_at_every_odometry_stamp_follows_the_corrected_keyframes():
+    stamps = np.arange(0, 101) * 10_000_000
+    t = np.arange(101) * 0.1
+    odom_poses = np.column_stack([t, np.zeros(101), np.zeros(101)])
+    track = OdometryTrack(_odometry_along(odom_poses, stamps))
+    kf_idx = np.array([0, 50, 100])
+    # the optimiser moved the later keyframes sideways (odometry drift corrected)
+    kf_poses = np.array([[0.0, 0.0, 0.0], [5.0, 0.2, 0.0], [10.0, 0.4, 0.0]])
+    traj = trajectory_at_odometry(track, stamps[kf_idx], kf_poses)
+    assert len(traj) == 101
+    np.testing.assert_allclose(traj.poses_xyyaw[kf_idx], kf_poses, atol=1e-12)
+    np.testing.assert_allclose(traj.poses_xyyaw[25], [2.5, 0.1, 0.0], atol=1e-12)  # blended halfway
+    with pytest.raises(RecordError):
+        track.at(int(stamps[-1]) + 1)
+
+
+def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
+    """Two rows of trunks 1 m apart, bearings only (0.5 deg noise, 10 % false), odometry with
+    a yaw bias: localize() beats dead reckoning and maps the trunks."""
+    rng = np.random.default_rng(3)
+    xs = np.arange(0.0, 30.0, 1.0)
+    trunks = np.vstack(
+        [np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs + 0.5, np.full(len(xs), -1.4)])]
+    )
+    n = 401
+    stamps = (np.arange(n) * 50_000_000).astype(np.int64)  # 20 Hz
+    truth = np.column_stack([np.linspace(-2.0, 26.0, n), 0.1 * np.sin(np.linspace(0, 6, n)), np.zeros(n)])
+    truth[:, 2] = np.arctan2(np.gradient(truth[:, 1]), np.gradient(truth[:, 0]))
+    # odometry: the true increments with noise and a yaw-rate bias, integrated
+    odo = np.zeros_like(truth)
+    odo[0] = truth[0]
+    for k in range(1, n):
+        a, b = truth[k - 1], truth[k]
+        c, s = math.cos(a[2]), math.sin(a[2])
+        d = b[:2] - a[:2]
+        inc = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], b[2] - a[2]])
+        inc += rng.normal(0, [0.002, 0.001, 0.0005]) + [0.0, 0.0, 0.0004]
+        c, s = math.cos(odo[k - 1, 2]), math.sin(odo[k - 1, 2])
+        odo[k] = odo[k - 1] + [c * inc[0] - s * inc[1], s * inc[0] + c * inc[1], inc[2]]
+    odometry = _odometry_along(odo, stamps, sigma=(0.002, 0.001, 0.0007))
+    sigma = math.radians(0.5)
+    observations, obs_truth = [], []
+    for k in range(0, n, 4):  # 5 Hz camera
+        x, y, yaw = truth[k]
+        for j, (tx, ty) in enumerate(trunks):
+            r = math.hypot(tx - x, ty - y)
+            b = math.remainder(math.atan2(ty - y, tx - x) - yaw, 2 * math.pi)
+            if 0.8 < r < 8.0 and abs(b) < 0.6:
+                observations.append(BearingObservation(int(stamps[k]), b + rng.normal(0, sigma), sigma))
+                obs_truth.append(j)
+                if rng.random() < 0.1:
+                    observations.append(BearingObservation(int(stamps[k]), rng.uniform(-0.6, 0.6), sigma))
+                    obs_truth.append(-1)
+    settings = LocalizeSettings(
+        keyframes=KeyframeSettings(min_distance_m=0.2),
+        slam=SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0),
+        association=AssociationSettings(max_range_m=10.0, min_parallax_deg=5.0),
+        odometry_covariance_scale=4.0,  # the yaw bias is not in the reported covariance
+    )
+    result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(truth[0]))
+    reference = Trajectory2D(stamps, truth)
+    ours = ate(result.trajectory, reference, align=False)
+    dead = ate(Trajectory2D(stamps, odo), reference, align=False)
+    assert len(result.trajectory) == n  # every odometry stamp
+    obs_truth = np.array(obs_truth)
+    purity = association_scores(result.trunk_ids[obs_truth >= 0], obs_truth[obs_truth >= 0])
+    assert purity.purity >= 0.9, purity  # measured 92.4 %
+    assert dead.max_m > 0.3
+    assert ours.rmse_m < 0.5 * dead.rmse_m, (ours.rmse_m, dead.rmse_m)
+    seen = np.unique([t for t in obs_truth if t >= 0])
+    aligned = ate(result.trajectory, reference, align=True)
+    scores = map_scores(result.trunk_map, trunks[seen], radius_m=0.5, alignment=aligned.alignment)
+    # far from the issue's simulator targets (recall >= 95 %, RMSE <= 10 cm): bearing-only
+    # association along a row with clutter is the weak part (purity 92 %)
+    assert aligned.rmse_m < 0.2, aligned.rmse_m
+    # measured: ATE 0.17 m (dead reckoning 1.04 m), aligned 0.1 m; map recall 67 % within
+    # 0.5 m, precision 70 %, RMSE 0.26 m
+    assert scores.recall >= 0.65, scores
+    assert scores.rmse_m < 0.35, scores
+    assert result.diagnostics["keyframes"] == len(result.keyframes) <= len({o.stamp_ns for o in observations})
+    assert len(result.trunk_ids) == len(observations)
+
+
+def test_geojson_local_and_geodetic():
+    m = TrunkMap(
+        np.array([3, 7]), np.array([[0.0, 0.0], [100.0, 50.0]]), np.tile(np.eye(2) * 0.01, (2, 1, 1)), np.array([4, 9])
+    )
+    local = json.loads(format_trunk_map_geojson(m))
+    assert local["features"][1]["geometry"]["coordinates"] == [100.0, 50.0]
+    assert local["features"][1]["properties"]["n_observations"] == 9
+    assert "local metres" in local["properties"]["coordinates"]
+    geo = json.loads(format_trunk_map_geojson(m, origin_lat_lon_deg=(41.0, -7.5)))
+    lon, lat = geo["features"][1]["geometry"]["coordinates"]
+    lat_ref, lon_ref = local_to_geodetic(np.array([[100.0, 50.0]]), 41.0, -7.5)
+    assert (lat, lon) == pytest.approx((lat_ref[0], lon_ref[0]))
+    # 50 m north is 50 m north: about 0.00045 degrees of latitude
+    assert (lat - 41.0) * math.pi / 180 * 6_378_137.0 == pytest.approx(50.0, rel=1e-9)
+    assert geo["features"][0]["geometry"]["coordinates"] == pytest.approx([-7.5, 41.0])
+
+
+def test_associations_csv():
+    text = format_associations_csv(np.array([4, -1, 4]), np.array([10, 10, 20]))
+    assert text.splitlines() == ["measurement_index,stamp_ns,trunk_id", "0,10,4", "1,10,", "2,20,4"]

@@ -1,0 +1,102 @@
+"""Bearings from the simulator's truth instead of a detector: what the SLAM back end is
+measured on before any detector error (issue 4's simulator check).
+
+For each frame, the trunks that are seen (from ``truth/visible.csv``, or by geometry: within a
+range and the camera's field of view) give the exact bearing from the true base pose to the
+trunk's base, plus Gaussian noise; a fraction of false bearings (uniform over the field of
+view) is mixed in. Each observation remembers the trunk it came from (-1: false).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam.types import BearingObservation, Trajectory2D
+
+
+@dataclass(frozen=True)
+class TruthBearingSettings:
+    sigma_deg: float = 0.5  # noise added (the detector's robust bearing spread was 0.53 deg)
+    false_fraction: float = 0.1  # false bearings per true one
+    half_fov_rad: float = 0.6  # false bearings fall in +- this
+    max_occluded: float = 0.5  # visible.csv: trunks at most this hidden are seen
+    min_width_px: float = 4.0  # visible.csv: and at least this wide (about 10 m at 600 px focal)
+    seed: int = 0
+
+
+def bearings_from_truth(
+    frame_stamps_ns: NDArray[np.int64],
+    true_poses_xyyaw: NDArray[np.float64],
+    seen_ids: list[NDArray[np.int64]],
+    trunk_ids: NDArray[np.int64],
+    trunk_xy_m: NDArray[np.float64],
+    settings: TruthBearingSettings = TruthBearingSettings(),
+) -> tuple[list[BearingObservation], NDArray[np.int64]]:
+    """Observations (sigma = the added noise) and (n,) the true trunk id of each (-1: false)."""
+    rng = np.random.default_rng(settings.seed)
+    sigma = math.radians(settings.sigma_deg)
+    index = {int(t): k for k, t in enumerate(trunk_ids)}
+    obs: list[BearingObservation] = []
+    truth: list[int] = []
+    for stamp, pose, ids in zip(frame_stamps_ns, true_poses_xyyaw, seen_ids, strict=True):
+        x, y, yaw = pose
+        for t in ids:
+            tx, ty = trunk_xy_m[index[int(t)]]
+            b = math.atan2(ty - y, tx - x) - yaw + rng.normal(0, sigma)
+            obs.append(BearingObservation(int(stamp), float(math.remainder(b, 2 * math.pi)), sigma))
+            truth.append(int(t))
+        for _ in range(rng.binomial(len(ids), settings.false_fraction) if len(ids) else 0):
+            obs.append(BearingObservation(int(stamp), float(rng.uniform(-1, 1) * settings.half_fov_rad), sigma))
+            truth.append(-1)
+    return obs, np.array(truth, np.int64)
+
+
+def seen_in_visible_csv(
+    truth_dir: Path, frame_stamps_ns: NDArray[np.int64], settings: TruthBearingSettings = TruthBearingSettings()
+) -> list[NDArray[np.int64]]:
+    """Per frame, the ids of the trunks ``visible.csv`` says are seen (occlusion, width)."""
+    from vitrude.sim.simulate import read_visible_by_stamp
+
+    by_stamp, empty = read_visible_by_stamp(Path(truth_dir))
+    out = []
+    for stamp in frame_stamps_ns:
+        rows = by_stamp.get(int(stamp), empty)
+        keep = (rows["occluded_fraction"] <= settings.max_occluded) & (rows["width_px"] >= settings.min_width_px)
+        out.append(rows["trunk_id"][keep].astype(np.int64))
+    return out
+
+
+def seen_by_geometry(
+    true_poses_xyyaw: NDArray[np.float64],
+    trunk_ids: NDArray[np.int64],
+    trunk_xy_m: NDArray[np.float64],
+    max_range_m: float = 8.0,
+    half_fov_rad: float = 0.6,
+) -> list[NDArray[np.int64]]:
+    """Per pose, the trunks within ``max_range_m`` and the field of view (no occlusion)."""
+    out = []
+    for x, y, yaw in true_poses_xyyaw:
+        d = trunk_xy_m - np.array([x, y])
+        r = np.hypot(d[:, 0], d[:, 1])
+        b = np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - yaw)))
+        out.append(trunk_ids[(r <= max_range_m) & (r > 0.5) & (np.abs(b) <= half_fov_rad)])
+    return out
+
+
+def poses_at(trajectory: Trajectory2D, stamps_ns: NDArray[np.int64]) -> NDArray[np.float64]:
+    """(n, 3) poses of a trajectory at stamps, linearly interpolated (yaw unwrapped)."""
+    t = trajectory.stamps_ns.astype(np.float64)
+    q = np.asarray(stamps_ns, np.float64)
+    yaw = np.unwrap(trajectory.poses_xyyaw[:, 2])
+    return np.column_stack(
+        [
+            np.interp(q, t, trajectory.poses_xyyaw[:, 0]),
+            np.interp(q, t, trajectory.poses_xyyaw[:, 1]),
+            np.angle(np.exp(1j * np.interp(q, t, yaw))),
+        ]
+    )
