@@ -25,6 +25,7 @@ class AxisSettings:
     min_support: int = 2  # bands on the line for an axis (else the trunk is not confirmed)
     min_edge: float = 60.0  # weakest side edge of a vote, band-mean Sobel units (a 10-grey step is 40)
     max_shift_px: float = 30.0  # the axis lies this close to the classifier's column
+    max_inner_edge: float = 0.7  # an edge inside a pair this strong (vs its sides) splits it: two trunks
     polarity: str = "dark"  # trunks darker than what is behind them ('dark'), brighter, or 'either'
 
 
@@ -44,11 +45,19 @@ class TrunkAxis:
 
 
 def band_votes(
-    gx: NDArray[np.float32], u0: float, top: int, bottom: int, half_px: int, settings: AxisSettings = AxisSettings()
+    gx: NDArray[np.float32],
+    u0: float,
+    top: int,
+    bottom: int,
+    half_px: int,
+    settings: AxisSettings = AxisSettings(),
+    exclude: tuple[TrunkAxis, ...] = (),
+    exclude_px: float = 6.0,
 ) -> NDArray[np.float64]:
     """(B, 3) votes (row, middle column, strength) of the bands of rows ``top``..``bottom`` of a
     horizontal-gradient image ``gx`` (H, W), searched within ``u0 +- half_px``; strength is the
-    weaker edge of the best pair, in gradient units."""
+    weaker edge of the best pair, in gradient units. Pairs whose middle lies within
+    ``exclude_px`` of an ``exclude`` axis (a trunk already found) do not vote."""
     h, w = gx.shape
     c0, c1 = int(max(0, np.floor(u0 - half_px))), int(min(w, np.ceil(u0 + half_px) + 1))
     n = c1 - c0
@@ -58,6 +67,8 @@ def band_votes(
     sep = j - i
     mid = c0 + 0.5 * (i + j)
     pair_ok = (sep >= settings.min_width_px) & (sep <= 2 * half_px) & (np.abs(mid - u0) <= settings.max_shift_px)
+    k = np.arange(n)
+    between = (k[None, None, :] > i[:, :, None] + 1) & (k[None, None, :] < j[:, :, None] - 1)  # (n, n, n)
     votes = []
     band = settings.band_px
     for r0 in range(max(0, top), min(h, bottom) - band // 2, band):
@@ -69,7 +80,13 @@ def band_votes(
             opposite = (p[:, None] > 0) & (p[None, :] < 0)
         else:
             opposite = (p[:, None] * p[None, :]) < 0
-        strength = np.where(pair_ok & opposite, np.minimum(np.abs(p)[:, None], np.abs(p)[None, :]), 0.0)
+        allowed = pair_ok & opposite
+        if settings.polarity != "either":  # a trunk's inside holds no edge as strong as its sides
+            inner = np.where(between, np.abs(p)[None, None, :], 0.0).max(axis=2)
+            allowed &= inner < settings.max_inner_edge * np.minimum(np.abs(p)[:, None], np.abs(p)[None, :])
+        for axis in exclude:
+            allowed &= np.abs(mid - axis.u_at(0.5 * (r0 + r1 - 1))) > exclude_px
+        strength = np.where(allowed, np.minimum(np.abs(p)[:, None], np.abs(p)[None, :]), 0.0)
         k = int(np.argmax(strength))
         if strength.flat[k] >= settings.min_edge:
             votes.append((0.5 * (r0 + r1 - 1), float(mid.flat[k]), float(strength.flat[k])))

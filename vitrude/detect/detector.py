@@ -48,6 +48,7 @@ class GroupingSettings:
     merge_px: float = 10.0  # instances closer than this after refinement are one trunk
     axis_search_px: int = 20  # the edge-pair axis fit looks this far either side of the scan's column
     require_axis: bool = True  # drop instances whose axis no two bands of edges agree on
+    second_axis_support: int = 0  # > 0: a second axis in a group's windows on this many bands is a trunk too
 
 
 @dataclass(frozen=True)
@@ -367,6 +368,12 @@ def group_trunk_windows(
         if axis is not None:  # the column at the lowest band of the axis (the base row estimate is
             u, v_px = axis.u_px, axis.v_px  # +- 17 px: extrapolating to it costs 4 points of precision)
         out.append(TrunkDetection(stamp_ns=stamp_ns, u_px=u, v_base_px=v_base, score=score, cls="trunk", v_px=v_px))
+        if axis is not None and grouping.second_axis_support:
+            # a second trunk within the same windows (trunks closer than a window width)
+            votes = band_votes(gx, u, top, bottom, grouping.axis_search_px, exclude=(axis,))
+            second = fit_axis(votes)
+            if second is not None and second.support >= grouping.second_axis_support:
+                out.append(TrunkDetection(stamp_ns, second.u_px, v_base, score, cls="trunk", v_px=second.v_px))
     return _suppress_duplicates(out, settings.grouping.merge_px)
 
 

@@ -44,3 +44,15 @@ def test_the_bright_gap_between_two_trunks_is_not_a_trunk():
 def test_texture_without_a_trunk_gives_no_axis():
     img = _scene([], noise=12.0, seed=3)
     assert fit_axis(band_votes(_horizontal_gradient(img), 80.0, 20, 220, 20)) is None
+
+
+def test_excluding_the_first_axis_finds_a_second_trunk_beside_it():
+    img = _scene([(70, 0.0, 10, 50), (88, 0.05, 8, 60)])
+    gx = _horizontal_gradient(img)
+    first = fit_axis(band_votes(gx, 79.0, 20, 220, 20))
+    assert first is not None
+    second = fit_axis(band_votes(gx, 79.0, 20, 220, 20, exclude=(first,)))
+    assert second is not None and second.support >= 5
+    found = sorted([first.u_at(120), second.u_at(120)])
+    assert found == pytest.approx([70.0, 88.0], abs=1.0)
+    assert fit_axis(band_votes(gx, 79.0, 20, 220, 20, exclude=(first, second))) is None
