@@ -201,10 +201,12 @@ def bearing_observation(
 
     k = camera.intrinsics
     v_ref = detection.v_base_px if detection.v_base_px is not None else k.cy_px
+    # the column was measured at row v_px when known: with a pitched camera the row matters
+    v_column = getattr(detection, "v_px", None)
     sigma_rad = sigma_u_px / k.fx_px
     ground = ground_point_from_pixel(detection.u_px, v_ref, camera) if detection.v_base_px is not None else None
     if ground is None:
-        bearing = float(bearing_from_pixel(detection.u_px, v_ref, camera))
+        bearing = float(bearing_from_pixel(detection.u_px, v_ref if v_column is None else v_column, camera))
         return BearingObservation(detection.stamp_ns, bearing, sigma_rad, None, None, float(detection.score))
     range_m = float(np.hypot(*ground))
     bearing = float(np.arctan2(ground[1], ground[0]))

@@ -133,6 +133,7 @@ def detect_to_folder(
                     "sigma_rad",
                     "range_m",
                     "range_sigma_m",
+                    "v_px",
                 ]
             )
             for name, stamp, rgb in _iter_source(source, image_topic):
@@ -158,6 +159,7 @@ def detect_to_folder(
                             "" if d.v_base_px is None else f"{d.v_base_px:.1f}",
                             f"{d.score:.4f}",
                             *_bearing_columns(d, camera),
+                            "" if d.v_px is None else f"{d.v_px:.1f}",
                         ]
                     )
                 if not bag or (annotate_every and n_images % annotate_every == 0):

@@ -43,3 +43,17 @@ def test_without_base_row_only_a_bearing():
 def test_base_row_above_the_horizon_gives_no_range():
     det = TrunkDetection(stamp_ns=1, u_px=320.0, v_base_px=10.0, score=1.0)
     assert bearing_observation(det, CAMERA).range_m is None
+
+
+def test_the_column_is_read_at_its_own_row_on_a_pitched_camera():
+    """The camera is pitched and yawed, so a vertical trunk's image is slanted: its column at a
+    row above the principal point says where the trunk is only at that row (v_px)."""
+    m = CAMERA.mount
+    trunk = np.array([3.0, 1.2])
+    point = np.array([[trunk[0], trunk[1], 1.1]]) - m.translation_base_m
+    u, v = project_optical(point @ m.rotation_base_optical, CAMERA.intrinsics)[0]
+    expected = math.atan2(trunk[1] - m.y_m, trunk[0] - m.x_m)  # from the camera centre
+    at_row = bearing_observation(TrunkDetection(1, float(u), None, 1.0, v_px=float(v)), CAMERA)
+    assert at_row.bearing_rad == pytest.approx(expected, abs=1e-9)
+    unknown_row = bearing_observation(TrunkDetection(1, float(u), None, 1.0), CAMERA)
+    assert abs(unknown_row.bearing_rad - expected) > 1e-3  # read at the principal row: off

@@ -1,0 +1,93 @@
+"""Bearings and flat-ground ranges of `vitrude detect` against a simulated run's truth.
+
+    vitrude detect RUN/default.mcap --model MODEL --out DET --truth RUN/truth
+    python benchmarks/bearing_accuracy.py --detections DET/detections.csv --run RUN
+
+Each detection is paired with the seen trunk (visible.csv, at most 90 % hidden) whose axis at
+the detection's row is nearest its column, within half the trunk's width; its true bearing and
+range are from the true base pose at the frame's stamp (truth/trajectory.tum, interpolated) to
+the trunk's base (truth/trunks.csv). Prints medians, robust sigmas (1.4826 MAD) and tails, and
+the errors in units of the sigma written to detections.csv.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    from slam.io import read_tum
+    from vitrude.evaluate import seen_trunks, truth_axis_columns
+    from vitrude.sim.simulate import read_visible_by_stamp
+    from vitrude.sim.truth_bearings import poses_at
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--detections", type=Path, required=True)
+    parser.add_argument("--run", type=Path, required=True, help="the simulated run (its truth/ folder is read)")
+    args = parser.parse_args()
+    det = np.genfromtxt(args.detections, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    truth_dir = args.run / "truth"
+    visible, empty = read_visible_by_stamp(truth_dir)
+    trunks = np.genfromtxt(truth_dir / "trunks.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    trunk_xy = {int(i): (x, y) for i, x, y in zip(trunks["id"], trunks["x_m"], trunks["y_m"], strict=True)}
+    stamps = det["stamp_ns"].astype(np.int64)
+    poses = poses_at(read_tum(truth_dir / "trajectory.tum"), stamps)
+    b_err, b_norm, r_err, r_norm, r_true = [], [], [], [], []
+    for k in range(len(det)):
+        if not np.isfinite(det["bearing_rad"][k]):
+            continue
+        rows = visible.get(int(stamps[k]), empty)
+        seen = seen_trunks(rows)
+        if not np.any(seen):
+            continue
+        v = det["v_px"][k] if "v_px" in det.dtype.names else np.nan
+        axis_u = truth_axis_columns(rows, np.array([v]))[0]
+        dist = np.where(seen, np.abs(axis_u - det["u_px"][k]), np.inf)
+        j = int(np.argmin(dist))
+        if dist[j] > max(rows["width_px"][j] / 2, 1.5):
+            continue
+        x, y, yaw = poses[k]
+        tx, ty = trunk_xy[int(rows["trunk_id"][j])]
+        bearing = math.atan2(ty - y, tx - x) - yaw
+        err = math.remainder(det["bearing_rad"][k] - bearing, 2 * math.pi)
+        b_err.append(err)
+        b_norm.append(err / det["sigma_rad"][k])
+        if np.isfinite(det["range_m"][k]):
+            true_range = math.hypot(tx - x, ty - y)
+            r_err.append(det["range_m"][k] - true_range)
+            r_norm.append(r_err[-1] / det["range_sigma_m"][k])
+            r_true.append(true_range)
+    b_err, b_norm = np.array(b_err), np.array(b_norm)
+    r_err, r_norm, r_true = np.array(r_err), np.array(r_norm), np.array(r_true)
+    print(f"{args.detections}: {len(det)} detections, {len(b_err)} matched to a seen trunk, {len(r_err)} with a range")
+    print()
+    print(
+        "| quantity | n | median error | robust sigma | 90 % of abs within | abs error / written sigma: median, 90 % |"
+    )
+    print("|---|---:|---:|---:|---:|---:|")
+    print(
+        f"| bearing (deg) | {len(b_err)} | {math.degrees(np.median(b_err)):+.2f} | "
+        f"{math.degrees(_robust_sigma(b_err)):.2f} | {math.degrees(np.quantile(np.abs(b_err), 0.9)):.2f} | "
+        f"{np.median(np.abs(b_norm)):.2f}, {np.quantile(np.abs(b_norm), 0.9):.2f} |"
+    )
+    for lo, hi in ((0.0, 4.0), (4.0, 8.0), (8.0, 1e9)):
+        sel = (r_true >= lo) & (r_true < hi)
+        if np.any(sel):
+            label = f"range (m), true {lo:g}-{hi:g} m" if hi < 1e9 else f"range (m), true >= {lo:g} m"
+            print(
+                f"| {label} | {int(sel.sum())} | {np.median(r_err[sel]):+.2f} | {_robust_sigma(r_err[sel]):.2f} | "
+                f"{np.quantile(np.abs(r_err[sel]), 0.9):.2f} | {np.median(np.abs(r_norm[sel])):.2f}, "
+                f"{np.quantile(np.abs(r_norm[sel]), 0.9):.2f} |"
+            )
+
+
+def _robust_sigma(x: np.ndarray) -> float:
+    return float(1.4826 * np.median(np.abs(x - np.median(x))))
+
+
+if __name__ == "__main__":
+    main()
