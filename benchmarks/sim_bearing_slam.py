@@ -44,6 +44,7 @@ def main() -> None:
     parser.add_argument("--sigma-deg", type=float, default=0.5)
     parser.add_argument("--frames", type=int, default=None, help="only the first N frames (and their odometry)")
     parser.add_argument("--odometry-scale", type=float, default=9.0, help="odometry covariance multiplier")
+    parser.add_argument("--ranges-within-m", type=float, default=None, help="give the near trunks a range too")
     parser.add_argument(
         "--min-width-px", type=float, default=TruthBearingSettings.min_width_px, help="nearer trunks only"
     )
@@ -65,7 +66,10 @@ def main() -> None:
             truth.stamps_ns[truth.stamps_ns <= frame_stamps[-1]], truth.poses_xyyaw[truth.stamps_ns <= frame_stamps[-1]]
         )
     bs = TruthBearingSettings(
-        sigma_deg=args.sigma_deg, false_fraction=args.false_fraction, min_width_px=args.min_width_px
+        sigma_deg=args.sigma_deg,
+        false_fraction=args.false_fraction,
+        min_width_px=args.min_width_px,
+        range_within_m=args.ranges_within_m,
     )
     seen = seen_in_visible_csv(truth_dir, frame_stamps, bs)
     true_at_frames = poses_at(truth, frame_stamps)
@@ -107,6 +111,7 @@ def main() -> None:
         "observations": len(observations),
         "false_observations": int(np.sum(~real)),
         "sigma_deg": args.sigma_deg,
+        "ranges_within_m": args.ranges_within_m,
         "odometry_covariance_scale": args.odometry_scale,
         "ate_rmse_m": est_ate.rmse_m,
         "ate_max_m": est_ate.max_m,

@@ -284,11 +284,12 @@ class AssociatingSlam:
 
     def _predictor(self, obj: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """What ``obj`` predicts from, computed once per keyframe: (point, its (2, 2)
-        covariance), or None for a bearing-only track whose rays do not meet yet. With a range,
-        the world point of its last sighting; bearing only, its rays' point."""
-        last_pose_id, last = obj.sightings[-1]
-        if last.range_m is not None:
-            return world_point(self._pose(last_pose_id), last, self._local_cov(last))
+        covariance), or None for a bearing-only track whose rays do not meet yet. The world
+        point of its latest sighting with a range (a detector gives ranges only sometimes),
+        else its rays' point."""
+        for pose_id, m in reversed(obj.sightings[-self.settings.ray_window :]):
+            if m.range_m is not None:
+                return world_point(self._pose(pose_id), m, self._local_cov(m))
         return self._bearing_only_point(obj)
 
     def _continuity_cost(self, obj: _Object, predictor, pose: NDArray[np.float64], m: Measurement) -> float:
@@ -298,8 +299,6 @@ class AssociatingSlam:
         drift = (self.settings.local_drift_m_per_keyframe * gap) ** 2 * np.eye(2)
         if predictor is None:
             return self._ray_cost(obj, pose, m)
-        if (m.range_m is None) != (obj.sightings[-1][1].range_m is None):
-            return _NO_MATCH  # a sensor gives ranges or it does not
         point, cov = predictor
         z, _h_pose, h_lm = predict(pose, point)
         return mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
@@ -486,8 +485,9 @@ class AssociatingSlam:
         """Where a track's trunk would start: the mean of its range + bearing points, or its
         rays' intersection (None without ``min_parallax_deg`` or not in front of every ray)."""
         sightings = track.sightings
-        if all(m.range_m is not None for _p, m in sightings):
-            return np.mean([world_point(self._pose(p), m, self._meas_cov(m))[0] for p, m in sightings], axis=0)
+        ranged = [(p, m) for p, m in sightings if m.range_m is not None]
+        if ranged:
+            return np.mean([world_point(self._pose(p), m, self._meas_cov(m))[0] for p, m in ranged], axis=0)
         poses = np.array([self._pose(p) for p, _m in sightings])
         bearings = np.array([m.bearing_rad for _p, m in sightings])
         if parallax_rad(poses, bearings) < math.radians(self.settings.min_parallax_deg):

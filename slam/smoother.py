@@ -177,6 +177,10 @@ class LandmarkSlam:
             )
             self._add(factor)
             self.diagnostics.n_observation_factors += 1
+            # rays buffered while it waited to triangulate join it now
+            for pose_id, b, sig in self._pending.pop(landmark_id, []):
+                self._add(observation_factor(pose_id, landmark_id, b, sig, None, None, s.robust_kernel, s.robust_k))
+                self.diagnostics.n_observation_factors += 1
             return
         self._pending.setdefault(landmark_id, []).append((i, float(bearing_rad), float(sigma_rad)))
 

@@ -88,3 +88,22 @@ def test_victoria_park_first_500_poses_reach_the_batch_optimum():
     assert d.half_chi2_final <= d.half_chi2_incremental + 1e-9
     again = gtsam.LevenbergMarquardtOptimizer(slam.graph, slam.isam.calculateEstimate()).optimize()
     assert slam.graph.error(again) == pytest.approx(d.half_chi2_final, rel=1e-6)
+
+
+def test_a_waiting_bearing_only_landmark_starts_with_its_first_range():
+    """Rays buffered for triangulation, then a sighting with a range: the landmark starts from
+    the range and keeps the earlier rays (once, not twice)."""
+    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
+    slam.add_first_pose(0, POSES[0])
+    point = LANDMARKS[7]
+    slam.add_observation(7, _bearing(POSES[0], point), 0.01)
+    slam.update()
+    slam.add_odometry(1, _increment(POSES[0], POSES[1]), np.diag([1e-4, 1e-4, 1e-5]))
+    slam.add_observation(7, _bearing(POSES[1], point), 0.01, float(np.hypot(*(point - POSES[1][:2]))), 0.05)
+    slam.update()
+    slam.add_odometry(2, _increment(POSES[1], POSES[2]), np.diag([1e-4, 1e-4, 1e-5]))
+    slam.add_observation(7, _bearing(POSES[2], point), 0.01)
+    slam.update()
+    est = slam.estimate(polish=True)
+    np.testing.assert_allclose(est.landmarks_xy_m[list(est.landmark_ids).index(7)], point, atol=1e-6)
+    assert est.diagnostics.n_observation_factors == 3

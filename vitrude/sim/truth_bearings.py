@@ -1,5 +1,5 @@
-"""Bearings from the simulator's truth instead of a detector: what the SLAM back end is
-measured on before any detector error (issue 4's simulator check).
+"""Bearings (and, optionally, ranges of the near trunks) from the simulator's truth instead of a
+detector: what the SLAM back end is measured on before any detector error (issue 4's check).
 
 For each frame, the trunks that are seen (from ``truth/visible.csv``, or by geometry: within a
 range and the camera's field of view) give the exact bearing from the true base pose to the
@@ -27,6 +27,9 @@ class TruthBearingSettings:
     max_occluded: float = 0.5  # visible.csv: trunks at most this hidden are seen
     min_width_px: float = 4.0  # visible.csv: and at least this wide (about 10 m at 600 px focal)
     seed: int = 0
+    range_within_m: float | None = None  # trunks nearer than this also get a range ...
+    range_sigma_fraction: float = 0.12  # ... with this relative sigma (the detector's flat-ground
+    # ranges: robust sigma 0.35 m within 4 m, docs/detection.md)
 
 
 def bearings_from_truth(
@@ -48,7 +51,14 @@ def bearings_from_truth(
         for t in ids:
             tx, ty = trunk_xy_m[index[int(t)]]
             b = math.atan2(ty - y, tx - x) - yaw + rng.normal(0, sigma)
-            obs.append(BearingObservation(int(stamp), float(math.remainder(b, 2 * math.pi)), sigma))
+            r = math.hypot(tx - x, ty - y)
+            range_m = range_sigma = None
+            if settings.range_within_m is not None and r <= settings.range_within_m:
+                range_sigma = settings.range_sigma_fraction * r
+                range_m = max(r + rng.normal(0, range_sigma), 0.1)
+            obs.append(
+                BearingObservation(int(stamp), float(math.remainder(b, 2 * math.pi)), sigma, range_m, range_sigma)
+            )
             truth.append(int(t))
         for _ in range(rng.binomial(len(ids), settings.false_fraction) if len(ids) else 0):
             obs.append(BearingObservation(int(stamp), float(rng.uniform(-1, 1) * settings.half_fov_rad), sigma))
