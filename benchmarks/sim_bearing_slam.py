@@ -44,6 +44,7 @@ def main() -> None:
     parser.add_argument("--sigma-deg", type=float, default=0.5)
     parser.add_argument("--frames", type=int, default=None, help="only the first N frames (and their odometry)")
     parser.add_argument("--odometry-scale", type=float, default=9.0, help="odometry covariance multiplier")
+    parser.add_argument("--max-range-m", type=float, default=12.0, help="trunks farther are not mapped")
     parser.add_argument("--ranges-within-m", type=float, default=None, help="give the near trunks a range too")
     parser.add_argument(
         "--min-width-px", type=float, default=TruthBearingSettings.min_width_px, help="nearer trunks only"
@@ -77,7 +78,7 @@ def main() -> None:
 
     settings = LocalizeSettings(
         slam=SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0),
-        association=AssociationSettings(max_range_m=12.0, min_parallax_deg=5.0),
+        association=AssociationSettings(max_range_m=args.max_range_m, min_parallax_deg=5.0),
     )
     settings = dataclasses.replace(settings, odometry_covariance_scale=args.odometry_scale)
     result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(true_at_frames[0]))
