@@ -34,9 +34,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from slam.graph import landmark_key, pose_key
+from slam.graph import landmark_from_observation, landmark_key, pose_key
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 from slam.smoother import LandmarkSlam
+from slam.types import wrap_angle_rad
 
 _NO_MATCH = 1e9
 
@@ -95,23 +96,12 @@ class _Object:
 
 
 def gate_chi2(probability: float, dof: int) -> float:
-    """The chi-square quantile of ``probability`` for 1 or 2 degrees of freedom."""
+    """The chi-square quantile of ``probability`` for ``dof`` degrees of freedom."""
     if dof == 2:
         return -2.0 * math.log(1.0 - probability)
     from scipy.stats import chi2
 
     return float(chi2.ppf(probability, dof))
-
-
-def _chi2_any(probability: float, dof: int) -> float:
-    from scipy.stats import chi2
-
-    return float(chi2.ppf(probability, dof))
-
-
-def wrap(angle):
-    """Angles to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
 
 
 def predict(
@@ -148,20 +138,31 @@ def mahalanobis2(
     """Squared Mahalanobis distance of a detection to a prediction (bearing only when the
     detection has no range); ``s_state`` (2, 2) is the prediction's covariance."""
     if m.range_m is None:
-        nu = np.array([float(wrap(m.bearing_rad - z_pred[0]))])
+        nu = np.array([float(wrap_angle_rad(m.bearing_rad - z_pred[0]))])
         s = s_state[:1, :1] + r_meas[:1, :1]
     else:
-        nu = np.array([float(wrap(m.bearing_rad - z_pred[0])), m.range_m - z_pred[1]])
+        nu = np.array([float(wrap_angle_rad(m.bearing_rad - z_pred[0])), m.range_m - z_pred[1]])
         s = s_state + r_meas
     return float(nu @ np.linalg.solve(s, nu))
 
 
+def _as_observations(sightings: list[tuple[int, Measurement]]):
+    """Sightings as LandmarkSlam observations: (pose id, bearing, sigma, range, range sigma)."""
+    return [(p, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m) for p, m in sightings]
+
+
+def _noise(m: Measurement, bearing_sigma_rad: float | None = None, range_sigma_m: float | None = None):
+    """(2, 2) noise of a detection: its own sigmas, or the ones given (1 m without a range)."""
+    sb = m.sigma_rad if bearing_sigma_rad is None else bearing_sigma_rad
+    sr = float(m.range_sigma_m or 1.0) if range_sigma_m is None else range_sigma_m
+    return np.diag([sb * sb, sr * sr])
+
+
 def world_point(pose_xyyaw: NDArray[np.float64], m: Measurement, r_meas: NDArray[np.float64]):
     """A range + bearing detection as a world point (2,) and its (2, 2) covariance."""
-    x, y, yaw = pose_xyyaw
-    a = yaw + m.bearing_rad
     r = float(m.range_m)  # type: ignore[arg-type]
-    point = np.array([x + r * math.cos(a), y + r * math.sin(a)])
+    point = landmark_from_observation(pose_xyyaw, m.bearing_rad, r)
+    a = float(pose_xyyaw[2]) + m.bearing_rad
     j = np.array([[-r * math.sin(a), math.cos(a)], [r * math.cos(a), math.sin(a)]])
     return point, j @ r_meas @ j.T
 
@@ -184,6 +185,7 @@ class AssociatingSlam:
         self._keyframe = 0
         self._odo_since_update: list[tuple[gtsam.Pose2, NDArray[np.float64]]] = []
         self._pose_cache: dict[int, NDArray[np.float64]] = {}
+        self._landmark_cache: dict[int, NDArray[np.float64]] = {}
 
     # ---- the LandmarkSlam side ---------------------------------------------------------------
     def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0)) -> None:
@@ -196,6 +198,7 @@ class AssociatingSlam:
     def update(self) -> None:
         self.slam.update()
         self._pose_cache.clear()
+        self._landmark_cache.clear()
         self._keyframe += 1
         self._odo_since_update.clear()
         self._drop_stale_tracks()
@@ -207,6 +210,11 @@ class AssociatingSlam:
         """Drop the tracks that never became trunks (call before reading ``associations``)."""
         for obj in [o for o in self._objects if o.trunk_id is None]:
             self._drop(obj)
+
+    def add_known(self, m: Measurement, trunk_id: int) -> None:
+        """A detection of the latest pose whose trunk is known (no association)."""
+        self.slam.add_observation(trunk_id, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m)
+        self.associations[m.index] = trunk_id
 
     # ---- one keyframe ------------------------------------------------------------------------
     def observe(self, measurements: list[Measurement]) -> None:
@@ -272,15 +280,12 @@ class AssociatingSlam:
         obj.sightings.append((pose_id, m))
         obj.last_keyframe = self._keyframe
         if obj.trunk_id is not None:
-            self.slam.add_observation(obj.trunk_id, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m)
-            self.associations[m.index] = obj.trunk_id
+            self.add_known(m, obj.trunk_id)
 
     # ---- continuity --------------------------------------------------------------------------
     def _local_cov(self, m: Measurement) -> NDArray[np.float64]:
-        s = self.settings
-        sb = s.local_bearing_sigma_rad if s.local_bearing_sigma_rad is not None else m.sigma_rad
-        sr = s.local_range_sigma_m if s.local_range_sigma_m is not None else float(m.range_sigma_m or 1.0)
-        return np.diag([sb * sb, sr * sr])
+        """The sensor's noise (continuity gates): the settings' sigmas where given."""
+        return _noise(m, self.settings.local_bearing_sigma_rad, self.settings.local_range_sigma_m)
 
     def _predictor(self, obj: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """What ``obj`` predicts from, computed once per keyframe: (point, its (2, 2)
@@ -319,7 +324,7 @@ class AssociatingSlam:
         bearings = np.array([m.bearing_rad for _p, m in window])
         sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in window])
         if obj.trunk_id is not None:
-            point = self.slam.landmark_xy(obj.trunk_id)
+            point = self._landmark(obj.trunk_id)
         else:
             if len(poses) < 2 or parallax_rad(poses, bearings) < math.radians(1.0):
                 return None
@@ -340,7 +345,7 @@ class AssociatingSlam:
         do not match."""
         last_pose_id, last = obj.sightings[-1]
         origin = self._pose(last_pose_id)
-        change = float(wrap(origin[2] + last.bearing_rad - pose[2] - m.bearing_rad))
+        change = float(wrap_angle_rad(origin[2] + last.bearing_rad - pose[2] - m.bearing_rad))
         sigma = math.sqrt(self._local_cov(m)[0, 0] + self._local_cov(last)[0, 0])
         if abs(change) > 3.0 * sigma:
             poses = np.array([origin, pose])
@@ -365,11 +370,7 @@ class AssociatingSlam:
         xy = self._track_point(track)
         if xy is None:
             return
-        candidates = [
-            t
-            for t in self.slam.landmark_ids
-            if t not in seen_now and self.slam.isam.valueExists(landmark_key(t)) and self._within_range(t, pose)
-        ]
+        candidates = self._candidates(pose, seen_now)
         d2 = self._reobservation_costs(track, pose, candidates)
         fits = [(d, t) for d, t in zip(d2, candidates, strict=True) if d < _NO_MATCH]
         fits.sort()
@@ -386,14 +387,12 @@ class AssociatingSlam:
         """(detection index, trunk id) of detections that re-observe a mapped trunk not seen in
         this keyframe: Hungarian over the joint-marginal d2 within the gate, and only where no
         second trunk comes within ``ambiguity_margin`` of the chosen one."""
-        trunks = [
-            t
-            for t in self.slam.landmark_ids
-            if t not in seen_now and self.slam.isam.valueExists(landmark_key(t)) and self._within_range(t, pose)
-        ]
-        if not trunks:
+        trunks = self._candidates(pose, seen_now)
+        base = self.slam.last_optimised_pose_id
+        if not trunks or base is None:
             return []
-        cost = np.stack([self._joint_costs(m, pose, trunks) for m in measurements])
+        joint = self._joint([base], trunks)
+        cost = np.stack([self._joint_costs(m, pose, trunks, joint) for m in measurements])
         gated = self._gated(cost, measurements, self.settings.gate_probability)
         out = []
         for i, j in assign(gated, _NO_MATCH):
@@ -403,31 +402,51 @@ class AssociatingSlam:
             out.append((i, trunks[j]))
         return out
 
-    def _within_range(self, trunk_id: int, pose: NDArray[np.float64]) -> bool:
-        xy = self.slam.landmark_xy(trunk_id)
-        return math.hypot(xy[0] - pose[0], xy[1] - pose[1]) <= self.settings.max_range_m
+    def _candidates(self, pose: NDArray[np.float64], seen_now: set[int]) -> list[int]:
+        """Mapped trunks iSAM2 has, not seen in this keyframe, within ``max_range_m``."""
+        out = []
+        for t in self.slam.landmark_ids:
+            if t in seen_now or not self.slam.isam.valueExists(landmark_key(t)):
+                continue
+            xy = self._landmark(t)
+            if math.hypot(xy[0] - pose[0], xy[1] - pose[1]) <= self.settings.max_range_m:
+                out.append(t)
+        return out
+
+    def _landmark(self, trunk_id: int) -> NDArray[np.float64]:
+        """A trunk's current estimate, cached until the next update."""
+        cached = self._landmark_cache.get(trunk_id)
+        if cached is None:
+            cached = self._landmark_cache[trunk_id] = self.slam.landmark_xy(trunk_id)
+        return cached
 
     def _reobservation_costs(self, track: _Object, pose: NDArray[np.float64], trunks: list[int]) -> list[float]:
         """Per candidate trunk: the sum over the track's latest sightings of their d2 with iSAM2's
         joint marginal of the sighting's pose and the trunk (no-match when the sum is beyond
         the chi-square gate of all the sightings' degrees of freedom)."""
-        if not trunks:
-            return []
+        base = self.slam.last_optimised_pose_id
+        if not trunks or base is None:
+            return [_NO_MATCH] * len(trunks)
+        latest_pose_id = self.slam.latest_pose_id
+        sightings = track.sightings[-self.settings.reobservation_sightings :]
+        poses = {p for p, _m in sightings if p != latest_pose_id} | {base}
+        joint = self._joint(sorted(poses), trunks)
         total = np.zeros(len(trunks))
         dof = 0
-        latest_pose_id = self.slam.latest_pose_id
-        for pose_id, m in track.sightings[-self.settings.reobservation_sightings :]:
+        for pose_id, m in sightings:
             if pose_id == latest_pose_id:
-                total += self._joint_costs(m, pose, trunks)
+                total += self._joint_costs(m, pose, trunks, joint)
             else:
-                total += self._joint_costs(m, self._pose(pose_id), trunks, pose_id)
+                total += self._joint_costs(m, self._pose(pose_id), trunks, joint, pose_id)
             dof += 2 if m.range_m is not None else 1
-        gate = _chi2_any(self.settings.reobservation_gate_probability, dof)
+        gate = gate_chi2(self.settings.reobservation_gate_probability, dof)
         return [float(d) if d < gate else _NO_MATCH for d in total]
 
-    @staticmethod
-    def _meas_cov(m: Measurement) -> NDArray[np.float64]:
-        return np.diag([m.sigma_rad**2, (m.range_sigma_m or 1.0) ** 2])
+    def _joint(self, pose_ids: list[int], trunks: list[int]):
+        """iSAM2's joint marginal covariance of optimised poses and trunks (one call)."""
+        return self.slam.isam.jointMarginalCovariance(
+            [pose_key(p) for p in pose_ids] + [landmark_key(t) for t in trunks]
+        )
 
     def _pose_chain(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """How the latest pose depends on the last optimised one: the (3, 3) Jacobian of its
@@ -441,23 +460,19 @@ class AssociatingSlam:
         return jac, q_acc
 
     def _joint_costs(
-        self, m: Measurement, pose: NDArray[np.float64], trunks: list[int], pose_id: int | None = None
+        self, m: Measurement, pose: NDArray[np.float64], trunks: list[int], joint, pose_id: int | None = None
     ) -> NDArray[np.float64]:
         """d2 of ``m`` (seen from ``pose_id``, an optimised pose, or by default from the latest
-        pose) to each trunk, the innovation covariance from iSAM2's joint marginal of the
-        optimised pose and the trunk, the odometry since (latest pose), the detection's noise."""
+        pose) to each trunk, the innovation covariance from ``joint`` (``_joint``: holding the
+        optimised pose and the trunks), the odometry since (latest pose), the detection's noise."""
         base = self.slam.last_optimised_pose_id if pose_id is None else pose_id
-        if base is None:
-            return np.full(len(trunks), _NO_MATCH)
-        isam = self.slam.isam
         base_key = pose_key(base)
-        joint = isam.jointMarginalCovariance([base_key] + [landmark_key(t) for t in trunks])
         jac, q_acc = self._pose_chain() if pose_id is None else (np.eye(3), np.zeros((3, 3)))
         p_pose = joint.at(base_key, base_key)
         out = []
         for trunk_id in trunks:
             key = landmark_key(trunk_id)
-            z, h_pose, h_lm = predict(pose, self.slam.landmark_xy(trunk_id))
+            z, h_pose, h_lm = predict(pose, self._landmark(trunk_id))
             h_base = h_pose @ jac
             cross = h_base @ joint.at(base_key, key) @ h_lm.T
             s_state = (
@@ -467,14 +482,12 @@ class AssociatingSlam:
                 + cross.T
                 + h_pose @ q_acc @ h_pose.T
             )
-            out.append(mahalanobis2(m, z, s_state, self._meas_cov(m)))
+            out.append(mahalanobis2(m, z, s_state, _noise(m)))
         return np.array(out)
 
     def _merge(self, track: _Object, trunk: _Object) -> None:
         assert trunk.trunk_id is not None
-        self.slam.add_observations(
-            trunk.trunk_id, [(p, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m) for p, m in track.sightings]
-        )
+        self.slam.add_observations(trunk.trunk_id, _as_observations(track.sightings))
         for _p, m in track.sightings:
             self.associations[m.index] = trunk.trunk_id
         trunk.sightings.extend(track.sightings)
@@ -487,7 +500,7 @@ class AssociatingSlam:
         sightings = track.sightings
         ranged = [(p, m) for p, m in sightings if m.range_m is not None]
         if ranged:
-            return np.mean([world_point(self._pose(p), m, self._meas_cov(m))[0] for p, m in ranged], axis=0)
+            return np.mean([world_point(self._pose(p), m, _noise(m))[0] for p, m in ranged], axis=0)
         poses = np.array([self._pose(p) for p, _m in sightings])
         bearings = np.array([m.bearing_rad for _p, m in sightings])
         if parallax_rad(poses, bearings) < math.radians(self.settings.min_parallax_deg):
@@ -498,7 +511,7 @@ class AssociatingSlam:
         if math.hypot(*(point - poses[-1, :2])) > self.settings.max_range_m:
             return None  # rays that meet beyond the sensor's range: not one trunk
         sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in sightings])
-        residual = wrap(np.arctan2(point[1] - poses[:, 1], point[0] - poses[:, 0]) - poses[:, 2] - bearings)
+        residual = wrap_angle_rad(np.arctan2(point[1] - poses[:, 1], point[0] - poses[:, 0]) - poses[:, 2] - bearings)
         if np.any(np.abs(residual) > 3.0 * sigmas):
             return None  # some ray misses the point: several trunks, or a false detection
         return point
@@ -506,9 +519,7 @@ class AssociatingSlam:
     def _promote(self, track: _Object, xy: NDArray[np.float64]) -> None:
         sightings = track.sightings
         trunk_id = len(self._trunks)
-        self.slam.add_landmark(
-            trunk_id, xy, [(p, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m) for p, m in sightings]
-        )
+        self.slam.add_landmark(trunk_id, xy, _as_observations(sightings))
         track.trunk_id = trunk_id
         self._trunks[trunk_id] = track
         for _p, m in sightings:

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam.errors import RecordError
-from slam.types import Odometry, Trajectory2D, wrap_angle_rad
+from slam.types import Odometry, Pose2D, Trajectory2D, wrap_angle_rad
 
 # the smallest increment covariance used (1 mm, 0.03 deg): a stream whose covariance does not
 # grow consistently (Sigma_j < F Sigma_i F^T) must not make the odometry factors rigid
@@ -66,11 +66,9 @@ class OdometryTrack:
         return (1 - w) * self.poses[i] + w * self.poses[j], (1 - w) * self.covariances[i] + w * self.covariances[j]
 
 
-def relative_pose(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(3,) the pose b in the frame of pose a (x, y, yaw; yaw wrapped)."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    d = b[:2] - a[:2]
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], float(wrap_angle_rad(b[2] - a[2]))])
+def _between(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(3,) pose b in the frame of pose a (``Pose2D.between``)."""
+    return Pose2D(*a).between(Pose2D(*b)).as_array()
 
 
 def odometry_increment(
@@ -84,7 +82,7 @@ def odometry_increment(
     local = rot @ (0.5 * (gained + gained.T)) @ rot.T
     values, vectors = np.linalg.eigh(local)
     local = vectors @ np.diag(np.maximum(values, 0.0)) @ vectors.T + np.diag(_MIN_VARIANCES)
-    return relative_pose(pose_a, pose_b), local
+    return _between(pose_a, pose_b), local
 
 
 def is_keyframe(last_pose: NDArray[np.float64] | None, pose: NDArray[np.float64], settings: KeyframeSettings) -> bool:
@@ -111,18 +109,14 @@ def trajectory_at_odometry(
     k = np.searchsorted(kf_stamps, track.stamps_ns, side="right") - 1
     for n, stamp in enumerate(track.stamps_ns):
         i = max(int(k[n]), 0)
-        pose = _compose(kf_poses[i], relative_pose(kf_odom[i], track.poses[n]))
+        start = Pose2D(*kf_poses[i])
+        pose = start.compose(Pose2D(*_between(kf_odom[i], track.poses[n]))).as_array()
         if 0 <= k[n] < len(kf_stamps) - 1:
             j = i + 1
             w = (stamp - kf_stamps[i]) / (kf_stamps[j] - kf_stamps[i])
-            reached = _compose(kf_poses[i], relative_pose(kf_odom[i], kf_odom[j]))
+            reached = start.compose(Pose2D(*_between(kf_odom[i], kf_odom[j]))).as_array()
             error = np.array([*(kf_poses[j][:2] - reached[:2]), float(wrap_angle_rad(kf_poses[j][2] - reached[2]))])
             pose = pose + w * error
         out[n] = pose
     out[:, 2] = wrap_angle_rad(out[:, 2])
     return Trajectory2D(track.stamps_ns.copy(), out)
-
-
-def _compose(a: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray[np.float64]:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], a[2] + d[2]])

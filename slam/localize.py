@@ -83,11 +83,7 @@ def localize(
         else:
             for k in by_stamp[stamp]:
                 if known_ids[k] >= 0:
-                    ob = observations[k]
-                    front.slam.add_observation(
-                        int(known_ids[k]), ob.bearing_rad, ob.sigma_rad, ob.range_m, ob.range_sigma_m
-                    )
-                    front.associations[k] = int(known_ids[k])
+                    front.add_known(_measurement(k, observations[k]), int(known_ids[k]))
         front.update()
         kf_stamps.append(stamp)
         last_pose, last_cov = pose, cov

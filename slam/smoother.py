@@ -163,24 +163,17 @@ class LandmarkSlam:
         i = self._last_pose_id
         if i is None:
             raise SlamError("add a pose before observations")
-        s = self.settings
-        factor = observation_factor(
-            i, landmark_id, bearing_rad, sigma_rad, range_m, range_sigma_m, s.robust_kernel, s.robust_k
-        )
+        observation = (i, bearing_rad, sigma_rad, range_m, range_sigma_m)
         if landmark_id in self._landmarks:
-            self._add(factor)
-            self.diagnostics.n_observation_factors += 1
+            self.add_observations(landmark_id, [observation])
             return
         if range_m is not None:
             self._start_landmark(
                 landmark_id, landmark_from_observation(self._pose_array(self._last_pose), bearing_rad, range_m)
             )
-            self._add(factor)
-            self.diagnostics.n_observation_factors += 1
             # rays buffered while it waited to triangulate join it now
-            for pose_id, b, sig in self._pending.pop(landmark_id, []):
-                self._add(observation_factor(pose_id, landmark_id, b, sig, None, None, s.robust_kernel, s.robust_k))
-                self.diagnostics.n_observation_factors += 1
+            rays = [(p, b, sig, None, None) for p, b, sig in self._pending.pop(landmark_id, [])]
+            self.add_observations(landmark_id, [observation, *rays])
             return
         self._pending.setdefault(landmark_id, []).append((i, float(bearing_rad), float(sigma_rad)))
 
@@ -247,9 +240,7 @@ class LandmarkSlam:
             if point is None or not in_front_of_all(point, poses, bearings):
                 continue
             self._start_landmark(landmark_id, point)
-            for i, b, sig in rays:
-                self._add(observation_factor(i, landmark_id, b, sig, None, None, s.robust_kernel, s.robust_k))
-                self.diagnostics.n_observation_factors += 1
+            self.add_observations(landmark_id, [(i, b, sig, None, None) for i, b, sig in rays])
             del self._pending[landmark_id]
 
     def _estimate_pose(self, i: int) -> gtsam.Pose2:

@@ -10,6 +10,7 @@ px per px) and refined by a weighted least-squares fit to its inliers, is the ax
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,19 @@ class TrunkAxis:
         return self.u_px + self.slope * (v_px - self.v_px)
 
 
+@functools.lru_cache(maxsize=8)
+def _pair_geometry(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
+    """For n columns: (n, n) left and right column of every pair, and the (n, n, n) mask of the
+    columns strictly inside each pair (one column in from both edges). Built once per width:
+    every group of every frame has the same search width."""
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    k = np.arange(n)
+    between = (k[None, None, :] > i[:, :, None] + 1) & (k[None, None, :] < j[:, :, None] - 1)
+    for a in (i, j, between):
+        a.flags.writeable = False
+    return i, j, between
+
+
 def band_votes(
     gx: NDArray[np.float32],
     u0: float,
@@ -63,12 +77,10 @@ def band_votes(
     n = c1 - c0
     if n < settings.min_width_px + 2:
         return np.zeros((0, 3))
-    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    i, j, between = _pair_geometry(n)
     sep = j - i
     mid = c0 + 0.5 * (i + j)
     pair_ok = (sep >= settings.min_width_px) & (sep <= 2 * half_px) & (np.abs(mid - u0) <= settings.max_shift_px)
-    k = np.arange(n)
-    between = (k[None, None, :] > i[:, :, None] + 1) & (k[None, None, :] < j[:, :, None] - 1)  # (n, n, n)
     votes = []
     band = settings.band_px
     for r0 in range(max(0, top), min(h, bottom) - band // 2, band):

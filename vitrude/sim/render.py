@@ -574,6 +574,8 @@ class Renderer:
         )
         sel, quad, mid_o, base_o, top_o = sel[in_view], quad[in_view], mid_o[in_view], base_o[in_view], top_o[in_view]
         mid_px = _project(mid_o[:, None, :], k)[:, 0]
+        base_px = _project(base_o[:, None, :], k)[:, 0]
+        top_px = _project(top_o[:, None, :], k)[:, 0]
         # horizontal cylinder shading, per plant and texture column
         to_cam = -rel_base[sel, :2] / (horiz[sel, None] + 1e-9)
         right = np.stack([to_cam[:, 1], -to_cam[:, 0]], axis=1)
@@ -586,10 +588,10 @@ class Renderer:
             "quad": quad.astype(np.float32),
             "depth": horiz[sel],
             "u_px": mid_px[:, 0],
-            "v_base_px": _project(base_o[:, None, :], k)[:, 0, 1],
-            "v_top_px": _project(top_o[:, None, :], k)[:, 0, 1],
-            "u_base_px": _project(base_o[:, None, :], k)[:, 0, 0],
-            "u_top_px": _project(top_o[:, None, :], k)[:, 0, 0],
+            "v_base_px": base_px[:, 1],
+            "v_top_px": top_px[:, 1],
+            "u_base_px": base_px[:, 0],
+            "u_top_px": top_px[:, 0],
             "width_px": k.fx_px * pl.diameter_m[sel] / mid_o[:, 2],
             "arms": self._cordon_arms(sel, cam, r_opt_world),
             "shading": shading.astype(np.float32),
