@@ -52,7 +52,8 @@ class Frame:
 @dataclass(frozen=True)
 class TrunkDetection:
     """A trunk found in a frame: the column ``u_px`` of its axis at row ``v_px`` (trunks lean:
-    the column depends on the row; None when unknown), its base row if seen, score and class."""
+    the column depends on the row; None when unknown), its base row if seen, score, class and
+    apparent width ``width_px`` between its two side edges (None when not measured)."""
 
     stamp_ns: int
     u_px: float
@@ -60,6 +61,7 @@ class TrunkDetection:
     score: float
     cls: str = "trunk"
     v_px: float | None = None
+    width_px: float | None = None
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.u_px):

@@ -24,22 +24,27 @@ class AxisSettings:
     max_slope: float = 0.2  # |du/dv| of a leaning trunk (about 11 degrees)
     inlier_px: float = 3.0  # a band agrees with a line when its middle is this close
     min_support: int = 2  # bands on the line for an axis (else the trunk is not confirmed)
-    min_edge: float = 60.0  # weakest side edge of a vote, band-mean Sobel units (a 10-grey step is 40)
+    min_edge: float = 40.0  # weakest side edge of a vote, band-mean Sobel units (a sharp 10-grey step is 40)
     max_shift_px: float = 30.0  # the axis lies this close to the classifier's column
     max_inner_edge: float = 0.7  # an edge inside a pair this strong (vs its sides) splits it: two trunks
+    max_foliage: float = 0.15  # a pair's inside is leaves above this mean excess green (1: no test)
+    width_tolerance: float = 0.4  # > 0: bands on one axis are this fraction (or 2 px) as wide as each other
+    max_gap_bands: int = 1  # an axis's bands follow each other but for gaps of this many bands
     polarity: str = "dark"  # trunks darker than what is behind them ('dark'), brighter, or 'either'
 
 
 @dataclass(frozen=True)
 class TrunkAxis:
     """A fitted trunk axis: column ``u_px`` at row ``v_px`` (the lowest supporting band),
-    ``slope`` du/dv, ``support`` bands on it and the rows ``v_top_px`` .. ``v_px`` it spans."""
+    ``slope`` du/dv, ``support`` bands on it, the rows ``v_top_px`` .. ``v_px`` it spans and
+    ``width_px``, the median side-to-side distance of its bands."""
 
     u_px: float
     v_px: float
     slope: float
     support: int
     v_top_px: float
+    width_px: float = 0.0
 
     def u_at(self, v_px: float) -> float:
         return self.u_px + self.slope * (v_px - self.v_px)
@@ -47,15 +52,15 @@ class TrunkAxis:
 
 @functools.lru_cache(maxsize=8)
 def _pair_geometry(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
-    """For n columns: (n, n) left and right column of every pair, and the (n, n, n) mask of the
-    columns strictly inside each pair (one column in from both edges). Built once per width:
-    every group of every frame has the same search width."""
+    """For n columns: (n, n) left and right column of every pair, and the (n, n) mask of the
+    columns at least two in from the left one (``inside[i, k]``: k >= i + 2), from which the
+    strongest edge strictly inside each pair is a running maximum. Built once per width: every
+    group of every frame has the same search width."""
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    k = np.arange(n)
-    between = (k[None, None, :] > i[:, :, None] + 1) & (k[None, None, :] < j[:, :, None] - 1)
-    for a in (i, j, between):
+    inside = j >= i + 2
+    for a in (i, j, inside):
         a.flags.writeable = False
-    return i, j, between
+    return i, j, inside
 
 
 def band_votes(
@@ -66,50 +71,78 @@ def band_votes(
     half_px: int,
     settings: AxisSettings = AxisSettings(),
     exclude: tuple[TrunkAxis, ...] = (),
-    exclude_px: float = 6.0,
+    overlap_px: float = 2.0,
+    foliage: NDArray[np.float32] | None = None,
 ) -> NDArray[np.float64]:
-    """(B, 3) votes (row, middle column, strength) of the bands of rows ``top``..``bottom`` of a
-    horizontal-gradient image ``gx`` (H, W), searched within ``u0 +- half_px``; strength is the
-    weaker edge of the best pair, in gradient units. Pairs whose middle lies within
-    ``exclude_px`` of an ``exclude`` axis (a trunk already found) do not vote."""
+    """(B, 4) votes (row, middle column, strength, width) of the bands of rows ``top``..``bottom``
+    of a horizontal-gradient image ``gx`` (H, W), searched within ``u0 +- half_px``; strength is
+    the weaker edge of the best pair, in gradient units, width the distance between its edges.
+    Pairs that overlap an ``exclude`` axis (a trunk already found, as wide as its ``width_px``)
+    by more than ``overlap_px`` do not vote; with ``foliage`` (H, W excess green) neither do
+    pairs whose inside is leaves. All bands at once: (B, n, n) pair arrays for n columns."""
     h, w = gx.shape
     c0, c1 = int(max(0, np.floor(u0 - half_px))), int(min(w, np.ceil(u0 + half_px) + 1))
     n = c1 - c0
-    if n < settings.min_width_px + 2:
-        return np.zeros((0, 3))
-    i, j, between = _pair_geometry(n)
+    band = settings.band_px
+    starts = np.arange(max(0, top), min(h, bottom) - band // 2, band)
+    if n < settings.min_width_px + 2 or len(starts) == 0:
+        return np.zeros((0, 4))
+    ends = np.minimum(starts + band, h)
+    rows_v = 0.5 * (starts + ends - 1)
+    i, j, inside = _pair_geometry(n)
     sep = j - i
     mid = c0 + 0.5 * (i + j)
     pair_ok = (sep >= settings.min_width_px) & (sep <= 2 * half_px) & (np.abs(mid - u0) <= settings.max_shift_px)
-    votes = []
-    band = settings.band_px
-    for r0 in range(max(0, top), min(h, bottom) - band // 2, band):
-        r1 = min(h, r0 + band)
-        p = gx[r0:r1, c0:c1].mean(axis=0)
-        if settings.polarity == "dark":  # falling edge on the left, rising on the right
-            opposite = (p[:, None] < 0) & (p[None, :] > 0)
-        elif settings.polarity == "bright":
-            opposite = (p[:, None] > 0) & (p[None, :] < 0)
-        else:
-            opposite = (p[:, None] * p[None, :]) < 0
-        allowed = pair_ok & opposite
-        if settings.polarity != "either":  # a trunk's inside holds no edge as strong as its sides
-            inner = np.where(between, np.abs(p)[None, None, :], 0.0).max(axis=2)
-            allowed &= inner < settings.max_inner_edge * np.minimum(np.abs(p)[:, None], np.abs(p)[None, :])
-        for axis in exclude:
-            allowed &= np.abs(mid - axis.u_at(0.5 * (r0 + r1 - 1))) > exclude_px
-        strength = np.where(allowed, np.minimum(np.abs(p)[:, None], np.abs(p)[None, :]), 0.0)
-        k = int(np.argmax(strength))
-        if strength.flat[k] >= settings.min_edge:
-            votes.append((0.5 * (r0 + r1 - 1), float(mid.flat[k]), float(strength.flat[k])))
-    return np.array(votes, np.float64).reshape(-1, 3)
+    p = _band_means(gx, starts, ends, c0, c1)  # (B, n)
+    left, right = p[:, :, None], p[:, None, :]
+    if settings.polarity == "dark":  # falling edge on the left, rising on the right
+        opposite = (left < 0) & (right > 0)
+    elif settings.polarity == "bright":
+        opposite = (left > 0) & (right < 0)
+    else:
+        opposite = (left * right) < 0
+    a = np.abs(p)
+    sides = np.minimum(a[:, :, None], a[:, None, :])  # (B, n, n) the weaker side of each pair
+    allowed = pair_ok[None] & opposite
+    if settings.polarity != "either":  # a trunk's inside holds no edge as strong as its sides
+        running = np.maximum.accumulate(np.where(inside[None], a[:, None, :], 0.0), axis=2)  # [b, i, k]
+        inner = np.zeros_like(sides)
+        inner[:, :, 2:] = running[:, :, : n - 2]  # strongest of columns i+2 .. j-2
+        allowed &= inner < settings.max_inner_edge * sides
+    for axis in exclude:
+        centre = axis.u_px + axis.slope * (rows_v - axis.v_px)
+        allowed &= np.abs(mid[None] - centre[:, None, None]) >= 0.5 * (sep + axis.width_px)[None] - overlap_px
+    if foliage is not None:  # a trunk's inside is not leaves
+        q = np.concatenate(
+            [np.zeros((len(starts), 1)), np.cumsum(_band_means(foliage, starts, ends, c0, c1), axis=1)], 1
+        )
+        lo, hi = np.minimum(i + 1, j), np.maximum(j, i + 1)
+        inside_mean = (q[:, hi] - q[:, lo]) / np.maximum(j - i - 1, 1)[None]
+        allowed &= inside_mean <= settings.max_foliage
+    strength = np.where(allowed, sides, 0.0).reshape(len(starts), -1)
+    best = np.argmax(strength, axis=1)
+    best_strength = strength[np.arange(len(starts)), best]
+    keep = best_strength >= settings.min_edge
+    k = best[keep]
+    return np.stack([rows_v[keep], mid.flat[k], best_strength[keep], sep.flat[k].astype(np.float64)], axis=1).reshape(
+        -1, 4
+    )
+
+
+def _band_means(image: NDArray[np.float32], starts, ends, c0: int, c1: int) -> NDArray[np.float64]:
+    """(B, c1 - c0) the mean of each band of rows ``starts[b]..ends[b]`` over columns c0..c1."""
+    block = image[starts[0] : ends[-1], c0:c1].astype(np.float64)
+    cum = np.concatenate([np.zeros((1, c1 - c0)), np.cumsum(block, axis=0)], axis=0)
+    s, e = starts - starts[0], ends - starts[0]
+    return (cum[e] - cum[s]) / (e - s)[:, None]
 
 
 def fit_axis(votes: NDArray[np.float64], settings: AxisSettings = AxisSettings()) -> TrunkAxis | None:
-    """The line through the most (strength-weighted) votes; None below ``min_support`` bands."""
+    """The line through the most (strength-weighted) votes (B, 4) of ``band_votes``; None below
+    ``min_support`` bands."""
     if len(votes) < settings.min_support:
         return None
-    v, u, s = votes[:, 0], votes[:, 1], votes[:, 2]
+    v, u, s, wd = votes[:, 0], votes[:, 1], votes[:, 2], votes[:, 3]
     best_weight, best = -1.0, None
     for a in range(len(v)):
         for b in range(a + 1, len(v)):
@@ -117,6 +150,13 @@ def fit_axis(votes: NDArray[np.float64], settings: AxisSettings = AxisSettings()
             if abs(slope) > settings.max_slope:
                 continue
             inliers = np.abs(u - (u[a] + slope * (v - v[a]))) <= settings.inlier_px
+            if settings.width_tolerance > 0:
+                w_ab = 0.5 * (wd[a] + wd[b])
+                tol = max(2.0, settings.width_tolerance * w_ab)
+                if abs(wd[a] - wd[b]) > tol:
+                    continue
+                inliers &= np.abs(wd - w_ab) <= tol
+            inliers = _heaviest_run(v, s, inliers, (settings.max_gap_bands + 1) * settings.band_px)
             weight = float(s[inliers].sum())
             if weight > best_weight:
                 best_weight, best = weight, inliers
@@ -127,4 +167,16 @@ def fit_axis(votes: NDArray[np.float64], settings: AxisSettings = AxisSettings()
     design = np.stack([np.ones(len(vi)), vi - v_low], axis=1) * np.sqrt(si)[:, None]
     intercept, slope = np.linalg.lstsq(design, ui * np.sqrt(si), rcond=None)[0]
     slope = float(np.clip(slope, -settings.max_slope, settings.max_slope))
-    return TrunkAxis(float(intercept), v_low, slope, int(best.sum()), float(vi.min()))
+    width = float(np.median(votes[best, 3]))
+    return TrunkAxis(float(intercept), v_low, slope, int(best.sum()), float(vi.min()), width)
+
+
+def _heaviest_run(v: NDArray[np.float64], s: NDArray[np.float64], inliers: NDArray[np.bool_], max_step: float):
+    """The inliers of the heaviest run of bands whose rows follow each other within ``max_step``."""
+    idx = np.nonzero(inliers)[0]
+    idx = idx[np.argsort(v[idx])]
+    runs = np.split(idx, np.nonzero(np.diff(v[idx]) > max_step + 1e-9)[0] + 1)
+    keep = max(runs, key=lambda r: float(s[r].sum()))
+    out = np.zeros_like(inliers)
+    out[keep] = True
+    return out

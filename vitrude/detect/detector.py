@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vitrude.detect.axis import band_votes, fit_axis
+from vitrude.detect.axis import AxisSettings, TrunkAxis, band_votes, fit_axis
 from vitrude.detect.descriptors import CodeMaps, DescriptorSettings, code_maps, patch_descriptors, window_descriptors
 from vitrude.detect.keypoints import KeypointSettings, lattice_keypoints
 from vitrude.detect.svm import SvmModel, SvmSettings, train_svm
@@ -43,12 +43,19 @@ class GroupingSettings:
     """How trunk windows become trunk instances."""
 
     column_gap_px: int = 20  # windows whose centres are closer than this in u belong together
-    refine_axis: bool = True  # re-centre each trunk by a fine horizontal scan of the classifier
+    refine_axis: bool = True  # re-centre each trunk by a fine horizontal scan and the edge-pair axis fit
     scan_step_px: int = 3  # the fine scan's step; it covers +- half a window width
     merge_px: float = 10.0  # instances closer than this after refinement are one trunk
     axis_search_px: int = 20  # the edge-pair axis fit looks this far either side of the scan's column
     require_axis: bool = True  # drop instances whose axis no two bands of edges agree on
-    second_axis_support: int = 0  # > 0: a second axis in a group's windows on this many bands is a trunk too
+    axis: AxisSettings = field(default_factory=AxisSettings)
+    edge_blur_px: float = 1.0  # Gaussian sigma before the axis fit's gradient (bark spots make false pairs)
+    half_lattice: bool = True  # also classify the lattice shifted by half a spacing (trunks between columns)
+    extra_axis_support: int = 3  # > 0: a further axis in a group's windows on this many bands is a trunk too
+    max_extra_axes: int = 2  # ... at most this many per group
+    extra_min_edge: float = 55.0  # ... with side edges at least this strong in every band
+    extra_search_px: int = 25  # ... searched this far either side of the group's lattice column
+    extra_max_rise_px: float = 40.0  # ... whose lowest band is at most this far above the first axis's
 
 
 @dataclass(frozen=True)
@@ -140,14 +147,18 @@ class TrunkDetector:
         """Every keypoint window of an RGB frame with its class and trunk score."""
         return self._classify(rgb)[0]
 
-    def _classify(self, rgb: NDArray[np.uint8]) -> tuple[WindowResult, CodeMaps | None]:
-        """The classified keypoint windows and the frame's code maps (None without keypoints)."""
+    def _classify(
+        self, rgb: NDArray[np.uint8], col_offset_px: int = 0, maps: CodeMaps | None = None
+    ) -> tuple[WindowResult, CodeMaps | None]:
+        """The classified keypoint windows (of the lattice shifted by ``col_offset_px``) and the
+        frame's code maps (None without keypoints; computed unless given)."""
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         kp = self.settings.keypoints
-        corners = lattice_keypoints(gray, kp)
+        corners = lattice_keypoints(gray, kp, col_offset_px)
         if len(corners) == 0:
-            return WindowResult(corners, np.zeros(0, np.int64), np.zeros(0)), None
-        maps = code_maps(rgb, self.settings.descriptor, gray)
+            return WindowResult(corners, np.zeros(0, np.int64), np.zeros(0)), maps
+        if maps is None:
+            maps = code_maps(rgb, self.settings.descriptor, gray)
         features = window_descriptors(
             maps, corners, (kp.window_height_px, kp.window_width_px), self.settings.descriptor
         )
@@ -172,7 +183,15 @@ class TrunkDetector:
             if self.settings.grouping.refine_axis
             else None
         )
-        return group_trunk_windows(windows, rgb, self.trunk_index, self.settings, stamp_ns, self.classes, scan), windows
+        edges = axis_images(rgb, self.settings.grouping) if self.settings.grouping.refine_axis else None
+        args = (rgb, self.trunk_index, self.settings, stamp_ns, self.classes, scan, edges)
+        found = group_trunk_windows(windows, *args)
+        if self.settings.grouping.half_lattice:
+            # a trunk between two lattice columns fills half of each window and is often missed:
+            # the lattice shifted by half a spacing sees it whole
+            shifted, _ = self._classify(rgb, self.settings.keypoints.spacing_px // 2, maps)
+            found = _suppress_duplicates(found + group_trunk_windows(shifted, *args), self.settings.grouping.merge_px)
+        return found, windows
 
     def _fine_scan(
         self, maps, shape_hw: tuple[int, int], groups: list[NDArray[np.int64]]
@@ -323,30 +342,28 @@ def group_trunk_windows(
     stamp_ns: int,
     classes: tuple[str, ...],
     scan=None,
+    edges: AxisImages | None = None,
 ) -> list[TrunkDetection]:
     """Trunk windows -> trunk instances: windows whose centre columns lie within
     ``column_gap_px`` of each other form one trunk; its column is the score-weighted mean centre,
     refined by ``scan`` (the detector's fine horizontal scan) when given, then (``refine_axis``)
     by the edge-pair axis fit of :mod:`vitrude.detect.axis` over the group's rows, which also
-    confirms it (``require_axis``); its base is mid-way down its lowest window when the window
+    confirms it (``require_axis``); further axes in the group's columns are trunks too
+    (``extra_axis_support``). The base is mid-way down the group's lowest window when the window
     below it is floor (4 classes) or not a trunk. The column is given at the lowest row of the
-    fitted axis (``TrunkDetection.v_px``), near the base."""
+    fitted axis (``TrunkDetection.v_px``), near the base. ``edges``: the frame's axis images
+    when already computed."""
     kp = settings.keypoints
+    grouping = settings.grouping
     is_trunk = windows.classes == trunk_index
     if not np.any(is_trunk):
         return []
     corners = windows.corners_rc[is_trunk]
     scores = windows.trunk_score[is_trunk]
     centres_u = corners[:, 1] + kp.window_width_px / 2.0
-    order = np.argsort(centres_u)
-    groups: list[list[int]] = [[int(order[0])]]
-    for idx in order[1:]:
-        if centres_u[idx] - centres_u[groups[-1][-1]] <= settings.grouping.column_gap_px:
-            groups[-1].append(int(idx))
-        else:
-            groups.append([int(idx)])
-    grouping = settings.grouping
-    gx = _horizontal_gradient(rgb) if grouping.refine_axis else None
+    groups = _column_groups(centres_u, grouping.column_gap_px)
+    if grouping.refine_axis and edges is None:
+        edges = axis_images(rgb, grouping)
     floor_index = classes.index("floor") if "floor" in classes else None
     scanned = scan([corners[g] for g in groups]) if scan is not None else [None] * len(groups)
     out = []
@@ -358,38 +375,120 @@ def group_trunk_windows(
         score = float(scores[g].max())
         top = int(corners[g, 0].min())
         bottom = int(corners[g, 0].max()) + kp.window_height_px
-        v_px: float | None = None
         if refined is not None:
             u, score = refined
-        axis = fit_axis(band_votes(gx, u, top, bottom, grouping.axis_search_px)) if gx is not None else None
-        if gx is not None and axis is None and grouping.require_axis:
-            continue
         v_base = _base_row(windows, corners[g], bottom, trunk_index, floor_index, kp, rgb.shape[0])
-        if axis is not None:  # the column at the lowest band of the axis (the base row estimate is
-            u, v_px = axis.u_px, axis.v_px  # +- 17 px: extrapolating to it costs 4 points of precision)
-        out.append(TrunkDetection(stamp_ns=stamp_ns, u_px=u, v_base_px=v_base, score=score, cls="trunk", v_px=v_px))
-        if axis is not None and grouping.second_axis_support:
-            # a second trunk within the same windows (trunks closer than a window width)
-            votes = band_votes(gx, u, top, bottom, grouping.axis_search_px, exclude=(axis,))
-            second = fit_axis(votes)
-            if second is not None and second.support >= grouping.second_axis_support:
-                out.append(TrunkDetection(stamp_ns, second.u_px, v_base, score, cls="trunk", v_px=second.v_px))
-    return _suppress_duplicates(out, settings.grouping.merge_px)
+        if edges is None:
+            out.append(TrunkDetection(stamp_ns, u, v_base, score))
+            continue
+        axis = fit_axis(
+            band_votes(edges.gx, u, top, bottom, grouping.axis_search_px, grouping.axis, foliage=edges.foliage),
+            grouping.axis,
+        )
+        if axis is None:
+            if not grouping.require_axis:
+                out.append(TrunkDetection(stamp_ns, u, v_base, score))
+            continue
+        # the column at the lowest band of the axis (the base row estimate is +- 17 px:
+        # extrapolating to it costs 4 points of precision)
+        for a in [axis, *_extra_axes(edges, axis, float(np.mean(centres_u[g])), top, bottom, grouping)]:
+            out.append(TrunkDetection(stamp_ns, a.u_px, v_base, score, "trunk", a.v_px, a.width_px))
+    return _suppress_duplicates(out, grouping.merge_px)
 
 
-def _suppress_duplicates(detections: list[TrunkDetection], merge_px: float) -> list[TrunkDetection]:
-    """Neighbouring lattice columns often refine onto the same trunk: keep the strongest of
-    the instances closer than ``merge_px`` to each other; left to right."""
+def _column_groups(centres_u: NDArray[np.float64], gap_px: float) -> list[list[int]]:
+    """Indices of the windows grouped left to right: a window whose centre lies within
+    ``gap_px`` of the previous one joins its group."""
+    order = np.argsort(centres_u)
+    groups: list[list[int]] = [[int(order[0])]]
+    for idx in order[1:]:
+        if centres_u[idx] - centres_u[groups[-1][-1]] <= gap_px:
+            groups[-1].append(int(idx))
+        else:
+            groups.append([int(idx)])
+    return groups
+
+
+def _extra_axes(
+    edges: AxisImages, first: TrunkAxis, u_lattice: float, top: int, bottom: int, grouping: GroupingSettings
+) -> list[TrunkAxis]:
+    """Further trunks in the same windows (trunks closer than a window width): axes within
+    ``extra_search_px`` of the group's lattice column, each clear of the ones found, on at least
+    ``extra_axis_support`` bands of stronger edges, reaching down to within
+    ``extra_max_rise_px`` of the first axis's lowest band (an axis that stops higher is
+    texture above the trunks: canopy, bank)."""
+    if grouping.extra_axis_support <= 0:
+        return []
+    wide = dataclasses.replace(
+        grouping.axis, max_shift_px=float(grouping.extra_search_px), min_edge=grouping.extra_min_edge
+    )
+    found = [first]
+    for _ in range(grouping.max_extra_axes):
+        votes = band_votes(
+            edges.gx,
+            u_lattice,
+            top,
+            bottom,
+            grouping.extra_search_px,
+            wide,
+            exclude=tuple(found),
+            foliage=edges.foliage,
+        )
+        extra = fit_axis(votes, wide)
+        if extra is None or extra.support < grouping.extra_axis_support:
+            break
+        if extra.v_px < first.v_px - grouping.extra_max_rise_px:
+            break
+        found.append(extra)
+    return found[1:]
+
+
+def _suppress_duplicates(
+    detections: list[TrunkDetection], merge_px: float, overlap_px: float = 2.0
+) -> list[TrunkDetection]:
+    """Neighbouring lattice columns (and the shifted lattice) often refine onto the same trunk:
+    of instances closer than ``merge_px`` to each other, or whose measured extents (``width_px``
+    about ``u_px``) overlap by more than ``overlap_px``, keep the strongest; left to right."""
     kept: list[TrunkDetection] = []
     for d in sorted(detections, key=lambda d: -d.score):
-        if all(abs(d.u_px - k.u_px) >= merge_px for k in kept):
+        if all(
+            abs(d.u_px - k.u_px) >= max(merge_px, 0.5 * ((d.width_px or 0.0) + (k.width_px or 0.0)) - overlap_px)
+            for k in kept
+        ):
             kept.append(d)
     return sorted(kept, key=lambda d: d.u_px)
 
 
-def _horizontal_gradient(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
-    """(H, W) 3 x 3 Sobel x of the grey image, float32."""
-    return cv2.Sobel(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cv2.CV_32F, 1, 0, ksize=3)
+@dataclass(frozen=True)
+class AxisImages:
+    """What the axis fit reads of a frame: (H, W) horizontal gradient of the (slightly
+    blurred) grey image and (H, W) excess green (None when the foliage test is off)."""
+
+    gx: NDArray[np.float32]
+    foliage: NDArray[np.float32] | None
+
+
+def axis_images(rgb: NDArray[np.uint8], grouping: GroupingSettings) -> AxisImages:
+    """The frame's ``AxisImages`` for the grouping's blur and foliage test."""
+    foliage = excess_green(rgb) if grouping.axis.max_foliage < 1.0 else None
+    return AxisImages(_horizontal_gradient(rgb, grouping.edge_blur_px), foliage)
+
+
+def excess_green(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """(H, W) excess green 2g - r - b of the chromaticities (r + g + b = 1): about 0 on bark,
+    soil and sky, 0.1 - 0.4 on leaves (Woebbecke et al. 1995)."""
+    c = rgb.astype(np.float32)
+    total = c.sum(axis=2) + 1e-3
+    return (2 * c[..., 1] - c[..., 0] - c[..., 2]) / total
+
+
+def _horizontal_gradient(rgb: NDArray[np.uint8], blur_px: float = 0.0) -> NDArray[np.float32]:
+    """(H, W) 3 x 3 Sobel x of the grey image after a Gaussian blur of ``blur_px`` sigma (none
+    at 0), float32."""
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    if blur_px > 0:
+        gray = cv2.GaussianBlur(gray, (0, 0), blur_px)
+    return cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
 
 
 def _base_row(

@@ -46,8 +46,11 @@ def sobel_l1(gray: NDArray[np.uint8]) -> NDArray[np.int16]:
     return cv2.add(cv2.absdiff(gx, 0), cv2.absdiff(gy, 0))
 
 
-def lattice_keypoints(gray: NDArray[np.uint8], settings: KeypointSettings = KeypointSettings()) -> NDArray[np.int64]:
-    """(K, 2) window top-left corners (row, col) of the keypoints of a grey image."""
+def lattice_keypoints(
+    gray: NDArray[np.uint8], settings: KeypointSettings = KeypointSettings(), col_offset_px: int = 0
+) -> NDArray[np.int64]:
+    """(K, 2) window top-left corners (row, col) of the keypoints of a grey image; the lattice's
+    columns shifted right by ``col_offset_px`` (0: the paper's lattice)."""
     if gray.ndim != 2:
         raise ValueError(f"lattice_keypoints expects a 2-D grey image, got shape {gray.shape}")
     h, w = gray.shape
@@ -57,7 +60,7 @@ def lattice_keypoints(gray: NDArray[np.uint8], settings: KeypointSettings = Keyp
     edges = sobel_l1(gray) > settings.edge_threshold
     # fraction of edge pixels in each lattice cell (centred on the lattice point)
     rows = np.arange(sp // 2, h, sp)
-    cols = np.arange(sp // 2, w, sp)
+    cols = np.arange(sp // 2 + col_offset_px, w, sp)
     integral = cv2.integral(edges.view(np.uint8))
     r0 = np.clip(rows - sp // 2, 0, h)[:, None]
     r1 = np.clip(rows - sp // 2 + sp, 0, h)[:, None]

@@ -56,3 +56,46 @@ def test_excluding_the_first_axis_finds_a_second_trunk_beside_it():
     found = sorted([first.u_at(120), second.u_at(120)])
     assert found == pytest.approx([70.0, 88.0], abs=1.0)
     assert fit_axis(band_votes(gx, 79.0, 20, 220, 20, exclude=(first, second))) is None
+
+
+def _green_scene(h=240, w=160):
+    """A grey background with a dark grey trunk at u = 50 and a dark green streak (a shadow in
+    the leaves) at u = 110."""
+    img = np.full((h, w, 3), 170, np.uint8)
+    img[:, 45:55] = (60, 60, 60)
+    img[:, 105:115] = (40, 110, 40)
+    return img
+
+
+def test_a_pair_whose_inside_is_leaves_does_not_vote():
+    from vitrude.detect.detector import excess_green
+
+    img = _green_scene()
+    gx, leaves = _horizontal_gradient(img), excess_green(img)
+    assert excess_green(img)[0, 110] > 0.3 and abs(excess_green(img)[0, 50]) < 1e-6
+    assert fit_axis(band_votes(gx, 110.0, 20, 220, 20)) is not None  # edges alone: a trunk
+    assert fit_axis(band_votes(gx, 110.0, 20, 220, 20, foliage=leaves)) is None
+    trunk = fit_axis(band_votes(gx, 50.0, 20, 220, 20, foliage=leaves))
+    assert trunk is not None and abs(trunk.u_px - 49.5) < 1.0 and trunk.width_px == pytest.approx(10, abs=1)
+
+
+def _votes(rows, u, width, strength=100.0):
+    return np.array([(r, u, strength, width) for r in rows], np.float64)
+
+
+def test_an_axis_is_the_heaviest_run_of_bands_that_follow_each_other():
+    # bands 10-70 and 150-190 on one vertical line: with at most one missing band between two
+    # of its bands the axis is the longer run; without the rule, all of them
+    votes = _votes([10, 30, 50, 70, 150, 170, 190], 40.0, 8.0)
+    axis = fit_axis(votes)
+    assert axis is not None and axis.support == 4 and axis.v_px == 70 and axis.v_top_px == 10
+    assert fit_axis(votes, AxisSettings(max_gap_bands=99)).support == 7
+    assert fit_axis(_votes([10, 30, 90], 40.0, 8.0)).support == 2  # 30 -> 90 is two bands missing
+    assert fit_axis(_votes([10, 110], 40.0, 8.0)) is None  # two lone bands are chance
+
+
+def test_bands_of_different_widths_are_not_one_trunk():
+    votes = np.concatenate([_votes([10, 50], 40.0, 4.0), _votes([30, 70], 40.0, 14.0, 90.0)])
+    axis = fit_axis(votes)
+    assert axis is not None and axis.support == 2 and axis.width_px == 4.0
+    assert fit_axis(votes, AxisSettings(width_tolerance=0.0, max_gap_bands=99)).support == 4

@@ -97,3 +97,53 @@ def test_detect_finds_trunks_near_their_truth_columns(trained):
             hits += any(abs(d.u_px - u) <= w / 2 for d in detections)
     assert total >= 5
     assert hits / total >= 0.5
+
+
+def _two_trunk_windows():
+    """A frame with two dark trunks 20 px apart (u = 100 and 120, rows 100-400) and the trunk
+    windows of one lattice column over both."""
+    from vitrude.detect.detector import WindowResult
+
+    rng = np.random.default_rng(1)
+    img = np.clip(rng.normal(170, 5, (480, 640)), 0, 255).astype(np.uint8)
+    img[100:400, 95:105] = 55
+    img[100:400, 116:124] = 65
+    rgb = np.repeat(img[..., None], 3, axis=2)
+    tops = np.arange(100, 301, 30)
+    corners = np.stack([tops, np.full(len(tops), 95)], axis=1).astype(np.int64)
+    windows = WindowResult(corners, np.zeros(len(tops), np.int64), np.full(len(tops), 1.0))
+    return rgb, windows
+
+
+@pytest.mark.parametrize("extra_support, expected", [(3, [100.0, 120.0]), (0, None)])
+def test_two_trunks_in_one_lattice_column_are_two_instances(extra_support, expected):
+    import dataclasses
+
+    from vitrude.detect.detector import GroupingSettings, group_trunk_windows
+
+    rgb, windows = _two_trunk_windows()
+    settings = DetectorSettings(grouping=GroupingSettings(extra_axis_support=extra_support))
+    found = group_trunk_windows(windows, rgb, 0, settings, 5, ("trunk", "others"))
+    if expected is None:
+        assert len(found) == 1 and min(abs(found[0].u_px - 99.5), abs(found[0].u_px - 119.5)) < 1.0
+        return
+    assert [round(d.u_px) for d in found] == pytest.approx(expected, abs=1)
+    assert all(d.stamp_ns == 5 and d.v_px is not None and d.width_px > 6 for d in found)
+    # the same trunk found twice (both lattices) is one instance
+    again = group_trunk_windows(windows, rgb, 0, dataclasses.replace(settings), 5, ("trunk", "others"))
+    from vitrude.detect.detector import _suppress_duplicates
+
+    assert len(_suppress_duplicates(found + again, settings.grouping.merge_px)) == 2
+
+
+def test_the_shifted_lattice_sits_half_a_spacing_to_the_right():
+    from vitrude.detect.keypoints import KeypointSettings, lattice_keypoints
+
+    rng = np.random.default_rng(0)
+    gray = rng.integers(0, 255, (480, 640)).astype(np.uint8)
+    paper = lattice_keypoints(gray, KeypointSettings())
+    shifted = lattice_keypoints(gray, KeypointSettings(), 15)
+    # every lattice cell holds edges here: the same rows, the columns 15 px right (the last one
+    # shifted back inside the image)
+    assert np.array_equal(np.unique(paper[:, 0]), np.unique(shifted[:, 0]))
+    assert np.array_equal(np.unique(shifted[:, 1]), np.minimum(np.unique(paper[:, 1]) + 15, 640 - 30))
