@@ -134,6 +134,7 @@ def detect_to_folder(
                     "range_m",
                     "range_sigma_m",
                     "v_px",
+                    "width_px",
                 ]
             )
             for name, stamp, rgb in _iter_source(source, image_topic):
@@ -160,6 +161,7 @@ def detect_to_folder(
                             f"{d.score:.4f}",
                             *_bearing_columns(d, camera),
                             "" if d.v_px is None else f"{d.v_px:.1f}",
+                            "" if d.width_px is None else f"{d.width_px:.1f}",
                         ]
                     )
                 if not bag or (annotate_every and n_images % annotate_every == 0):
