@@ -397,6 +397,48 @@ def detect(
         )
 
 
+@app.command()
+def localize(
+    bag: Annotated[Path, typer.Argument(help="The run's bag (wheel odometry; camera for detecting).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the trajectory, trunk map and plots.")],
+    model: Annotated[
+        Path | None, typer.Option(help="Detector model: detect first (writes OUT/detections.csv).")
+    ] = None,
+    detections: Annotated[
+        Path | None, typer.Option(help="detections.csv of `vitrude detect BAG` (instead of --model).")
+    ] = None,
+    ranges_within_m: Annotated[
+        float, typer.Option(min=0.0, help="Use the detector's flat-ground ranges up to this far (0: bearings only).")
+    ] = 4.0,
+    odometry_scale: Annotated[
+        float, typer.Option(min=1.0, help="Inflate the odometry's covariance by this factor.")
+    ] = 9.0,
+    max_range_m: Annotated[float, typer.Option(min=1.0, help="Trunks farther than this are not mapped.")] = 12.0,
+    truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
+) -> None:
+    """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
+    associations.csv, summary.json, map.png."""
+    from vitrude.pipeline import detect_to_folder, localize_to_folder
+
+    if (model is None) == (detections is None):
+        raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
+    if detections is None:
+        detect_to_folder(bag, model, out, annotate_every=0, progress=_progress)
+        detections = out / "detections.csv"
+    summary = localize_to_folder(bag, out, detections, truth, ranges_within_m or None, odometry_scale, max_range_m)
+    _echo(
+        f"localized: {out / 'trajectory.tum'}  ({summary['keyframes']} keyframes, {summary['trunks']} trunks, "
+        f"{summary['bearings_associated']}/{summary['bearings']} bearings associated)"
+    )
+    if "truth" in summary:
+        t = summary["truth"]
+        _echo(
+            f"against the truth: ATE {t['ate_rmse_m']:.3f} m (Sim(2) {t['ate_sim2_rmse_m']:.3f} m), dead reckoning "
+            f"{t['dead_reckoning_ate_rmse_m']:.3f} m; map recall {100 * t['map_recall']:.1f} %, "
+            f"precision {100 * t['map_precision']:.1f} %, RMSE {t['map_rmse_m']:.3f} m"
+        )
+
+
 def main() -> None:
     """Entry point of the console script."""
     try:

@@ -179,3 +179,213 @@ def detect_to_folder(
             bar.close()
         tmp.unlink(missing_ok=True)
     return n_images, n_det, scores
+
+
+# ---- localize: bag + detections -> trajectory, trunk map, associations ---------------------------
+
+LOCALIZE_FILES = (
+    "trajectory.tum",
+    "keyframes.tum",
+    "trunks.csv",
+    "trunks.geojson",
+    "associations.csv",
+    "summary.json",
+    "map.png",
+)
+
+
+def read_detection_bearings(path: Path, ranges_within_m: float | None = 4.0) -> tuple[list, NDArray[np.int64], int]:
+    """The bearing observations of a ``detections.csv`` (rows without a bearing are left out),
+    the 0-based detection row of each and the number of rows. A range is kept when it is at most
+    ``ranges_within_m`` (None: bearings only): the detector's flat-ground ranges are honest
+    within about 4-8 m (docs/detection.md)."""
+    from slam.types import BearingObservation
+
+    path = Path(path)
+    if not path.is_file():
+        raise VitrudeError(f"{path}: no such detections file (write one with `vitrude detect BAG`)")
+    observations, rows = [], []
+    n_rows = 0
+    with path.open(newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        missing = {"stamp_ns", "bearing_rad", "sigma_rad", "range_m", "range_sigma_m"} - set(reader.fieldnames or ())
+        if missing:
+            raise VitrudeError(f"{path}: not a vitrude detections.csv (no column {', '.join(sorted(missing))})")
+        for k, row in enumerate(reader):
+            n_rows = k + 1
+            if not row["bearing_rad"]:
+                continue
+            try:
+                stamp, bearing, sigma = int(row["stamp_ns"]), float(row["bearing_rad"]), float(row["sigma_rad"])
+                rng = float(row["range_m"]) if row["range_m"] else None
+                rng_sigma = float(row["range_sigma_m"]) if row["range_sigma_m"] else None
+            except ValueError as err:
+                raise VitrudeError(f"{path}, line {k + 2}: {err}") from None
+            if rng is None or ranges_within_m is None or rng > ranges_within_m:
+                rng = rng_sigma = None
+            observations.append(BearingObservation(stamp, bearing, sigma, rng, rng_sigma))
+            rows.append(k)
+    if not observations:
+        raise VitrudeError(
+            f"{path}: no detection has a bearing (the bag needs CameraInfo and a /tf_static camera mount)"
+        )
+    return observations, np.array(rows, np.int64), n_rows
+
+
+def localize_settings(odometry_covariance_scale: float = 9.0, max_range_m: float = 12.0):
+    """The back end's settings for a vineyard run: Huber kernel, weak landmark priors, 5 deg of
+    parallax before a bearing-only trunk is mapped, trunks beyond ``max_range_m`` not mapped, the odometry
+    covariance inflated (the simulated wheels' scale error is systematic; measured on Victoria
+    Park and the simulator: x9)."""
+    import dataclasses
+
+    from slam.association import AssociationSettings
+    from slam.localize import LocalizeSettings
+    from slam.smoother import SlamSettings
+
+    settings = LocalizeSettings(
+        slam=SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0),
+        association=AssociationSettings(max_range_m=max_range_m, min_parallax_deg=5.0),
+    )
+    return dataclasses.replace(settings, odometry_covariance_scale=odometry_covariance_scale)
+
+
+def localize_to_folder(
+    bag: Path,
+    out: Path,
+    detections: Path,
+    truth_dir: Path | None = None,
+    ranges_within_m: float | None = 4.0,
+    odometry_covariance_scale: float = 9.0,
+    max_range_m: float = 12.0,
+) -> dict:
+    """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
+    writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
+    the summary. With ``truth_dir`` (a simulated run's truth/) the summary has the ATE of the
+    estimate and of dead reckoning and the map's scores against the true trunks."""
+    import json
+    import shutil
+
+    from slam.io import format_associations_csv, format_trunk_map_csv, format_trunk_map_geojson, format_tum
+    from slam.localize import localize
+    from slam.types import Trajectory2D
+    from vitrude.bags import BagReader
+
+    bag, out = Path(bag), Path(out)
+    if not bag.exists():
+        raise VitrudeError(f"{bag}: no such bag")
+    observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m)
+    with BagReader(bag) as reader:
+        odometry = list(reader.odometry())
+    if len(odometry) < 2:
+        raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
+    result = localize(odometry, observations, localize_settings(odometry_covariance_scale, max_range_m))
+    dead = Trajectory2D(
+        np.array([o.stamp_ns for o in odometry], np.int64), np.array([o.pose_odom_base.as_array() for o in odometry])
+    )
+    trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv
+    trunk_ids[rows] = result.trunk_ids
+    summary: dict[str, Any] = {
+        "bag": str(bag),
+        "detections": str(detections),
+        "bearings": len(observations),
+        "with_range": int(sum(o.range_m is not None for o in observations)),
+        "ranges_within_m": ranges_within_m,
+        "odometry_covariance_scale": odometry_covariance_scale,
+        "max_range_m": max_range_m,
+        "keyframes": len(result.keyframes.stamps_ns),
+        "trunks": len(result.trunk_map),
+        "bearings_associated": int(np.sum(result.trunk_ids >= 0)),
+        "diagnostics": result.diagnostics,
+    }
+    truth = _truth_scores(truth_dir, result, dead) if truth_dir is not None else None
+    if truth is not None:
+        summary["truth"] = truth["scores"]
+    staging = out / ".localize.partial"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    try:
+        (staging / "trajectory.tum").write_text(format_tum(result.trajectory))
+        (staging / "keyframes.tum").write_text(format_tum(result.keyframes))
+        (staging / "trunks.csv").write_text(format_trunk_map_csv(result.trunk_map))
+        (staging / "trunks.geojson").write_text(format_trunk_map_geojson(result.trunk_map))
+        (staging / "associations.csv").write_text(format_associations_csv(trunk_ids))
+        (staging / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+        _plot_localization(staging / "map.png", result, dead, truth)
+        for name in LOCALIZE_FILES:
+            os.replace(staging / name, out / name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return summary
+
+
+def _truth_scores(truth_dir: Path, result, dead) -> dict:
+    """ATE (SE(2) and Sim(2)) of the estimate and of dead reckoning against truth/trajectory.tum,
+    and the map (SE(2)-aligned as the trajectory, 0.3 m radius) against the true trunks within
+    6 m of the keyframes' true poses (the ones the run passed)."""
+    from slam.io import read_tum
+    from slam.metrics import ate, map_scores
+
+    truth_dir = Path(truth_dir)
+    try:
+        truth = read_tum(truth_dir / "trajectory.tum")
+        trunks = np.genfromtxt(truth_dir / "trunks.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    except (OSError, ValueError) as err:
+        raise VitrudeError(f"{truth_dir}: not a simulated run's truth/ ({err})") from None
+    est, est_sim = ate(result.trajectory, truth, align=True), ate(result.trajectory, truth, align=True, with_scale=True)
+    dr, dr_sim = ate(dead, truth, align=True), ate(dead, truth, align=True, with_scale=True)
+    trunk_xy = np.column_stack([trunks["x_m"], trunks["y_m"]])
+    from slam.metrics import associate
+
+    _i, j = associate(result.keyframes, truth, max_dt_ns=50_000_000)
+    near = np.min(np.linalg.norm(trunk_xy[:, None] - truth.poses_xyyaw[j][None, :, :2], axis=2), axis=1) <= 6.0
+    scores = map_scores(result.trunk_map, trunk_xy[near], radius_m=0.3, alignment=est.alignment)
+    return {
+        "truth": truth,
+        "trunk_xy": trunk_xy,
+        "alignment": est.alignment,
+        "dead_alignment": dr.alignment,
+        "scores": {
+            "ate_rmse_m": est.rmse_m,
+            "ate_sim2_rmse_m": est_sim.rmse_m,
+            "dead_reckoning_ate_rmse_m": dr.rmse_m,
+            "dead_reckoning_ate_sim2_rmse_m": dr_sim.rmse_m,
+            "map_trunks_near_route": int(np.sum(near)),
+            "map_recall": scores.recall,
+            "map_precision": scores.precision,
+            "map_rmse_m": scores.rmse_m,
+        },
+    }
+
+
+def _plot_localization(path: Path, result, dead, truth: dict | None) -> None:
+    """Top view: the trunk map and trajectory (aligned on the truth when given), dead reckoning."""
+    from vitrude.plot import _pyplot, save_figure
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(11, 7))
+    align = truth["alignment"] if truth else None
+    dead_align = truth["dead_alignment"] if truth else None
+    if truth:
+        ax.scatter(truth["trunk_xy"][:, 0], truth["trunk_xy"][:, 1], s=4, c="0.75", label="trunks (truth)")
+        ax.plot(truth["truth"].poses_xyyaw[:, 0], truth["truth"].poses_xyyaw[:, 1], c="k", lw=1.0, label="truth")
+    dr = dead.poses_xyyaw[:, :2] if dead_align is None else dead_align.apply_xy(dead.poses_xyyaw[:, :2])
+    ax.plot(dr[:, 0], dr[:, 1], c="tab:orange", lw=0.8, label="dead reckoning" + (" (aligned)" if truth else ""))
+    est = result.trajectory.poses_xyyaw[:, :2]
+    trunks = result.trunk_map.positions_xy_m
+    if align is not None:
+        est, trunks = align.apply_xy(est), align.apply_xy(trunks) if len(trunks) else trunks
+    ax.plot(est[:, 0], est[:, 1], c="tab:blue", lw=0.9, ls="--", label="estimate" + (" (aligned)" if truth else ""))
+    if len(trunks):
+        ax.scatter(trunks[:, 0], trunks[:, 1], s=12, marker="x", c="tab:red", label="trunk map")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="best", fontsize=8)
+    if truth:
+        s = truth["scores"]
+        ax.set_title(
+            f"ATE {s['ate_rmse_m']:.2f} m (dead reckoning {s['dead_reckoning_ate_rmse_m']:.2f} m), "
+            f"map recall {100 * s['map_recall']:.0f} %"
+        )
+    save_figure(fig, path)

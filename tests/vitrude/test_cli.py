@@ -1,5 +1,6 @@
 """The console script as a user runs it: exit codes, one-line errors, no tracebacks."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -132,6 +133,29 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     if len(lines) > 1:  # the bag has CameraInfo and /tf_static: every detection has a bearing
         assert all(row.split(",")[5] != "" for row in lines[1:])
     assert len(list(out.glob("*_detections.png"))) == 3  # frames 0, 5, 10 of 15
+    # localize the run from these detections: every file, scored against the truth
+    loc = tmp_path / "loc"
+    result = run(
+        "--quiet", "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out", str(loc),
+        "--truth", str(outputs.truth_dir),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "keyframes" in result.stdout and "ATE" in result.stdout
+    from vitrude.pipeline import LOCALIZE_FILES
+
+    assert sorted(p.name for p in loc.iterdir()) == sorted(LOCALIZE_FILES)
+    summary = json.loads((loc / "summary.json").read_text())
+    assert summary["keyframes"] >= 2 and summary["bearings"] == len(lines) - 1
+    assert 0 <= summary["truth"]["ate_rmse_m"] < 1.0  # 3 s of driving
+    assoc = (loc / "associations.csv").read_text().splitlines()
+    assert assoc[0] == "measurement_index,trunk_id" and len(assoc) == len(lines)
+    assert (loc / "trajectory.tum").read_text().count("\n") > 10
+    # both inputs, or neither: one line, nothing written
+    both = run(
+        "localize", str(outputs.bag), "--detections", "x.csv", "--model", str(model), "--out", str(tmp_path / "no")
+    )
+    assert both.returncode != 0 and "either --model" in both.stderr and "Traceback" not in both.stderr
+    assert not (tmp_path / "no").exists()
 
 
 def test_model_and_dataset_errors_are_one_line(tmp_path):

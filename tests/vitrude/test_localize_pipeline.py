@@ -1,0 +1,62 @@
+"""vitrude.pipeline's localize half: detections.csv in, a complete results folder or nothing out."""
+
+import math
+
+import pytest
+
+from slam.errors import SlamError
+from vitrude.errors import VitrudeError
+from vitrude.pipeline import LOCALIZE_FILES, localize_to_folder, read_detection_bearings
+
+HEADER = "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,v_px,width_px\n"
+
+
+def _write(path, rows):
+    path.write_text(HEADER + "".join(rows))
+    return path
+
+
+def test_bearings_ranges_and_rows_are_read_as_written(tmp_path):
+    csv = _write(
+        tmp_path / "d.csv",
+        [
+            "/cam,100,10.0,300.0,1.2,0.50000,0.01000,3.500,0.400,290.0,12.0\n",
+            "/cam,100,20.0,,1.1,,,,,,\n",  # no bearing: left out
+            "/cam,200,30.0,300.0,1.0,-0.25000,0.01000,6.000,1.000,280.0,8.0\n",
+        ],
+    )
+    obs, rows, n = read_detection_bearings(csv, ranges_within_m=4.0)
+    assert n == 3 and list(rows) == [0, 2]
+    assert [o.stamp_ns for o in obs] == [100, 200]
+    assert obs[0].bearing_rad == pytest.approx(0.5) and obs[0].range_m == pytest.approx(3.5)
+    assert obs[1].range_m is None and obs[1].range_sigma_m is None  # beyond 4 m: bearing only
+    bearing_only, _, _ = read_detection_bearings(csv, ranges_within_m=None)
+    assert all(o.range_m is None for o in bearing_only)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("stamp_ns,u_px\n1,2\n", "not a vitrude detections.csv"),
+        (HEADER + "/cam,1,2.0,,1.0,,,,,,\n", "no detection has a bearing"),
+        (HEADER + "/cam,1,2.0,,1.0,abc,0.01,,,,\n", "line 2"),
+    ],
+)
+def test_bad_detections_files_say_what_is_wrong(tmp_path, text, message):
+    path = tmp_path / "d.csv"
+    path.write_text(text)
+    with pytest.raises(VitrudeError, match=message):
+        read_detection_bearings(path)
+    with pytest.raises(VitrudeError, match="no such detections file"):
+        read_detection_bearings(tmp_path / "missing.csv")
+
+
+def test_a_failed_localization_writes_nothing(tiny_run, tmp_path):
+    _sim, outputs = tiny_run
+    # stamps long after the run: no observation falls inside the odometry
+    csv = _write(tmp_path / "d.csv", [f"/cam,{10**19},10.0,,1.0,{math.pi / 4:.5f},0.01,,,,\n"])
+    out = tmp_path / "loc"
+    with pytest.raises(SlamError, match="odometry's time span"):
+        localize_to_folder(outputs.bag, out, csv)
+    assert not out.exists() or not any(out.iterdir())
+    assert not any((out / name).exists() for name in LOCALIZE_FILES)
