@@ -409,11 +409,11 @@ def localize(
     ] = None,
     ranges_within_m: Annotated[
         float, typer.Option(min=0.0, help="Use the detector's flat-ground ranges up to this far (0: bearings only).")
-    ] = 4.0,
+    ] = 0.0,
     odometry_scale: Annotated[
         float, typer.Option(min=1.0, help="Inflate the odometry's covariance by this factor.")
-    ] = 9.0,
-    max_range_m: Annotated[float, typer.Option(min=1.0, help="Trunks farther than this are not mapped.")] = 12.0,
+    ] = 1.0,
+    max_range_m: Annotated[float, typer.Option(min=1.0, help="Trunks farther than this are not mapped.")] = 8.0,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
 ) -> None:
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,

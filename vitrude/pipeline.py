@@ -194,7 +194,7 @@ LOCALIZE_FILES = (
 )
 
 
-def read_detection_bearings(path: Path, ranges_within_m: float | None = 4.0) -> tuple[list, NDArray[np.int64], int]:
+def read_detection_bearings(path: Path, ranges_within_m: float | None = None) -> tuple[list, NDArray[np.int64], int]:
     """The bearing observations of a ``detections.csv`` (rows without a bearing are left out),
     the 0-based detection row of each and the number of rows. A range is kept when it is at most
     ``ranges_within_m`` (None: bearings only): the detector's flat-ground ranges are honest
@@ -232,11 +232,11 @@ def read_detection_bearings(path: Path, ranges_within_m: float | None = 4.0) -> 
     return observations, np.array(rows, np.int64), n_rows
 
 
-def localize_settings(odometry_covariance_scale: float = 9.0, max_range_m: float = 12.0):
+def localize_settings(odometry_covariance_scale: float = 1.0, max_range_m: float = 8.0):
     """The back end's settings for a vineyard run: Huber kernel, weak landmark priors, 5 deg of
-    parallax before a bearing-only trunk is mapped, trunks beyond ``max_range_m`` not mapped, the odometry
-    covariance inflated (the simulated wheels' scale error is systematic; measured on Victoria
-    Park and the simulator: x9)."""
+    parallax before a bearing-only trunk is mapped, trunks beyond ``max_range_m`` not mapped, the
+    odometry covariance times ``odometry_covariance_scale``. The defaults are the best of those
+    measured on the default simulated run (docs/benchmarks.md)."""
     import dataclasses
 
     from slam.association import AssociationSettings
@@ -255,9 +255,9 @@ def localize_to_folder(
     out: Path,
     detections: Path,
     truth_dir: Path | None = None,
-    ranges_within_m: float | None = 4.0,
-    odometry_covariance_scale: float = 9.0,
-    max_range_m: float = 12.0,
+    ranges_within_m: float | None = None,
+    odometry_covariance_scale: float = 1.0,
+    max_range_m: float = 8.0,
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
     writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
@@ -378,10 +378,14 @@ def _plot_localization(path: Path, result, dead, truth: dict | None) -> None:
     ax.plot(est[:, 0], est[:, 1], c="tab:blue", lw=0.9, ls="--", label="estimate" + (" (aligned)" if truth else ""))
     if len(trunks):
         ax.scatter(trunks[:, 0], trunks[:, 1], s=12, marker="x", c="tab:red", label="trunk map")
+    route = truth["truth"].poses_xyyaw[:, :2] if truth else est
+    lo, hi = route.min(axis=0) - 8.0, route.max(axis=0) + 8.0  # far-off trunks do not shrink the view
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     if truth:
         s = truth["scores"]
         ax.set_title(
