@@ -177,6 +177,12 @@ def ground_point_from_pixel(u_px: float, v_px: float, camera: Camera) -> NDArray
     return point[:2]
 
 
+# a vine trunk's diameter, for the distance its apparent width gives (measured: the resulting
+# distance has a robust spread of about 50 %, enough to move a bearing from the camera centre to
+# the base_link origin, not to be a range)
+NOMINAL_TRUNK_DIAMETER_M = 0.10
+
+
 def bearing_observation(
     detection,
     camera: Camera,
@@ -188,7 +194,9 @@ def bearing_observation(
 
     Bearing (base frame, CCW+): with a range, the direction from the base_link origin to the
     trunk's ground point; without one, of the vertical plane through the trunk's column seen
-    from the camera centre (the mount offset then adds an error of about offset / distance).
+    from the camera centre, moved to the base_link origin at the distance its apparent width
+    gives (``width_px``, a ``NOMINAL_TRUNK_DIAMETER_M`` trunk) when known (else the mount offset
+    adds an error of about offset / distance).
     sigma_rad = sigma_u / fx.
 
     Range: when the base row is seen and its ray meets the ground ahead, the distance from the
@@ -204,15 +212,24 @@ def bearing_observation(
     # the column was measured at row v_px when known: with a pitched camera the row matters
     v_column = getattr(detection, "v_px", None)
     sigma_rad = sigma_u_px / k.fx_px
-    ground = ground_point_from_pixel(detection.u_px, v_ref, camera) if detection.v_base_px is not None else None
+    # the ground point under a leaning trunk: its axis's column at the base row, when known
+    u_base = getattr(detection, "u_base_px", None)
+    u_ground = detection.u_px if u_base is None else u_base
+    ground = ground_point_from_pixel(u_ground, v_ref, camera) if detection.v_base_px is not None else None
     if ground is None:
         bearing = float(bearing_from_pixel(detection.u_px, v_ref if v_column is None else v_column, camera))
+        width = getattr(detection, "width_px", None)
+        if width:  # from the camera centre to the base_link origin, at the distance the width gives
+            distance = k.fx_px * NOMINAL_TRUNK_DIAMETER_M / width
+            camera_xy = camera.mount.translation_base_m[:2]
+            point = camera_xy + distance * np.array([np.cos(bearing), np.sin(bearing)])
+            bearing = float(np.arctan2(point[1], point[0]))
         return BearingObservation(detection.stamp_ns, bearing, sigma_rad, None, None, float(detection.score))
     range_m = float(np.hypot(*ground))
     bearing = float(np.arctan2(ground[1], ground[0]))
     # range sensitivity to the base row, by central difference
-    up = ground_point_from_pixel(detection.u_px, v_ref - 1.0, camera)
-    down = ground_point_from_pixel(detection.u_px, v_ref + 1.0, camera)
+    up = ground_point_from_pixel(u_ground, v_ref - 1.0, camera)
+    down = ground_point_from_pixel(u_ground, v_ref + 1.0, camera)
     if up is None or down is None:
         dr_dv = range_m  # at the horizon: the range is unbounded
     else:

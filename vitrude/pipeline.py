@@ -22,8 +22,9 @@ from numpy.typing import NDArray
 from vitrude.errors import ImageDecodeError, VitrudeError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
-# spread of the window-based base row against the truth on the simulated default run (px)
-BASE_ROW_SIGMA_PX = 17.0
+# spread of the base row (where the trunk's edges end) against the truth on the simulated
+# default run, tails included (px; robust spread 2-3 px, 90 % within 20 px)
+BASE_ROW_SIGMA_PX = 4.0
 # spread of the detected trunk column as a bearing on the same run: 0.53 deg at fx = 500 px
 BEARING_SIGMA_PX = 5.0
 
@@ -135,6 +136,7 @@ def detect_to_folder(
                     "range_sigma_m",
                     "v_px",
                     "width_px",
+                    "u_base_px",
                 ]
             )
             for name, stamp, rgb in _iter_source(source, image_topic):
@@ -162,6 +164,7 @@ def detect_to_folder(
                             *_bearing_columns(d, camera),
                             "" if d.v_px is None else f"{d.v_px:.1f}",
                             "" if d.width_px is None else f"{d.width_px:.1f}",
+                            "" if d.u_base_px is None else f"{d.u_base_px:.1f}",
                         ]
                     )
                 if not bag or (annotate_every and n_images % annotate_every == 0):

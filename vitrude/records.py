@@ -52,8 +52,9 @@ class Frame:
 @dataclass(frozen=True)
 class TrunkDetection:
     """A trunk found in a frame: the column ``u_px`` of its axis at row ``v_px`` (trunks lean:
-    the column depends on the row; None when unknown), its base row if seen, score, class and
-    apparent width ``width_px`` between its two side edges (None when not measured)."""
+    the column depends on the row; None when unknown), its base row if seen, score, class,
+    apparent width ``width_px`` between its two side edges and ``u_base_px``, the axis's column
+    at the base row (None when not measured)."""
 
     stamp_ns: int
     u_px: float
@@ -62,6 +63,7 @@ class TrunkDetection:
     cls: str = "trunk"
     v_px: float | None = None
     width_px: float | None = None
+    u_base_px: float | None = None
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.u_px):

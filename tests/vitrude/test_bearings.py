@@ -57,3 +57,17 @@ def test_the_column_is_read_at_its_own_row_on_a_pitched_camera():
     assert at_row.bearing_rad == pytest.approx(expected, abs=1e-9)
     unknown_row = bearing_observation(TrunkDetection(1, float(u), None, 1.0), CAMERA)
     assert abs(unknown_row.bearing_rad - expected) > 1e-3  # read at the principal row: off
+
+
+def test_a_leaning_trunk_meets_the_ground_at_its_axis_column_at_the_base():
+    # the column measured higher up (u_px at v_px) is off the base; u_base_px is where it stands
+    import dataclasses
+
+    truth = (3.0, 0.7)
+    at_base = _detection_of(truth)
+    leaning = dataclasses.replace(at_base, u_px=at_base.u_px + 14.0, v_px=at_base.v_base_px - 80.0)
+    obs = bearing_observation(dataclasses.replace(leaning, u_base_px=at_base.u_px), CAMERA)
+    assert obs.bearing_rad == pytest.approx(math.atan2(truth[1], truth[0]), abs=1e-9)
+    assert obs.range_m == pytest.approx(math.hypot(*truth), abs=1e-9)
+    off = bearing_observation(leaning, CAMERA)  # without it: the column 14 px off, a degree or more
+    assert abs(off.bearing_rad - obs.bearing_rad) > math.radians(1.0)

@@ -129,7 +129,10 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert result.returncode == 0, result.stderr
     assert "precision" in result.stdout and "recall" in result.stdout
     lines = (out / "detections.csv").read_text().splitlines()
-    assert lines[0] == "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,v_px,width_px"
+    assert (
+        lines[0]
+        == "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,v_px,width_px,u_base_px"
+    )
     if len(lines) > 1:  # the bag has CameraInfo and /tf_static: every detection has a bearing
         assert all(row.split(",")[5] != "" for row in lines[1:])
     assert len(list(out.glob("*_detections.png"))) == 3  # frames 0, 5, 10 of 15

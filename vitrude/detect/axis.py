@@ -180,3 +180,38 @@ def _heaviest_run(v: NDArray[np.float64], s: NDArray[np.float64], inliers: NDArr
     out = np.zeros_like(inliers)
     out[keep] = True
     return out
+
+
+def base_row(
+    gx: NDArray[np.float32], axis: TrunkAxis, max_extend_px: int = 80, drop: float = 0.35, run_px: int = 4
+) -> float | None:
+    """The row where the trunk of ``axis`` ends below its lowest band: going down from the
+    band's middle along the axis, the first of ``run_px`` rows in a row where the weaker of the
+    two side edges (at +- half the axis's width, best of +- 1 px) falls below ``drop`` of its
+    median over the rows above. None when the trunk runs out of the image or the search."""
+    h, w = gx.shape
+    half = max(axis.width_px / 2.0, 1.5)
+    v0 = int(round(axis.v_px))
+    v1 = min(h, v0 + max_extend_px)
+    if v1 - v0 < run_px + 2:
+        return None
+    rows = np.arange(max(0, int(axis.v_top_px)), v1)
+    centre = axis.u_px + axis.slope * (rows - axis.v_px)
+    strength = np.zeros(len(rows))
+    for off in (-1, 0, 1):
+        left = np.clip(np.round(centre - half + off).astype(int), 0, w - 1)
+        right = np.clip(np.round(centre + half + off).astype(int), 0, w - 1)
+        for dl in (-1, 0, 1):
+            li = np.clip(left + dl, 0, w - 1)
+            s = np.minimum(-gx[rows, li], gx[rows, right])
+            strength = np.maximum(strength, s)
+    above = strength[rows < v0]
+    if len(above) < 5:
+        return None
+    level = drop * float(np.median(above))
+    weak = strength < level
+    below = np.nonzero(rows >= v0)[0]
+    for i in below[: len(below) - run_px + 1]:
+        if weak[i : i + run_px].all():
+            return float(rows[i])
+    return None

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from vitrude.detect.axis import AxisSettings, TrunkAxis, band_votes, fit_axis
+from vitrude.detect.axis import AxisSettings, TrunkAxis, band_votes, base_row, fit_axis
 from vitrude.detect.descriptors import CodeMaps, DescriptorSettings, code_maps, patch_descriptors, window_descriptors
 from vitrude.detect.keypoints import KeypointSettings, lattice_keypoints
 from vitrude.detect.svm import SvmModel, SvmSettings, train_svm
@@ -56,6 +56,7 @@ class GroupingSettings:
     extra_min_edge: float = 55.0  # ... with side edges at least this strong in every band
     extra_search_px: int = 25  # ... searched this far either side of the group's lattice column
     extra_max_rise_px: float = 40.0  # ... whose lowest band is at most this far above the first axis's
+    base_agree_px: float = 30.0  # the edges' base row is kept when within this of the windows' estimate
 
 
 @dataclass(frozen=True)
@@ -389,11 +390,24 @@ def group_trunk_windows(
             if not grouping.require_axis:
                 out.append(TrunkDetection(stamp_ns, u, v_base, score))
             continue
-        # the column at the lowest band of the axis (the base row estimate is +- 17 px:
-        # extrapolating to it costs 4 points of precision)
+        # the column at the lowest band of the axis (extrapolating to the base row costs 4
+        # points of precision); the base where the trunk's edges end, when the windows agree
         for a in [axis, *_extra_axes(edges, axis, float(np.mean(centres_u[g])), top, bottom, grouping)]:
-            out.append(TrunkDetection(stamp_ns, a.u_px, v_base, score, "trunk", a.v_px, a.width_px))
+            base = _edge_base_row(edges, a, v_base, grouping.base_agree_px)
+            u_base = None if base is None else a.u_at(base)
+            out.append(TrunkDetection(stamp_ns, a.u_px, base, score, "trunk", a.v_px, a.width_px, u_base))
     return _suppress_duplicates(out, grouping.merge_px)
+
+
+def _edge_base_row(edges: AxisImages, axis: TrunkAxis, window_base: float | None, agree_px: float) -> float | None:
+    """The base row where the trunk's side edges end (``vitrude.detect.axis.base_row``), kept
+    only when the windows saw floor below the trunk and put its base within ``agree_px`` (the
+    window estimate is +- 17 px; the edges' end is +- 3 px when it agrees, but stops early on
+    trunks whose lower part fades into the soil)."""
+    if window_base is None:
+        return None
+    base = base_row(edges.gx, axis)
+    return base if base is not None and abs(base - window_base) <= agree_px else None
 
 
 def _column_groups(centres_u: NDArray[np.float64], gap_px: float) -> list[list[int]]:

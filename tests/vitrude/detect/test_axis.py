@@ -99,3 +99,24 @@ def test_bands_of_different_widths_are_not_one_trunk():
     axis = fit_axis(votes)
     assert axis is not None and axis.support == 2 and axis.width_px == 4.0
     assert fit_axis(votes, AxisSettings(width_tolerance=0.0, max_gap_bands=99)).support == 4
+
+
+@pytest.mark.parametrize("base, slope", [(180, 0.0), (150, 0.1)])
+def test_the_base_row_is_where_the_trunk_edges_end(base, slope):
+    from vitrude.detect.axis import base_row
+
+    img = _scene([(80.0, slope, 12, 60)], h=240)
+    img[base:] = _scene([], h=240, seed=5)[base:]  # below the base: background only
+    gx = _horizontal_gradient(img)
+    axis = fit_axis(band_votes(gx, 80.0, 20, base, 20))
+    assert axis is not None and axis.v_px < base
+    assert abs(base_row(gx, axis) - base) <= 2.0
+
+
+def test_a_trunk_that_runs_out_of_the_image_has_no_base():
+    from vitrude.detect.axis import base_row
+
+    img = _scene([(80.0, 0.0, 12, 60)], h=240)
+    gx = _horizontal_gradient(img)
+    axis = fit_axis(band_votes(gx, 80.0, 20, 240, 20))
+    assert axis is not None and base_row(gx, axis) is None
