@@ -86,3 +86,11 @@ def _classify(hsv, lut, grey_s: int, dark_v: int, bright_v: int):
             level = (1 if v >= dark_v else 0) + (1 if v >= bright_v else 0)
             out[r, c] = lut[hsv[r, c, 0], 1 if s >= grey_s else 0, level]
     return out
+
+
+def excess_green(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """(H, W) excess green 2g - r - b of the chromaticities (r + g + b = 1): about 0 on bark,
+    soil and sky, 0.1 - 0.4 on leaves (Woebbecke et al. 1995)."""
+    c = rgb.astype(np.float32)
+    total = c.sum(axis=2) + 1e-3
+    return (2 * c[..., 1] - c[..., 0] - c[..., 2]) / total

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vitrude.detect.axis import AxisSettings, TrunkAxis, band_votes, base_row, fit_axis
+from vitrude.detect.colour import excess_green
 from vitrude.detect.descriptors import CodeMaps, DescriptorSettings, code_maps, patch_descriptors, window_descriptors
 from vitrude.detect.keypoints import KeypointSettings, lattice_keypoints
 from vitrude.detect.svm import SvmModel, SvmSettings, train_svm
@@ -486,14 +487,6 @@ def axis_images(rgb: NDArray[np.uint8], grouping: GroupingSettings) -> AxisImage
     """The frame's ``AxisImages`` for the grouping's blur and foliage test."""
     foliage = excess_green(rgb) if grouping.axis.max_foliage < 1.0 else None
     return AxisImages(_horizontal_gradient(rgb, grouping.edge_blur_px), foliage)
-
-
-def excess_green(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
-    """(H, W) excess green 2g - r - b of the chromaticities (r + g + b = 1): about 0 on bark,
-    soil and sky, 0.1 - 0.4 on leaves (Woebbecke et al. 1995)."""
-    c = rgb.astype(np.float32)
-    total = c.sum(axis=2) + 1e-3
-    return (2 * c[..., 1] - c[..., 0] - c[..., 2]) / total
 
 
 def _horizontal_gradient(rgb: NDArray[np.uint8], blur_px: float = 0.0) -> NDArray[np.float32]:

@@ -68,7 +68,7 @@ def _green_scene(h=240, w=160):
 
 
 def test_a_pair_whose_inside_is_leaves_does_not_vote():
-    from vitrude.detect.detector import excess_green
+    from vitrude.detect.colour import excess_green
 
     img = _green_scene()
     gx, leaves = _horizontal_gradient(img), excess_green(img)
