@@ -59,6 +59,40 @@ def between_factor(i: int, j: int, increment_xyyaw, covariance) -> gtsam.Between
     )
 
 
+ODOMETRY_SCALE_KEY = gtsam.symbol("s", 0)  # one variable: how long the odometry's metre is
+
+
+def scaled_between_factor(i: int, j: int, increment_xyyaw, covariance) -> gtsam.CustomFactor:
+    """Like ``between_factor``, but the increment's translation is multiplied by the odometry
+    scale variable ``ODOMETRY_SCALE_KEY`` (a (1,) vector): error = Logmap(measured(s)^-1 *
+    Xi^-1 * Xj). Wheels with a systematic scale error then cost nothing for it, and ranges (or
+    anything metric) decide the scale. Jacobians by central differences (a batch polish only)."""
+    dx, dy, dyaw = (float(v) for v in increment_xyyaw)
+
+    def error(value_i: gtsam.Pose2, value_j: gtsam.Pose2, scale: float) -> NDArray[np.float64]:
+        return gtsam.Pose2.Logmap(gtsam.Pose2(scale * dx, scale * dy, dyaw).between(value_i.between(value_j)))
+
+    def evaluate(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> NDArray[np.float64]:
+        ki, kj, ks = this.keys()
+        xi, xj, s = values.atPose2(ki), values.atPose2(kj), float(values.atVector(ks)[0])
+        e = error(xi, xj, s)
+        if jacobians is not None:
+            h = 1e-6
+            ji, jj = np.zeros((3, 3)), np.zeros((3, 3))
+            for c in range(3):
+                d = np.zeros(3)
+                d[c] = h
+                ji[:, c] = (error(xi.retract(d), xj, s) - error(xi.retract(-d), xj, s)) / (2 * h)
+                jj[:, c] = (error(xi, xj.retract(d), s) - error(xi, xj.retract(-d), s)) / (2 * h)
+            js = ((error(xi, xj, s + h) - error(xi, xj, s - h)) / (2 * h)).reshape(3, 1)
+            jacobians[0], jacobians[1], jacobians[2] = ji, jj, js
+        return e
+
+    return gtsam.CustomFactor(
+        gaussian_from_covariance(covariance), [pose_key(i), pose_key(j), ODOMETRY_SCALE_KEY], evaluate
+    )
+
+
 def prior_factor(i: int, pose_xyyaw, sigmas) -> gtsam.PriorFactorPose2:
     return gtsam.PriorFactorPose2(pose_key(i), pose2(pose_xyyaw), gaussian(sigmas))
 

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from slam.errors import SlamError
 from slam.graph import (
+    ODOMETRY_SCALE_KEY,
     RobustKernel,
     between_factor,
     gaussian,
@@ -31,6 +32,7 @@ from slam.graph import (
     pose2,
     pose_key,
     prior_factor,
+    scaled_between_factor,
 )
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 
@@ -45,6 +47,9 @@ class SlamSettings:
     min_parallax_deg: float = 5.0
     relinearize_threshold: float = 0.1  # GTSAM's default
     polish_max_iterations: int = 100
+    # > 0: the final polish also estimates one odometry scale factor, with a prior of this sigma
+    # about 1 (wheels wear, tyres deflate: their scale error is systematic; ranges fix it)
+    odometry_scale_prior_sigma: float = 0.0
 
 
 @dataclass
@@ -58,6 +63,7 @@ class SlamDiagnostics:
     half_chi2_incremental: float = float("nan")
     half_chi2_final: float = float("nan")
     polish_time_s: float = 0.0
+    odometry_scale: float = 1.0  # estimated by the polish when asked for
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,7 @@ class LandmarkSlam:
         params.setRelinearizeThreshold(settings.relinearize_threshold)
         self.isam = gtsam.ISAM2(params)
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the final polish
+        self._odometry_factors: list[tuple] = []  # (index in graph, i, j, increment, covariance)
         self._new = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._last_pose_id: int | None = None
@@ -143,6 +150,7 @@ class LandmarkSlam:
             raise SlamError("add_first_pose before odometry")
         if pose_id in self._pose_set:
             raise SlamError(f"pose {pose_id} was already added")
+        self._odometry_factors.append((self.graph.size(), self._last_pose_id, pose_id, increment_xyyaw, covariance))
         self._add(between_factor(self._last_pose_id, pose_id, increment_xyyaw, covariance))
         predicted = self._last_pose.compose(pose2(increment_xyyaw))
         self._new_values.insert(pose_key(pose_id), predicted)
@@ -269,25 +277,48 @@ class LandmarkSlam:
         values = self.isam.calculateEstimate()
         d = self.diagnostics
         d.half_chi2_incremental = float(self.graph.error(values))
+        graph = self.graph
         if polish:
             t0 = time.perf_counter()
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(self.settings.polish_max_iterations)
-            values = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params).optimize()
+            values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            if self.settings.odometry_scale_prior_sigma > 0 and self._odometry_factors:
+                graph, values = self._scaled_odometry_graph(values)
+                values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                d.odometry_scale = float(values.atVector(ODOMETRY_SCALE_KEY)[0])
             d.polish_time_s = time.perf_counter() - t0
-        d.half_chi2_final = float(self.graph.error(values))
+        d.half_chi2_final = float(graph.error(values))
         d.n_poses = len(self._pose_ids)
         d.n_pending_bearing_only = len(self._pending)
         pose_ids = np.array(self._pose_ids, np.int64)
         poses = np.array([self._pose_array(values.atPose2(pose_key(i))) for i in pose_ids])
         lm_ids = np.array(sorted(self._landmarks), np.int64)
         lms = np.array([values.atPoint2(landmark_key(j)) for j in lm_ids]).reshape(-1, 2)
-        covs = self._landmark_covariances(values, lm_ids)
+        covs = self._landmark_covariances(graph, values, lm_ids)
         return SlamEstimate(pose_ids, poses, lm_ids, lms, covs, d)
 
-    def _landmark_covariances(self, values: gtsam.Values, ids: NDArray[np.int64]) -> NDArray[np.float64]:
+    def _scaled_odometry_graph(self, values: gtsam.Values) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Every factor, the odometry ones replaced by ``scaled_between_factor``, plus the
+        scale's prior; the values with the scale (starting at 1)."""
+        graph = gtsam.NonlinearFactorGraph()
+        odometry = {index for index, *_ in self._odometry_factors}
+        for index in range(self.graph.size()):
+            if index not in odometry:
+                graph.add(self.graph.at(index))
+        for _index, i, j, increment, covariance in self._odometry_factors:
+            graph.add(scaled_between_factor(i, j, increment, covariance))
+        sigma = self.settings.odometry_scale_prior_sigma
+        graph.add(gtsam.PriorFactorVector(ODOMETRY_SCALE_KEY, np.array([1.0]), gaussian([sigma])))
+        values = gtsam.Values(values)
+        values.insert(ODOMETRY_SCALE_KEY, np.array([1.0]))
+        return graph, values
+
+    def _landmark_covariances(
+        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ids: NDArray[np.int64]
+    ) -> NDArray[np.float64]:
         try:
-            marginals = gtsam.Marginals(self.graph, values)
+            marginals = gtsam.Marginals(graph, values)
             return np.array([marginals.marginalCovariance(landmark_key(int(j))) for j in ids]).reshape(-1, 2, 2)
         except RuntimeError:
             return np.full((len(ids), 2, 2), np.nan)

@@ -51,6 +51,12 @@ class KernelOpt(StrEnum):
     poly = "poly"
 
 
+class RobustKernelOpt(StrEnum):
+    none = "none"
+    huber = "huber"
+    cauchy = "cauchy"
+
+
 class ImportFormatOpt(StrEnum):
     folders = "folders"
     yolo = "yolo"
@@ -382,13 +388,17 @@ def detect(
         int, typer.Option(min=0, help="Write every n-th annotated frame of a bag (0: none).")
     ] = 25,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the detections.")] = None,
+    ground_slope_deg: Annotated[
+        float, typer.Option(min=0.0, max=30.0, help="Local ground slope the ranges' sigmas allow for (0: flat).")
+    ] = 3.0,
 ) -> None:
     """Detect trunks: detections.csv (one row per trunk instance) and annotated images (Fig. 7)."""
     from vitrude.pipeline import detect_to_folder
 
     n_images, n_detections, scores = detect_to_folder(
-        source, model, out, image_topic, annotate_every, progress=_progress, truth_dir=truth
-    )
+        source, model, out, image_topic, annotate_every, progress=_progress, truth_dir=truth,
+        ground_slope_deg=ground_slope_deg,
+    )  # fmt: skip
     _echo(f"detections: {out / 'detections.csv'}  ({n_detections} trunks in {n_images} images)")
     if scores is not None:
         _echo(
@@ -414,6 +424,15 @@ def localize(
         float, typer.Option(min=1.0, help="Inflate the odometry's covariance by this factor.")
     ] = 1.0,
     max_range_m: Annotated[float, typer.Option(min=1.0, help="Trunks farther than this are not mapped.")] = 8.0,
+    estimate_scale: Annotated[
+        bool | None,
+        typer.Option(
+            "--estimate-scale/--no-estimate-scale", help="Estimate the odometry's scale (default: with ranges)."
+        ),
+    ] = None,
+    robust_kernel: Annotated[
+        RobustKernelOpt, typer.Option(help="Robust kernel of the observations.")
+    ] = RobustKernelOpt.huber,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
 ) -> None:
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
@@ -425,7 +444,19 @@ def localize(
     if detections is None:
         detect_to_folder(bag, model, out, annotate_every=0, progress=_progress)
         detections = out / "detections.csv"
-    summary = localize_to_folder(bag, out, detections, truth, ranges_within_m or None, odometry_scale, max_range_m)
+    summary = localize_to_folder(
+        bag,
+        out,
+        detections,
+        truth,
+        ranges_within_m or None,
+        odometry_scale,
+        max_range_m,
+        estimate_scale,
+        robust_kernel.value,
+    )
+    if summary["odometry_scale"] is not None:
+        _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
     _echo(
         f"localized: {out / 'trajectory.tum'}  ({summary['keyframes']} keyframes, {summary['trunks']} trunks, "
         f"{summary['bearings_associated']}/{summary['bearings']} bearings associated)"

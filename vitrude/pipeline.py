@@ -75,13 +75,22 @@ def _iter_source(source: Path, image_topic: str | None) -> Iterator[tuple[str, i
         yield path.name, 0, cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def _bearing_columns(detection, camera) -> list[str]:
-    """bearing_rad, sigma_rad, range_m, range_sigma_m of a detection ('' when unknown)."""
+def _bearing_columns(detection, camera, ground_slope_deg: float = 3.0) -> list[str]:
+    """bearing_rad, sigma_rad, range_m, range_sigma_m of a detection ('' when unknown); the
+    range sigma allows for a local ground slope of ``ground_slope_deg``."""
     if camera is None:
         return ["", "", "", ""]
+    import math
+
     from vitrude.camera import bearing_observation
 
-    obs = bearing_observation(detection, camera, sigma_u_px=BEARING_SIGMA_PX, sigma_v_px=BASE_ROW_SIGMA_PX)
+    obs = bearing_observation(
+        detection,
+        camera,
+        sigma_u_px=BEARING_SIGMA_PX,
+        sigma_v_px=BASE_ROW_SIGMA_PX,
+        ground_slope_rad=math.radians(ground_slope_deg),
+    )
     rng = ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
     return [f"{obs.bearing_rad:.5f}", f"{obs.sigma_rad:.5f}", *rng]
 
@@ -94,9 +103,11 @@ def detect_to_folder(
     annotate_every: int = 25,
     progress: Callable[..., Any] | None = None,
     truth_dir: Path | None = None,
+    ground_slope_deg: float = 3.0,
 ):
     """Run the detector; returns (images, trunk instances, InstanceScores or None). With
-    ``truth_dir`` (a simulated run's truth/), detections are scored against visible.csv."""
+    ``truth_dir`` (a simulated run's truth/), detections are scored against visible.csv. The
+    ranges' sigmas allow for a local ground slope of ``ground_slope_deg`` (0: flat terraces)."""
     from vitrude.detect.detector import TrunkDetector
     from vitrude.evaluate import InstanceScores, required_trunks, seen_trunks, truth_axis_columns
     from vitrude.plot import annotate_windows, save_image
@@ -161,7 +172,7 @@ def detect_to_folder(
                             f"{d.u_px:.1f}",
                             "" if d.v_base_px is None else f"{d.v_base_px:.1f}",
                             f"{d.score:.4f}",
-                            *_bearing_columns(d, camera),
+                            *_bearing_columns(d, camera, ground_slope_deg),
                             "" if d.v_px is None else f"{d.v_px:.1f}",
                             "" if d.width_px is None else f"{d.width_px:.1f}",
                             "" if d.u_base_px is None else f"{d.u_base_px:.1f}",
@@ -235,7 +246,12 @@ def read_detection_bearings(path: Path, ranges_within_m: float | None = None) ->
     return observations, np.array(rows, np.int64), n_rows
 
 
-def localize_settings(odometry_covariance_scale: float = 1.0, max_range_m: float = 8.0):
+def localize_settings(
+    odometry_covariance_scale: float = 1.0,
+    max_range_m: float = 8.0,
+    odometry_scale_prior_sigma: float = 0.05,
+    robust_kernel: str = "huber",
+):
     """The back end's settings for a vineyard run: Huber kernel, weak landmark priors, 5 deg of
     parallax before a bearing-only trunk is mapped, trunks beyond ``max_range_m`` not mapped, the
     odometry covariance times ``odometry_covariance_scale``. The defaults are the best of those
@@ -247,7 +263,12 @@ def localize_settings(odometry_covariance_scale: float = 1.0, max_range_m: float
     from slam.smoother import SlamSettings
 
     settings = LocalizeSettings(
-        slam=SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0),
+        slam=SlamSettings(
+            robust_kernel=robust_kernel,  # type: ignore[arg-type]
+            landmark_prior_sigma_m=50.0,
+            min_parallax_deg=5.0,
+            odometry_scale_prior_sigma=odometry_scale_prior_sigma,
+        ),
         association=AssociationSettings(max_range_m=max_range_m, min_parallax_deg=5.0),
     )
     return dataclasses.replace(settings, odometry_covariance_scale=odometry_covariance_scale)
@@ -261,11 +282,15 @@ def localize_to_folder(
     ranges_within_m: float | None = None,
     odometry_covariance_scale: float = 1.0,
     max_range_m: float = 8.0,
+    estimate_scale: bool | None = None,
+    robust_kernel: str = "huber",
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
     writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
     the summary. With ``truth_dir`` (a simulated run's truth/) the summary has the ATE of the
-    estimate and of dead reckoning and the map's scores against the true trunks."""
+    estimate and of dead reckoning and the map's scores against the true trunks.
+    ``estimate_scale`` (None: when ranges are used) lets the final polish estimate one odometry
+    scale factor (prior 1 +- 5 %); without ranges nothing metric constrains it."""
     import json
     import shutil
 
@@ -282,7 +307,10 @@ def localize_to_folder(
         odometry = list(reader.odometry())
     if len(odometry) < 2:
         raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
-    result = localize(odometry, observations, localize_settings(odometry_covariance_scale, max_range_m))
+    if estimate_scale is None:
+        estimate_scale = ranges_within_m is not None
+    settings = localize_settings(odometry_covariance_scale, max_range_m, 0.05 if estimate_scale else 0.0, robust_kernel)
+    result = localize(odometry, observations, settings)
     dead = Trajectory2D(
         np.array([o.stamp_ns for o in odometry], np.int64), np.array([o.pose_odom_base.as_array() for o in odometry])
     )
@@ -296,6 +324,8 @@ def localize_to_folder(
         "ranges_within_m": ranges_within_m,
         "odometry_covariance_scale": odometry_covariance_scale,
         "max_range_m": max_range_m,
+        "robust_kernel": robust_kernel,
+        "odometry_scale": result.diagnostics["odometry_scale"] if estimate_scale else None,
         "keyframes": len(result.keyframes.stamps_ns),
         "trunks": len(result.trunk_map),
         "bearings_associated": int(np.sum(result.trunk_ids >= 0)),

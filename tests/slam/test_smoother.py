@@ -107,3 +107,33 @@ def test_a_waiting_bearing_only_landmark_starts_with_its_first_range():
     est = slam.estimate(polish=True)
     np.testing.assert_allclose(est.landmarks_xy_m[list(est.landmark_ids).index(7)], point, atol=1e-6)
     assert est.diagnostics.n_observation_factors == 3
+
+
+def _scaled_run(scale_prior_sigma, odometry_scale=1.05, n=25):
+    """A robot driving a gentle curve past a row of landmarks, its wheels 5 % long, noise-free
+    ranges and bearings: the scale is in the ranges only."""
+    rng = np.random.default_rng(3)
+    poses = np.array([[0.4 * k, 0.3 * math.sin(0.1 * k), 0.03 * math.cos(0.1 * k)] for k in range(n)])
+    points = {j: np.array([0.8 * j, 1.5 if j % 2 else -1.5]) for j in range(14)}
+    slam = LandmarkSlam(SlamSettings(robust_kernel="none", odometry_scale_prior_sigma=scale_prior_sigma))
+    slam.add_first_pose(0, poses[0])
+    for i, pose in enumerate(poses):
+        if i > 0:
+            inc = _increment(poses[i - 1], pose) * np.array([odometry_scale, odometry_scale, 1.0])
+            slam.add_odometry(i, inc, np.diag([1e-6, 1e-6, 1e-7]))
+        for j, point in points.items():
+            r = float(np.hypot(*(point - pose[:2])))
+            if r < 4.0:
+                slam.add_observation(j, _bearing(pose, point) + rng.normal(0, 1e-4), 1e-3, r, 0.05)
+        slam.update()
+    return poses, slam.estimate(polish=True)
+
+
+def test_the_polish_estimates_a_systematic_odometry_scale_from_ranges():
+    poses, fixed = _scaled_run(0.0)
+    _, scaled = _scaled_run(0.1)
+    assert fixed.diagnostics.odometry_scale == 1.0  # not estimated
+    assert scaled.diagnostics.odometry_scale == pytest.approx(1 / 1.05, abs=2e-3)
+    err_fixed = np.linalg.norm(fixed.poses_xyyaw[:, :2] - poses[:, :2], axis=1).max()
+    err_scaled = np.linalg.norm(scaled.poses_xyyaw[:, :2] - poses[:, :2], axis=1).max()
+    assert err_fixed > 0.2 and err_scaled < 0.02

@@ -153,6 +153,16 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assoc = (loc / "associations.csv").read_text().splitlines()
     assert assoc[0] == "measurement_index,trunk_id" and len(assoc) == len(lines)
     assert (loc / "trajectory.tum").read_text().count("\n") > 10
+    assert summary["odometry_scale"] is None  # bearings only: nothing metric to estimate it from
+    ranged = run(
+        "--quiet", "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out",
+        str(tmp_path / "loc2"), "--ranges-within-m", "8", "--robust-kernel", "cauchy",
+    )  # fmt: skip
+    assert ranged.returncode == 0, ranged.stderr
+    summary2 = json.loads((tmp_path / "loc2" / "summary.json").read_text())
+    assert summary2["robust_kernel"] == "cauchy" and summary2["ranges_within_m"] == 8.0
+    if summary2["with_range"]:
+        assert 0.9 < summary2["odometry_scale"] < 1.1 and "odometry scale" in ranged.stdout
     # both inputs, or neither: one line, nothing written
     both = run(
         "localize", str(outputs.bag), "--detections", "x.csv", "--model", str(model), "--out", str(tmp_path / "no")
