@@ -49,6 +49,10 @@ def main() -> None:
     parser.add_argument(
         "--min-width-px", type=float, default=TruthBearingSettings.min_width_px, help="nearer trunks only"
     )
+    parser.add_argument(
+        "--scale-prior", type=float, default=0.0, help="> 0: estimate the odometry scale (prior sigma); needs ranges"
+    )
+    parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
     args = parser.parse_args()
     bag = next(args.run.glob("*.mcap"))
     truth_dir = args.run / "truth"
@@ -77,7 +81,12 @@ def main() -> None:
     observations, obs_truth = bearings_from_truth(frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs)
 
     settings = LocalizeSettings(
-        slam=SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0),
+        slam=SlamSettings(
+            robust_kernel=args.robust_kernel,
+            landmark_prior_sigma_m=50.0,
+            min_parallax_deg=5.0,
+            odometry_scale_prior_sigma=args.scale_prior,
+        ),
         association=AssociationSettings(max_range_m=args.max_range_m, min_parallax_deg=5.0),
     )
     settings = dataclasses.replace(settings, odometry_covariance_scale=args.odometry_scale)
@@ -114,6 +123,10 @@ def main() -> None:
         "sigma_deg": args.sigma_deg,
         "ranges_within_m": args.ranges_within_m,
         "odometry_covariance_scale": args.odometry_scale,
+        "odometry_scale_prior": args.scale_prior,
+        "robust_kernel": args.robust_kernel,
+        "odometry_scale_estimated": result.diagnostics["odometry_scale"],
+        "known_ids_odometry_scale_estimated": oracle.diagnostics["odometry_scale"],
         "ate_rmse_m": est_ate.rmse_m,
         "ate_max_m": est_ate.max_m,
         "ate_sim2_rmse_m": est_sim.rmse_m,
