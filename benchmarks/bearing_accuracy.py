@@ -22,7 +22,7 @@ import numpy as np
 def main() -> None:
     from slam.io import read_tum
     from vitrude.evaluate import seen_trunks, truth_axis_columns
-    from vitrude.sim.simulate import read_visible_by_stamp
+    from vitrude.sim.simulate import read_truth_trunks, read_visible_by_stamp
     from vitrude.sim.truth_bearings import poses_at
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -32,8 +32,8 @@ def main() -> None:
     det = np.genfromtxt(args.detections, delimiter=",", names=True, dtype=None, encoding="utf-8")
     truth_dir = args.run / "truth"
     visible, empty = read_visible_by_stamp(truth_dir)
-    trunks = np.genfromtxt(truth_dir / "trunks.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
-    trunk_xy = {int(i): (x, y) for i, x, y in zip(trunks["id"], trunks["x_m"], trunks["y_m"], strict=True)}
+    ids, xy = read_truth_trunks(truth_dir)
+    trunk_xy = {int(i): (float(x), float(y)) for i, (x, y) in zip(ids, xy, strict=True)}
     stamps = det["stamp_ns"].astype(np.int64)
     poses = poses_at(read_tum(truth_dir / "trajectory.tum"), stamps)
     b_err, b_norm, r_err, r_norm, r_true = [], [], [], [], []

@@ -15,7 +15,6 @@ DIR/map.png (estimate aligned on the truth).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -23,13 +22,15 @@ import numpy as np
 
 
 def main() -> None:
-    from slam.association import AssociationSettings
     from slam.io import format_trunk_map_csv, read_tum, write_tum
-    from slam.localize import LocalizeSettings, localize
+    from slam.keyframes import dead_reckoning
+    from slam.localize import localize
     from slam.metrics import association_scores, ate, map_scores
-    from slam.smoother import SlamSettings
     from slam.types import Trajectory2D
     from vitrude.bags import BagReader
+    from vitrude.pipeline import localize_settings
+    from vitrude.plot import plot_localization
+    from vitrude.sim.simulate import read_truth_trunks
     from vitrude.sim.truth_bearings import (
         TruthBearingSettings,
         bearings_from_truth,
@@ -59,9 +60,7 @@ def main() -> None:
     with BagReader(bag) as reader:
         odometry = list(reader.odometry())
     truth = read_tum(truth_dir / "trajectory.tum")
-    trunks = np.genfromtxt(truth_dir / "trunks.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
-    trunk_ids = trunks["id"].astype(np.int64)
-    trunk_xy = np.column_stack([trunks["x_m"], trunks["y_m"]])
+    trunk_ids, trunk_xy = read_truth_trunks(truth_dir)
     visible = np.genfromtxt(truth_dir / "visible.csv", delimiter=",", names=True, usecols=(0,))
     frame_stamps = np.unique(np.atleast_1d(visible["stamp_ns"]).astype(np.int64))
     if args.frames is not None:
@@ -80,16 +79,7 @@ def main() -> None:
     true_at_frames = poses_at(truth, frame_stamps)
     observations, obs_truth = bearings_from_truth(frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs)
 
-    settings = LocalizeSettings(
-        slam=SlamSettings(
-            robust_kernel=args.robust_kernel,
-            landmark_prior_sigma_m=50.0,
-            min_parallax_deg=5.0,
-            odometry_scale_prior_sigma=args.scale_prior,
-        ),
-        association=AssociationSettings(max_range_m=args.max_range_m, min_parallax_deg=5.0),
-    )
-    settings = dataclasses.replace(settings, odometry_covariance_scale=args.odometry_scale)
+    settings = localize_settings(args.odometry_scale, args.max_range_m, args.scale_prior, args.robust_kernel)
     result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(true_at_frames[0]))
     oracle = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=obs_truth)
     est_ate = ate(result.trajectory, truth, align=True)
@@ -98,9 +88,7 @@ def main() -> None:
     oracle_sim = ate(oracle.trajectory, truth, align=True, with_scale=True)
     real = obs_truth >= 0
     purity = association_scores(result.trunk_ids[real], obs_truth[real])
-    dead = Trajectory2D(
-        np.array([o.stamp_ns for o in odometry], np.int64), np.array([o.pose_odom_base.as_array() for o in odometry])
-    )
+    dead = dead_reckoning(odometry)
     dead_ate = ate(dead, truth, align=True)
     dead_sim = ate(dead, truth, align=True, with_scale=True)
     # the trunks a map should have: seen from >= 5 keyframes
@@ -153,7 +141,16 @@ def main() -> None:
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     write_tum(args.out / "trajectory.tum", result.trajectory)
     (args.out / "trunks.csv").write_text(format_trunk_map_csv(result.trunk_map))
-    _plot(args.out / "map.png", result, truth, dead, est_sim.alignment, dead_sim.alignment, trunk_xy, required_xy)
+    plot_localization(
+        args.out / "map.png",
+        est_sim.alignment.apply_xy(result.trajectory.poses_xyyaw[:, :2]),
+        est_sim.alignment.apply_xy(result.trunk_map.positions_xy_m),
+        dead_sim.alignment.apply_xy(dead.poses_xyyaw[:, :2]),
+        "bearing-only SLAM on the simulator's truth bearings (Sim(2)-aligned)",
+        truth.poses_xyyaw[:, :2],
+        trunk_xy,
+        required_xy,
+    )
     print(
         f"{bag.name}: {len(frame_stamps)} frames, {len(observations)} bearings ({int(np.sum(~real))} false), "
         f"{len(required)} trunks seen from >= 5 keyframes, odometry covariance x{args.odometry_scale:g}"
@@ -174,35 +171,6 @@ def main() -> None:
         f"{100 * scores.precision:.1f} % | {scores.rmse_m:.3f} | {100 * purity.purity:.1f} % | "
         f"{result.diagnostics['total_s']:.1f} |"
     )
-
-
-def _plot(path, result, truth, dead, align_est, align_dead, trunk_xy, required_xy) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(10, 8))
-    ax.scatter(trunk_xy[:, 0], trunk_xy[:, 1], s=3, c="0.8", label="trunks (truth)")
-    ax.scatter(required_xy[:, 0], required_xy[:, 1], s=6, c="0.4", label="trunks a map should have")
-    est_map = align_est.apply_xy(result.trunk_map.positions_xy_m)
-    ax.scatter(est_map[:, 0], est_map[:, 1], s=10, marker="x", c="tab:red", label="trunk map (estimate)")
-    ax.plot(truth.poses_xyyaw[:, 0], truth.poses_xyyaw[:, 1], c="k", lw=1.0, label="truth")
-    dr = align_dead.apply_xy(dead.poses_xyyaw[:, :2])
-    ax.plot(dr[:, 0], dr[:, 1], c="tab:orange", lw=0.8, label="dead reckoning (aligned)")
-    est = align_est.apply_xy(result.trajectory.poses_xyyaw[:, :2])
-    ax.plot(est[:, 0], est[:, 1], c="tab:blue", lw=0.8, ls="--", label="estimate (aligned)")
-    lo, hi = truth.poses_xyyaw[:, :2].min(axis=0) - 8.0, truth.poses_xyyaw[:, :2].max(axis=0) + 8.0
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title("bearing-only SLAM on the simulator's truth bearings")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 if __name__ == "__main__":

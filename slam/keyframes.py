@@ -35,6 +35,13 @@ class KeyframeSettings:
     min_rotation_deg: float = 5.0
 
 
+def dead_reckoning(odometry: Sequence[Odometry]) -> Trajectory2D:
+    """The odometry stream as a trajectory: every message's odom -> base_link pose."""
+    return Trajectory2D(
+        np.array([o.stamp_ns for o in odometry], np.int64), np.array([o.pose_odom_base.as_array() for o in odometry])
+    )
+
+
 class OdometryTrack:
     """An odometry stream as arrays: (N,) stamps, (N, 3) poses, (N, 3, 3) covariances, with
     interpolation at any stamp inside it."""

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from vitrude.config import require
+
+if TYPE_CHECKING:
+    from vitrude.records import BearingObservation, TrunkDetection
 
 # Columns are the optical axes expressed in base_link: x_opt -> -y_base, y_opt -> -z_base,
 # z_opt -> +x_base.
@@ -184,12 +188,12 @@ NOMINAL_TRUNK_DIAMETER_M = 0.10
 
 
 def bearing_observation(
-    detection,
+    detection: TrunkDetection,
     camera: Camera,
     sigma_u_px: float = 3.0,
     sigma_v_px: float = 6.0,
     ground_slope_rad: float = 0.05,
-):
+) -> BearingObservation:
     """A :class:`BearingObservation` from a :class:`TrunkDetection`.
 
     Bearing (base frame, CCW+): with a range, the direction from the base_link origin to the
@@ -210,17 +214,15 @@ def bearing_observation(
     k = camera.intrinsics
     v_ref = detection.v_base_px if detection.v_base_px is not None else k.cy_px
     # the column was measured at row v_px when known: with a pitched camera the row matters
-    v_column = getattr(detection, "v_px", None)
+    v_column = detection.v_px
     sigma_rad = sigma_u_px / k.fx_px
     # the ground point under a leaning trunk: its axis's column at the base row, when known
-    u_base = getattr(detection, "u_base_px", None)
-    u_ground = detection.u_px if u_base is None else u_base
+    u_ground = detection.u_px if detection.u_base_px is None else detection.u_base_px
     ground = ground_point_from_pixel(u_ground, v_ref, camera) if detection.v_base_px is not None else None
     if ground is None:
         bearing = float(bearing_from_pixel(detection.u_px, v_ref if v_column is None else v_column, camera))
-        width = getattr(detection, "width_px", None)
-        if width:  # from the camera centre to the base_link origin, at the distance the width gives
-            distance = k.fx_px * NOMINAL_TRUNK_DIAMETER_M / width
+        if detection.width_px:  # from the camera centre to base_link, at the distance the width gives
+            distance = k.fx_px * NOMINAL_TRUNK_DIAMETER_M / detection.width_px
             camera_xy = camera.mount.translation_base_m[:2]
             point = camera_xy + distance * np.array([np.cos(bearing), np.sin(bearing)])
             bearing = float(np.arctan2(point[1], point[0]))

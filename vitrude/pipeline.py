@@ -249,20 +249,19 @@ def read_detection_bearings(path: Path, ranges_within_m: float | None = None) ->
 def localize_settings(
     odometry_covariance_scale: float = 1.0,
     max_range_m: float = 8.0,
-    odometry_scale_prior_sigma: float = 0.05,
+    odometry_scale_prior_sigma: float = 0.0,
     robust_kernel: str = "huber",
 ):
-    """The back end's settings for a vineyard run: Huber kernel, weak landmark priors, 5 deg of
-    parallax before a bearing-only trunk is mapped, trunks beyond ``max_range_m`` not mapped, the
-    odometry covariance times ``odometry_covariance_scale``. The defaults are the best of those
-    measured on the default simulated run (docs/benchmarks.md)."""
-    import dataclasses
-
+    """The back end's settings for a vineyard run: ``robust_kernel``, weak landmark priors, 5 deg
+    of parallax before a bearing-only trunk is mapped, trunks beyond ``max_range_m`` not mapped,
+    the odometry covariance times ``odometry_covariance_scale``, the odometry's scale estimated
+    with a prior of ``odometry_scale_prior_sigma`` (0: not estimated). The defaults are the best
+    of those measured on the default simulated run (docs/benchmarks.md)."""
     from slam.association import AssociationSettings
     from slam.localize import LocalizeSettings
     from slam.smoother import SlamSettings
 
-    settings = LocalizeSettings(
+    return LocalizeSettings(
         slam=SlamSettings(
             robust_kernel=robust_kernel,  # type: ignore[arg-type]
             landmark_prior_sigma_m=50.0,
@@ -270,8 +269,8 @@ def localize_settings(
             odometry_scale_prior_sigma=odometry_scale_prior_sigma,
         ),
         association=AssociationSettings(max_range_m=max_range_m, min_parallax_deg=5.0),
+        odometry_covariance_scale=odometry_covariance_scale,
     )
-    return dataclasses.replace(settings, odometry_covariance_scale=odometry_covariance_scale)
 
 
 def localize_to_folder(
@@ -295,8 +294,8 @@ def localize_to_folder(
     import shutil
 
     from slam.io import format_associations_csv, format_trunk_map_csv, format_trunk_map_geojson, format_tum
+    from slam.keyframes import dead_reckoning
     from slam.localize import localize
-    from slam.types import Trajectory2D
     from vitrude.bags import BagReader
 
     bag, out = Path(bag), Path(out)
@@ -311,9 +310,7 @@ def localize_to_folder(
         estimate_scale = ranges_within_m is not None
     settings = localize_settings(odometry_covariance_scale, max_range_m, 0.05 if estimate_scale else 0.0, robust_kernel)
     result = localize(odometry, observations, settings)
-    dead = Trajectory2D(
-        np.array([o.stamp_ns for o in odometry], np.int64), np.array([o.pose_odom_base.as_array() for o in odometry])
-    )
+    dead = dead_reckoning(odometry)
     trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv
     trunk_ids[rows] = result.trunk_ids
     summary: dict[str, Any] = {
@@ -357,19 +354,14 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
     and the map (SE(2)-aligned as the trajectory, 0.3 m radius) against the true trunks within
     6 m of the keyframes' true poses (the ones the run passed)."""
     from slam.io import read_tum
-    from slam.metrics import ate, map_scores
+    from slam.metrics import associate, ate, map_scores
+    from vitrude.sim.simulate import read_truth_trunks
 
     truth_dir = Path(truth_dir)
-    try:
-        truth = read_tum(truth_dir / "trajectory.tum")
-        trunks = np.genfromtxt(truth_dir / "trunks.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
-    except (OSError, ValueError) as err:
-        raise VitrudeError(f"{truth_dir}: not a simulated run's truth/ ({err})") from None
+    _ids, trunk_xy = read_truth_trunks(truth_dir)
+    truth = read_tum(truth_dir / "trajectory.tum")  # a missing or damaged file: one SlamError line
     est, est_sim = ate(result.trajectory, truth, align=True), ate(result.trajectory, truth, align=True, with_scale=True)
     dr, dr_sim = ate(dead, truth, align=True), ate(dead, truth, align=True, with_scale=True)
-    trunk_xy = np.column_stack([trunks["x_m"], trunks["y_m"]])
-    from slam.metrics import associate
-
     _i, j = associate(result.keyframes, truth, max_dt_ns=50_000_000)
     near = np.min(np.linalg.norm(trunk_xy[:, None] - truth.poses_xyyaw[j][None, :, :2], axis=2), axis=1) <= 6.0
     scores = map_scores(result.trunk_map, trunk_xy[near], radius_m=0.3, alignment=est.alignment)
@@ -392,37 +384,25 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
 
 
 def _plot_localization(path: Path, result, dead, truth: dict | None) -> None:
-    """Top view: the trunk map and trajectory (aligned on the truth when given), dead reckoning."""
-    from vitrude.plot import _pyplot, save_figure
+    """``vitrude.plot.plot_localization`` of a result, aligned on the truth when given."""
+    from vitrude.plot import plot_localization
 
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(11, 7))
-    align = truth["alignment"] if truth else None
-    dead_align = truth["dead_alignment"] if truth else None
-    if truth:
-        ax.scatter(truth["trunk_xy"][:, 0], truth["trunk_xy"][:, 1], s=4, c="0.75", label="trunks (truth)")
-        ax.plot(truth["truth"].poses_xyyaw[:, 0], truth["truth"].poses_xyyaw[:, 1], c="k", lw=1.0, label="truth")
-    dr = dead.poses_xyyaw[:, :2] if dead_align is None else dead_align.apply_xy(dead.poses_xyyaw[:, :2])
-    ax.plot(dr[:, 0], dr[:, 1], c="tab:orange", lw=0.8, label="dead reckoning" + (" (aligned)" if truth else ""))
-    est = result.trajectory.poses_xyyaw[:, :2]
-    trunks = result.trunk_map.positions_xy_m
-    if align is not None:
-        est, trunks = align.apply_xy(est), align.apply_xy(trunks) if len(trunks) else trunks
-    ax.plot(est[:, 0], est[:, 1], c="tab:blue", lw=0.9, ls="--", label="estimate" + (" (aligned)" if truth else ""))
-    if len(trunks):
-        ax.scatter(trunks[:, 0], trunks[:, 1], s=12, marker="x", c="tab:red", label="trunk map")
-    route = truth["truth"].poses_xyyaw[:, :2] if truth else est
-    lo, hi = route.min(axis=0) - 8.0, route.max(axis=0) + 8.0  # far-off trunks do not shrink the view
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
-    if truth:
-        s = truth["scores"]
-        ax.set_title(
-            f"ATE {s['ate_rmse_m']:.2f} m (dead reckoning {s['dead_reckoning_ate_rmse_m']:.2f} m), "
-            f"map recall {100 * s['map_recall']:.0f} %"
-        )
-    save_figure(fig, path)
+    est, trunks, dr = result.trajectory.poses_xyyaw[:, :2], result.trunk_map.positions_xy_m, dead.poses_xyyaw[:, :2]
+    if truth is None:
+        plot_localization(path, est, trunks, dr)
+        return
+    s = truth["scores"]
+    title = (
+        f"ATE {s['ate_rmse_m']:.2f} m (dead reckoning {s['dead_reckoning_ate_rmse_m']:.2f} m), "
+        f"map recall {100 * s['map_recall']:.0f} %"
+    )
+    align = truth["alignment"]
+    plot_localization(
+        path,
+        align.apply_xy(est),
+        align.apply_xy(trunks) if len(trunks) else trunks,
+        truth["dead_alignment"].apply_xy(dr),
+        title,
+        truth["truth"].poses_xyyaw[:, :2],
+        truth["trunk_xy"],
+    )

@@ -194,3 +194,43 @@ def plot_scene_top_view(sim: Simulation, path: Path, title: str | None = None) -
     ax.grid(alpha=0.25)
     save_figure(fig, path)
     plt.close(fig)
+
+
+def plot_localization(
+    path: Path,
+    estimate_xy: NDArray[np.float64],
+    trunk_map_xy: NDArray[np.float64],
+    dead_reckoning_xy: NDArray[np.float64],
+    title: str | None = None,
+    truth_xy: NDArray[np.float64] | None = None,
+    true_trunks_xy: NDArray[np.float64] | None = None,
+    required_trunks_xy: NDArray[np.float64] | None = None,
+) -> None:
+    """Top view of a localized run: (N, 2) estimated trajectory, (M, 2) trunk map and (K, 2)
+    dead reckoning (all already aligned on the truth when one is given), with the true
+    trajectory, the true trunks and the ones a map should have when given. The view is the
+    route plus 8 m, so far-off trunks do not shrink it."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(11, 7))
+    aligned = " (aligned)" if truth_xy is not None else ""
+    if true_trunks_xy is not None:
+        ax.scatter(true_trunks_xy[:, 0], true_trunks_xy[:, 1], s=4, c="0.75", label="trunks (truth)")
+    if required_trunks_xy is not None:
+        ax.scatter(required_trunks_xy[:, 0], required_trunks_xy[:, 1], s=6, c="0.4", label="trunks a map should have")
+    if truth_xy is not None:
+        ax.plot(truth_xy[:, 0], truth_xy[:, 1], c="k", lw=1.0, label="truth")
+    ax.plot(dead_reckoning_xy[:, 0], dead_reckoning_xy[:, 1], c="tab:orange", lw=0.8, label="dead reckoning" + aligned)
+    ax.plot(estimate_xy[:, 0], estimate_xy[:, 1], c="tab:blue", lw=0.9, ls="--", label="estimate" + aligned)
+    if len(trunk_map_xy):
+        ax.scatter(trunk_map_xy[:, 0], trunk_map_xy[:, 1], s=12, marker="x", c="tab:red", label="trunk map")
+    route = truth_xy if truth_xy is not None else estimate_xy
+    lo, hi = route.min(axis=0) - 8.0, route.max(axis=0) + 8.0
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    if title:
+        ax.set_title(title)
+    save_figure(fig, path)

@@ -46,7 +46,8 @@ class TrunkAxis:
     v_top_px: float
     width_px: float = 0.0
 
-    def u_at(self, v_px: float) -> float:
+    def u_at(self, v_px: float | NDArray[np.float64]) -> float | NDArray[np.float64]:
+        """The axis's column at row(s) ``v_px`` (a float or an array of rows)."""
         return self.u_px + self.slope * (v_px - self.v_px)
 
 
@@ -110,8 +111,9 @@ def band_votes(
         inner[:, :, 2:] = running[:, :, : n - 2]  # strongest of columns i+2 .. j-2
         allowed &= inner < settings.max_inner_edge * sides
     for axis in exclude:
-        centre = axis.u_px + axis.slope * (rows_v - axis.v_px)
-        allowed &= np.abs(mid[None] - centre[:, None, None]) >= 0.5 * (sep + axis.width_px)[None] - overlap_px
+        allowed &= (
+            np.abs(mid[None] - axis.u_at(rows_v)[:, None, None]) >= 0.5 * (sep + axis.width_px)[None] - overlap_px
+        )
     if foliage is not None:  # a trunk's inside is not leaves
         q = np.concatenate(
             [np.zeros((len(starts), 1)), np.cumsum(_band_means(foliage, starts, ends, c0, c1), axis=1)], 1
@@ -196,7 +198,7 @@ def base_row(
     if v1 - v0 < run_px + 2:
         return None
     rows = np.arange(max(0, int(axis.v_top_px)), v1)
-    centre = axis.u_px + axis.slope * (rows - axis.v_px)
+    centre = axis.u_at(rows)
     strength = np.zeros(len(rows))
     for off in (-1, 0, 1):
         left = np.clip(np.round(centre - half + off).astype(int), 0, w - 1)

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from vitrude.detect.axis import AxisSettings, TrunkAxis, band_votes, base_row, fit_axis
 from vitrude.detect.colour import excess_green
 from vitrude.detect.descriptors import CodeMaps, DescriptorSettings, code_maps, patch_descriptors, window_descriptors
-from vitrude.detect.keypoints import KeypointSettings, lattice_keypoints
+from vitrude.detect.keypoints import KeypointSettings, edge_mask, lattice_keypoints
 from vitrude.detect.svm import SvmModel, SvmSettings, train_svm
 from vitrude.errors import VitrudeError
 from vitrude.records import Frame, TrunkDetection
@@ -84,6 +84,21 @@ def paper_configurations() -> list[DetectorSettings]:
         for name in ("by-colour", "plus-colour")
         for kernel in PAPER_KERNELS
     ]
+
+
+@dataclass(frozen=True)
+class _FrameImages:
+    """One frame as the detector reads it, each image computed once: (H, W, 3) RGB, (H, W) grey
+    and the (H, W) edge mask the keypoints are chosen on."""
+
+    rgb: NDArray[np.uint8]
+    gray: NDArray[np.uint8]
+    edges: NDArray[np.bool_]
+
+    @classmethod
+    def of(cls, rgb: NDArray[np.uint8], keypoints: KeypointSettings) -> _FrameImages:
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        return cls(rgb, gray, edge_mask(gray, keypoints))
 
 
 @dataclass(frozen=True)
@@ -147,20 +162,19 @@ class TrunkDetector:
 
     def classify_windows(self, rgb: NDArray[np.uint8]) -> WindowResult:
         """Every keypoint window of an RGB frame with its class and trunk score."""
-        return self._classify(rgb)[0]
+        return self._classify(_FrameImages.of(rgb, self.settings.keypoints))[0]
 
     def _classify(
-        self, rgb: NDArray[np.uint8], col_offset_px: int = 0, maps: CodeMaps | None = None
+        self, frame: _FrameImages, col_offset_px: int = 0, maps: CodeMaps | None = None
     ) -> tuple[WindowResult, CodeMaps | None]:
         """The classified keypoint windows (of the lattice shifted by ``col_offset_px``) and the
         frame's code maps (None without keypoints; computed unless given)."""
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         kp = self.settings.keypoints
-        corners = lattice_keypoints(gray, kp, col_offset_px)
+        corners = lattice_keypoints(frame.gray, kp, col_offset_px, frame.edges)
         if len(corners) == 0:
             return WindowResult(corners, np.zeros(0, np.int64), np.zeros(0)), maps
         if maps is None:
-            maps = code_maps(rgb, self.settings.descriptor, gray)
+            maps = code_maps(frame.rgb, self.settings.descriptor, frame.gray)
         features = window_descriptors(
             maps, corners, (kp.window_height_px, kp.window_width_px), self.settings.descriptor
         )
@@ -177,7 +191,8 @@ class TrunkDetector:
         self, rgb: NDArray[np.uint8], stamp_ns: int = 0
     ) -> tuple[list[TrunkDetection], WindowResult]:
         """Trunk instances and the classified keypoint windows they came from."""
-        windows, maps = self._classify(rgb)
+        frame = _FrameImages.of(rgb, self.settings.keypoints)
+        windows, maps = self._classify(frame)
         if maps is None:
             return [], windows
         scan = (
@@ -185,13 +200,13 @@ class TrunkDetector:
             if self.settings.grouping.refine_axis
             else None
         )
-        edges = axis_images(rgb, self.settings.grouping) if self.settings.grouping.refine_axis else None
+        edges = axis_images(rgb, self.settings.grouping, frame.gray) if self.settings.grouping.refine_axis else None
         args = (rgb, self.trunk_index, self.settings, stamp_ns, self.classes, scan, edges)
         found = group_trunk_windows(windows, *args)
         if self.settings.grouping.half_lattice:
             # a trunk between two lattice columns fills half of each window and is often missed:
             # the lattice shifted by half a spacing sees it whole
-            shifted, _ = self._classify(rgb, self.settings.keypoints.spacing_px // 2, maps)
+            shifted, _ = self._classify(frame, self.settings.keypoints.spacing_px // 2, maps)
             found = _suppress_duplicates(found + group_trunk_windows(shifted, *args), self.settings.grouping.merge_px)
         return found, windows
 
@@ -483,16 +498,21 @@ class AxisImages:
     foliage: NDArray[np.float32] | None
 
 
-def axis_images(rgb: NDArray[np.uint8], grouping: GroupingSettings) -> AxisImages:
-    """The frame's ``AxisImages`` for the grouping's blur and foliage test."""
+def axis_images(
+    rgb: NDArray[np.uint8], grouping: GroupingSettings, gray: NDArray[np.uint8] | None = None
+) -> AxisImages:
+    """The frame's ``AxisImages`` for the grouping's blur and foliage test (``gray``: the
+    frame's grey image when already computed)."""
     foliage = excess_green(rgb) if grouping.axis.max_foliage < 1.0 else None
-    return AxisImages(_horizontal_gradient(rgb, grouping.edge_blur_px), foliage)
+    return AxisImages(_horizontal_gradient(rgb, grouping.edge_blur_px, gray), foliage)
 
 
-def _horizontal_gradient(rgb: NDArray[np.uint8], blur_px: float = 0.0) -> NDArray[np.float32]:
+def _horizontal_gradient(
+    rgb: NDArray[np.uint8], blur_px: float = 0.0, gray: NDArray[np.uint8] | None = None
+) -> NDArray[np.float32]:
     """(H, W) 3 x 3 Sobel x of the grey image after a Gaussian blur of ``blur_px`` sigma (none
     at 0), float32."""
-    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gray = (cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if gray is None else gray).astype(np.float32)
     if blur_px > 0:
         gray = cv2.GaussianBlur(gray, (0, 0), blur_px)
     return cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)

@@ -46,18 +46,28 @@ def sobel_l1(gray: NDArray[np.uint8]) -> NDArray[np.int16]:
     return cv2.add(cv2.absdiff(gx, 0), cv2.absdiff(gy, 0))
 
 
+def edge_mask(gray: NDArray[np.uint8], settings: KeypointSettings = KeypointSettings()) -> NDArray[np.bool_]:
+    """(H, W) the edge pixels the lattice's keypoints are chosen on."""
+    return sobel_l1(gray) > settings.edge_threshold
+
+
 def lattice_keypoints(
-    gray: NDArray[np.uint8], settings: KeypointSettings = KeypointSettings(), col_offset_px: int = 0
+    gray: NDArray[np.uint8],
+    settings: KeypointSettings = KeypointSettings(),
+    col_offset_px: int = 0,
+    edges: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.int64]:
     """(K, 2) window top-left corners (row, col) of the keypoints of a grey image; the lattice's
-    columns shifted right by ``col_offset_px`` (0: the paper's lattice)."""
+    columns shifted right by ``col_offset_px`` (0: the paper's lattice). ``edges``: the image's
+    ``edge_mask`` when already computed (both lattices of a frame share it)."""
     if gray.ndim != 2:
         raise ValueError(f"lattice_keypoints expects a 2-D grey image, got shape {gray.shape}")
     h, w = gray.shape
     wh, ww, sp = settings.window_height_px, settings.window_width_px, settings.spacing_px
     if h < wh or w < ww:
         return np.zeros((0, 2), np.int64)
-    edges = sobel_l1(gray) > settings.edge_threshold
+    if edges is None:
+        edges = edge_mask(gray, settings)
     # fraction of edge pixels in each lattice cell (centred on the lattice point)
     rows = np.arange(sp // 2, h, sp)
     cols = np.arange(sp // 2 + col_offset_px, w, sp)

@@ -358,6 +358,15 @@ def read_visible_by_stamp(truth_dir: Path) -> tuple[dict[int, NDArray], NDArray]
     return {int(s): g for s, g in zip(stamps, groups, strict=True)}, visible[:0]
 
 
+def read_truth_trunks(truth_dir: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """``truth/trunks.csv``: (N,) trunk ids and (N, 2) their x, y in metres (map frame)."""
+    path = Path(truth_dir) / "trunks.csv"
+    if not path.is_file():
+        raise VitrudeError(f"{path}: no trunk truth (give the truth/ folder of a simulated run)")
+    trunks = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8"))
+    return trunks["id"].astype(np.int64), np.column_stack([trunks["x_m"], trunks["y_m"]]).astype(np.float64)
+
+
 def _write_truth_files(sim: Simulation, truth_dir: Path) -> None:
     pl = sim.world.plants
     lines = ["id,x_m,y_m,kind,z_m,diameter_m,height_m,terrace,row"]
