@@ -20,8 +20,13 @@ Two questions, answered with different evidence:
    counted); none makes it a new trunk: range + bearing at once, bearing only once it
    triangulates (parallax gate and in front of every ray).
 
-Tracks not seen for ``track_timeout_keyframes`` keyframes are dropped and counted. The row
-structure of a vineyard is not used.
+Tracks not seen for ``track_timeout_keyframes`` keyframes are dropped and counted, except a
+short track with a range (``dormant_tracks``): it waits, dormant, for a later pass. When another
+short track times out whose point agrees with exactly one dormant track's (squared Mahalanobis
+distance with iSAM2's joint marginal of their two latest poses, and within
+``dormant_search_m``), their sightings count together and, once ``min_sightings``, are resolved
+as any track (a trunk seen briefly on each of several passes is mapped). The row structure of
+a vineyard is not used.
 """
 
 from __future__ import annotations
@@ -60,6 +65,10 @@ class AssociationSettings:
     single_reobservation: bool = True  # a single detection may re-observe a mapped trunk
     ray_window: int = 10  # bearing-only objects predict from their latest rays
     reobservation_sightings: int = 5  # a track's latest sightings tested against a mapped trunk
+    # a ranged track that times out short of min_sightings waits, dormant, for a later pass
+    # to see its trunk again (its sightings then count together)
+    dormant_tracks: bool = True
+    dormant_search_m: float = 1.0  # dormant tracks farther apart (point to point) are not compared
 
 
 @dataclass(frozen=True)
@@ -84,6 +93,7 @@ class AssociationDiagnostics:
     ambiguous_tracks: int = 0
     dropped_tracks: int = 0  # tracks that never became trunks
     dropped_detections: int = 0
+    dormant_revived: int = 0  # short tracks joined by a later pass's sightings of their trunk
 
 
 @dataclass
@@ -181,6 +191,7 @@ class AssociatingSlam:
         self.diagnostics = AssociationDiagnostics()
         self.associations: dict[int, int | None] = {}
         self._objects: list[_Object] = []
+        self._dormant: list[_Object] = []  # short ranged tracks that timed out
         self._trunks: dict[int, _Object] = {}
         self._keyframe = 0
         self._odo_since_update: list[tuple[gtsam.Pose2, NDArray[np.float64]]] = []
@@ -210,6 +221,10 @@ class AssociatingSlam:
         """Drop the tracks that never became trunks (call before reading ``associations``)."""
         for obj in [o for o in self._objects if o.trunk_id is None]:
             self._drop(obj)
+        for obj in list(self._dormant):
+            self._objects.append(obj)
+            self._drop(obj)
+        self._dormant.clear()
 
     def add_known(self, m: Measurement, trunk_id: int) -> None:
         """A detection of the latest pose whose trunk is known (no association)."""
@@ -366,18 +381,17 @@ class AssociatingSlam:
     def _resolve_track(self, track: _Object, pose: NDArray[np.float64], seen_now: set[int]) -> None:
         """A track with enough sightings: merge it into the one mapped trunk it re-observes,
         reject it when several fit, else make it a new trunk. A bearing-only track waits until
-        it triangulates."""
+        it triangulates. Candidates are the trunks within range of ``pose``."""
         xy = self._track_point(track)
         if xy is None:
             return
         candidates = self._candidates(pose, seen_now)
         d2 = self._reobservation_costs(track, pose, candidates)
-        fits = [(d, t) for d, t in zip(d2, candidates, strict=True) if d < _NO_MATCH]
-        fits.sort()
-        if fits and (len(fits) == 1 or fits[1][0] - fits[0][0] > self.settings.ambiguity_margin):
-            self._merge(track, self._trunks[fits[0][1]])
+        best = self._unique_fit(d2)
+        if best is not None:
+            self._merge(track, self._trunks[candidates[best]])
             self.diagnostics.loop_closures += 1
-        elif fits:
+        elif any(d < _NO_MATCH for d in d2):
             self.diagnostics.ambiguous_tracks += 1
             self._drop(track, count=False)
         else:
@@ -535,6 +549,90 @@ class AssociatingSlam:
         self._objects.remove(track)
 
     def _drop_stale_tracks(self) -> None:
+        """Tracks unseen for ``track_timeout_keyframes``: a short ranged one re-observes a mapped
+        trunk, joins a dormant track of the same trunk or goes dormant itself
+        (``dormant_tracks``); the others are dropped."""
         timeout = self.settings.track_timeout_keyframes
         for obj in [o for o in self._objects if o.trunk_id is None and self._keyframe - o.last_keyframe > timeout]:
-            self._drop(obj)
+            if self.settings.dormant_tracks and any(m.range_m is not None for _p, m in obj.sightings):
+                self._objects.remove(obj)
+                self._put_to_sleep(obj)
+            else:
+                self._drop(obj)
+
+    def _put_to_sleep(self, track: _Object) -> None:
+        """A timed-out ranged track: combined with the one dormant track whose point it meets
+        (resolved as any track once they have ``min_sightings`` together), else dormant."""
+        partner = self._dormant_partner(track)
+        if partner is None:
+            self._dormant.append(track)
+            return
+        self._dormant.remove(partner)
+        partner.sightings = sorted(partner.sightings + track.sightings, key=lambda s: s[0])
+        self.diagnostics.dormant_revived += 1
+        if len(partner.sightings) < self.settings.min_sightings:
+            self._dormant.append(partner)
+            return
+        self._objects.append(partner)
+        before = len(self._trunks)
+        self._resolve_track(partner, self._pose(partner.sightings[-1][0]), set())
+        if len(self._trunks) == before and partner in self._objects:  # merged objects leave
+            self._objects.remove(partner)
+            self._dormant.append(partner)
+
+    def _unique_fit(self, d2: list[float]) -> int | None:
+        """The index of the only finite cost, or of the best one by ``ambiguity_margin``."""
+        order = sorted((d, i) for i, d in enumerate(d2) if d < _NO_MATCH)
+        if order and (len(order) == 1 or order[1][0] - order[0][0] > self.settings.ambiguity_margin):
+            return order[0][1]
+        return None
+
+    def _dormant_partner(self, track: _Object) -> _Object | None:
+        """The one dormant track whose point agrees with ``track``'s (squared Mahalanobis
+        distance within the gate, with iSAM2's joint marginal of the two tracks'
+        latest poses: after a loop both carry the same drift)."""
+        xy = self._track_point(track)
+        if xy is None or not self._dormant:
+            return None
+        close = [
+            d
+            for d in self._dormant
+            if (p := self._track_point(d)) is not None and math.dist(p, xy) < self.settings.dormant_search_m
+        ]
+        if not close:
+            return None
+        gate = gate_chi2(self.settings.gate_probability, 2)
+        d2 = [self._point_distance2(track, other) for other in close]
+        best = self._unique_fit([d if d < gate else _NO_MATCH for d in d2])
+        return None if best is None else close[best]
+
+    def _point_distance2(self, a: _Object, b: _Object) -> float:
+        """Squared Mahalanobis distance between two ranged tracks' mean points."""
+        pa, pb = a.sightings[-1][0], b.sightings[-1][0]
+        if pa == pb:
+            return _NO_MATCH  # seen together: two trunks
+        joint = self.slam.isam.jointMarginalCovariance([pose_key(pa), pose_key(pb)])
+        xa, ha, ra = self._mean_point(a, pa)
+        xb, hb, rb = self._mean_point(b, pb)
+        ka, kb = pose_key(pa), pose_key(pb)
+        cross = ha @ joint.at(ka, kb) @ hb.T
+        s = ha @ joint.at(ka, ka) @ ha.T + hb @ joint.at(kb, kb) @ hb.T - cross - cross.T + ra + rb
+        nu = xa - xb
+        return float(nu @ np.linalg.solve(s, nu))
+
+    def _mean_point(self, track: _Object, pose_id: int):
+        """A ranged track's mean world point (2,), its (2, 3) Jacobian with respect to pose
+        ``pose_id`` (Pose2 tangent; the track's poses moved rigidly with it) and the (2, 2)
+        covariance of the mean from the detections' noise."""
+        points, covs = [], []
+        for p, m in track.sightings:
+            if m.range_m is not None:
+                point, cov = world_point(self._pose(p), m, _noise(m))
+                points.append(point)
+                covs.append(cov)
+        mean = np.mean(points, axis=0)
+        x, y, yaw = self._pose(pose_id)
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx, ly = c * (mean[0] - x) + s * (mean[1] - y), -s * (mean[0] - x) + c * (mean[1] - y)
+        h = np.array([[c, -s], [s, c]]) @ np.array([[1.0, 0.0, -ly], [0.0, 1.0, lx]])
+        return mean, h, np.sum(covs, axis=0) / len(covs) ** 2

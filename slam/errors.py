@@ -19,3 +19,8 @@ class RecordError(SlamError, ValueError):
 
 class TrajectoryFileError(SlamError):
     """A trajectory or map file cannot be read: wrong columns, non-numeric, unsorted stamps."""
+
+
+class OptimizerError(SlamError):
+    """GTSAM could not solve the graph (an indeterminate or diverged system): most often a wrong
+    association or an observation far outside its noise."""

@@ -20,7 +20,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from slam.errors import SlamError
+from slam.errors import OptimizerError, SlamError
 from slam.graph import (
     ODOMETRY_SCALE_KEY,
     RobustKernel,
@@ -76,6 +76,21 @@ class SlamEstimate:
     landmarks_xy_m: NDArray[np.float64]
     landmark_covariances: NDArray[np.float64]
     diagnostics: SlamDiagnostics
+
+
+def _first_line(err: Exception) -> str:
+    """The first non-empty line of an exception's message."""
+    return next((line.strip() for line in str(err).splitlines() if line.strip()), type(err).__name__)
+
+
+def _levenberg_marquardt(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, params: gtsam.LevenbergMarquardtParams
+) -> gtsam.Values:
+    """The batch polish; a failing solve becomes an :class:`OptimizerError`."""
+    try:
+        return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    except RuntimeError as err:
+        raise OptimizerError(f"the final Levenberg-Marquardt polish failed ({_first_line(err)})") from None
 
 
 class LandmarkSlam:
@@ -261,7 +276,13 @@ class LandmarkSlam:
         """Hand the pending factors and values to iSAM2."""
         self._try_triangulate()
         t0 = time.perf_counter()
-        self.isam.update(self._new, self._new_values)
+        try:
+            self.isam.update(self._new, self._new_values)
+        except RuntimeError as err:  # gtsam's IndeterminateLinearSystemException and kin
+            raise OptimizerError(
+                f"iSAM2 failed at pose {self._last_pose_id} ({_first_line(err)}): the graph is "
+                "indeterminate, usually after a wrong association; try stricter association gates"
+            ) from None
         self.diagnostics.update_times_s.append(time.perf_counter() - t0)
         self._new = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
@@ -282,10 +303,10 @@ class LandmarkSlam:
             t0 = time.perf_counter()
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(self.settings.polish_max_iterations)
-            values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            values = _levenberg_marquardt(graph, values, params)
             if self.settings.odometry_scale_prior_sigma > 0 and self._odometry_factors:
                 graph, values = self._scaled_odometry_graph(values)
-                values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                values = _levenberg_marquardt(graph, values, params)
                 d.odometry_scale = float(values.atVector(ODOMETRY_SCALE_KEY)[0])
             d.polish_time_s = time.perf_counter() - t0
         d.half_chi2_final = float(graph.error(values))

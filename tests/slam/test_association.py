@@ -170,3 +170,51 @@ def test_without_continuity_gates_rows_one_metre_apart_are_confused():
     front.finish()
     est = np.array([-1 if front.associations.get(k) is None else front.associations[k] for k in range(len(truth_ids))])
     assert association_scores(est, np.array(truth_ids)).purity < 0.9
+
+
+def _two_passes(first_xy, second_xy, dormant: bool):
+    """Out along y = 0 and back along y = 0.5 (0.5 m steps); a trunk seen twice with a range
+    on each pass (``first_xy`` on the way out, ``second_xy`` on the way back), never three
+    times in a row: (AssociatingSlam, detection indices of the first and second pass)."""
+    settings = AssociationSettings(
+        min_sightings=3, track_timeout_keyframes=5, active_keyframes=3, dormant_tracks=dormant
+    )
+    front = AssociatingSlam(LandmarkSlam(SlamSettings(robust_kernel="huber")), settings)
+    poses = [(0.5 * i, 0.0, 0.0) for i in range(30)] + [(0.5 * (59 - i), 0.5, math.pi) for i in range(30, 60)]
+    front.add_first_pose(0, poses[0])
+    rng = np.random.default_rng(3)
+    index = 0
+    passes: list[list[int]] = [[], []]
+    for i, (x, y, yaw) in enumerate(poses):
+        if i:
+            a = gtsam.Pose2(*poses[i - 1]).between(gtsam.Pose2(x, y, yaw))
+            inc = np.array([a.x(), a.y(), a.theta()]) + rng.normal(0, [0.005, 0.005, 0.001])
+            front.add_odometry(i, inc, np.diag([0.01, 0.01, 0.002]) ** 2)
+        target = first_xy if i in (14, 15) else second_xy if i in (44, 45) else None
+        ms = []
+        if target is not None:
+            dx, dy = target[0] - x, target[1] - y
+            b = math.atan2(dy, dx) - yaw
+            ms.append(Measurement(index, math.atan2(math.sin(b), math.cos(b)), 0.01, math.hypot(dx, dy), 0.05))
+            passes[i > 30].append(index)
+            index += 1
+        front.observe(ms)
+        front.update()
+    front.finish()
+    return front, passes
+
+
+def test_a_trunk_seen_twice_on_each_of_two_passes_is_mapped_from_its_dormant_track():
+    front, passes = _two_passes((10.0, 3.0), (10.0, 3.0), dormant=True)
+    ids = {front.associations[k] for p in passes for k in p}
+    assert len(ids) == 1 and None not in ids, front.associations
+    assert front.diagnostics.dormant_revived == 1
+    est = front.estimate()
+    assert np.hypot(*(est.landmarks_xy_m[0] - (10.0, 3.0))) < 0.1
+    # without dormant tracks each pass is too short: nothing is mapped
+    front, passes = _two_passes((10.0, 3.0), (10.0, 3.0), dormant=False)
+    assert all(front.associations[k] is None for p in passes for k in p)
+    # two trunks 0.6 m apart (within dormant_search_m: the gate decides), one per pass
+    front, passes = _two_passes((10.0, 3.0), (10.0, 3.6), dormant=True)
+    assert all(front.associations[k] is None for p in passes for k in p)
+    assert front.diagnostics.dormant_revived == 0

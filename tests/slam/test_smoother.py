@@ -137,3 +137,17 @@ def test_the_polish_estimates_a_systematic_odometry_scale_from_ranges():
     err_fixed = np.linalg.norm(fixed.poses_xyyaw[:, :2] - poses[:, :2], axis=1).max()
     err_scaled = np.linalg.norm(scaled.poses_xyyaw[:, :2] - poses[:, :2], axis=1).max()
     assert err_fixed > 0.2 and err_scaled < 0.02
+
+
+def test_an_indeterminate_graph_is_one_optimizer_error_not_a_gtsam_traceback():
+    """A landmark held by one bearing and no prior cannot be solved: iSAM2 raises, the caller
+    gets OptimizerError (a SlamError: one line in the CLI) naming the pose."""
+    from slam.errors import OptimizerError
+
+    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
+    slam.add_first_pose(0)
+    slam.add_odometry(1, (1.0, 0.0, 0.0), np.diag([1e-4, 1e-4, 1e-6]))
+    slam.add_landmark(7, np.array([3.0, 2.0]), [(1, 0.5, 0.01, None, None)])
+    with pytest.raises(OptimizerError, match="iSAM2 failed at pose 1") as err:
+        slam.update()
+    assert isinstance(err.value, SlamError)
