@@ -42,20 +42,33 @@ from slam.io import atomic_write_text, format_associations_csv, format_trunk_map
 from slam.metrics import association_scores, ate
 from slam.smoother import SlamSettings
 from slam.types import Trajectory2D, TrunkMap
-from slam.victoria_park import association_ids, load_victoria_park, run_associating_slam, run_landmark_slam
+from slam.victoria_park import (
+    association_ids,
+    file_slam_settings,
+    load_victoria_park,
+    run_associating_slam,
+    run_landmark_slam,
+)
 
 KNOWN_OPTIMUM = 2339.22
 
 
 def run_ours(vp) -> tuple[object, float]:
     t0 = time.perf_counter()
-    slam = run_landmark_slam(vp, SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
+    slam = run_landmark_slam(vp, file_slam_settings())  # Gauss-Newton steps, as the bare loop
     return slam.estimate(polish=True), time.perf_counter() - t0
 
 
 def run_bearing_only(vp, sigma_rad: float = 0.05) -> tuple[object, float]:
     t0 = time.perf_counter()
-    settings = SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_sightings=3, min_parallax_deg=5.0)
+    # Gauss-Newton steps: dogleg gave 0.775 m instead of 0.764 m in 4x the time (235 s)
+    settings = SlamSettings(
+        robust_kernel="huber",
+        landmark_prior_sigma_m=50.0,
+        min_sightings=3,
+        min_parallax_deg=5.0,
+        isam2_optimizer="gauss-newton",
+    )
     slam = run_landmark_slam(vp, settings, with_range=False, bearing_sigma_rad=sigma_rad)
     return slam.estimate(polish=True), time.perf_counter() - t0
 
@@ -67,7 +80,7 @@ def run_own_association(vp) -> tuple[object, object, float, float]:
     front_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     ids = association_ids(front.associations, len(vp.obs_tree))
-    slam = run_landmark_slam(vp, SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None), tree_ids=ids)
+    slam = run_landmark_slam(vp, file_slam_settings(), tree_ids=ids)
     return front, slam.estimate(polish=True), front_s, time.perf_counter() - t1
 
 

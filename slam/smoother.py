@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import gtsam
 import numpy as np
@@ -46,6 +47,10 @@ class SlamSettings:
     min_sightings: int = 3
     min_parallax_deg: float = 5.0
     relinearize_threshold: float = 0.1  # GTSAM's default
+    # iSAM2's step: Powell's dogleg (a trust region) or GTSAM's default Gauss-Newton. Gauss-
+    # Newton steps from freshly triangulated bearing-only trunks can overshoot, and the run
+    # then ends in a different local minimum for a 1e-4 change of the inputs (docs/benchmarks.md)
+    isam2_optimizer: Literal["dogleg", "gauss-newton"] = "dogleg"
     polish_max_iterations: int = 100
     # > 0: the final polish also estimates one odometry scale factor, with a prior of this sigma
     # about 1 (wheels wear, tyres deflate: their scale error is systematic; ranges fix it)
@@ -100,6 +105,8 @@ class LandmarkSlam:
         self.settings = settings
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(settings.relinearize_threshold)
+        if settings.isam2_optimizer == "dogleg":
+            params.setOptimizationParams(gtsam.ISAM2DoglegParams())
         self.isam = gtsam.ISAM2(params)
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the final polish
         self._odometry_factors: list[tuple] = []  # (index in graph, i, j, increment, covariance)

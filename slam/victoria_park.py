@@ -70,6 +70,15 @@ class VictoriaPark:
         return ids, poses
 
 
+def file_slam_settings():
+    """SlamSettings for the file's range + bearing graphs: its own noise models, no robust
+    kernel, no landmark prior, and iSAM2's Gauss-Newton steps (GTSAM's default: the graph is
+    well conditioned, and dogleg costs 10x here, measured in docs/benchmarks.md)."""
+    from slam.smoother import SlamSettings
+
+    return SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None, isam2_optimizer="gauss-newton")
+
+
 def run_landmark_slam(
     vp: VictoriaPark,
     settings,
@@ -127,10 +136,10 @@ def run_associating_slam(
     AssociationSettings). Returns it (``finish`` already called): ``associations`` maps every
     sighting index to our trunk id or None."""
     from slam.association import AssociatingSlam, AssociationSettings, Measurement
-    from slam.smoother import LandmarkSlam, SlamSettings
+    from slam.smoother import LandmarkSlam
 
     front = AssociatingSlam(
-        LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None)),
+        LandmarkSlam(file_slam_settings()),
         AssociationSettings(
             local_bearing_sigma_rad=noise.sensor_bearing_sigma_rad,
             local_range_sigma_m=noise.sensor_range_sigma_m,

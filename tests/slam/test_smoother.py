@@ -79,10 +79,10 @@ def test_victoria_park_first_500_poses_reach_the_batch_optimum():
     batch LM started from the iSAM2 solution's own optimum (0.5 chi2 does not move)."""
     import gtsam
 
-    from slam.victoria_park import load_victoria_park, run_landmark_slam
+    from slam.victoria_park import file_slam_settings, load_victoria_park, run_landmark_slam
 
     vp = load_victoria_park()
-    slam = run_landmark_slam(vp, SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None), last_pose=500)
+    slam = run_landmark_slam(vp, file_slam_settings(), last_pose=500)
     est = slam.estimate(polish=True)
     d = est.diagnostics
     assert d.half_chi2_final <= d.half_chi2_incremental + 1e-9

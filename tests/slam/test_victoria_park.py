@@ -60,8 +60,7 @@ def test_own_associations_on_the_first_3000_poses(vp):
     pairs; nearest neighbour disagrees with the file for 18-40 % of their sightings even there)
     are counted as one tree in the second purity."""
     from slam.metrics import association_scores
-    from slam.smoother import SlamSettings
-    from slam.victoria_park import association_ids, run_associating_slam, run_landmark_slam
+    from slam.victoria_park import association_ids, file_slam_settings, run_associating_slam, run_landmark_slam
 
     last = 3000
     front = run_associating_slam(vp, last_pose=last)
@@ -78,12 +77,10 @@ def test_own_associations_on_the_first_3000_poses(vp):
     merged = association_scores(ids, np.array([group.get(int(t), int(t)) for t in truth]))
     assert merged.purity >= 0.99, merged
     # the same run, re-solved with the file's noise and our ids, is near the file's solution
-    est = run_landmark_slam(
-        vp, SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None), last_pose=last
-    ).estimate(polish=True)
+    est = run_landmark_slam(vp, file_slam_settings(), last_pose=last).estimate(polish=True)
     ours = run_landmark_slam(
         vp,
-        SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None),
+        file_slam_settings(),
         last_pose=last,
         tree_ids=association_ids(front.associations, len(vp.obs_tree)),
     ).estimate(polish=True)
