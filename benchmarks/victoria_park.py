@@ -12,7 +12,10 @@ marginals, Hungarian assignment, tentative tracks of >= 3 sightings) decides the
 online, with the noise it assumes (slam.victoria_park.FrontEndNoise: sightings 0.07 rad /
 0.3 m, odometry covariance x9); the map and trajectory written are then solved as in (a) with
 the file's noise models and our associations, so that (c) and (a) differ by the associations
-only. Scored against the file's ids (purity, trees recovered) and (a)'s poses.
+only. Then the trunks that are two are split (slam.map_refinement: a trunk whose passes form
+two groups further apart than one tree's passes scatter) and the map re-solved: case (c) is
+that refined map; the online one is printed beside it. Scored against the file's ids (purity,
+trees recovered) and (a)'s poses.
 
     python benchmarks/victoria_park.py --out DIR
 writes DIR/summary.json and, per case, DIR/<case>/trajectory.tum (one row per pose, timestamp =
@@ -39,6 +42,7 @@ from slam.graph import (
     prior_factor,
 )
 from slam.io import atomic_write_text, format_associations_csv, format_trunk_map_csv, write_tum
+from slam.map_refinement import split_merged_trunks
 from slam.metrics import association_scores, ate
 from slam.smoother import SlamSettings
 from slam.types import Trajectory2D, TrunkMap
@@ -48,6 +52,7 @@ from slam.victoria_park import (
     load_victoria_park,
     run_associating_slam,
     run_landmark_slam,
+    sighting_points,
 )
 
 KNOWN_OPTIMUM = 2339.22
@@ -74,7 +79,7 @@ def run_bearing_only(vp, sigma_rad: float = 0.05) -> tuple[object, float]:
 
 
 def run_own_association(vp) -> tuple[object, object, float, float]:
-    """Case (c): (front end, final estimate, front-end seconds, re-solve seconds)."""
+    """Case (c) online: (front end, final estimate, front-end seconds, re-solve seconds)."""
     t0 = time.perf_counter()
     front = run_associating_slam(vp)
     front_s = time.perf_counter() - t0
@@ -82,6 +87,15 @@ def run_own_association(vp) -> tuple[object, object, float, float]:
     ids = association_ids(front.associations, len(vp.obs_tree))
     slam = run_landmark_slam(vp, file_slam_settings(), tree_ids=ids)
     return front, slam.estimate(polish=True), front_s, time.perf_counter() - t1
+
+
+def split_and_resolve(vp, ids, est) -> tuple[object, object, float]:
+    """Case (c) refined: the trunks that are two split (slam.map_refinement, on the sightings'
+    points from ``est``), re-solved: (SplitResult, estimate, seconds)."""
+    t0 = time.perf_counter()
+    split = split_merged_trunks(ids, vp.obs_pose, sighting_points(vp, est.pose_ids, est.poses_xyyaw))
+    slam = run_landmark_slam(vp, file_slam_settings(), tree_ids=split.trunk_ids)
+    return split, slam.estimate(polish=True), time.perf_counter() - t0
 
 
 def near_duplicate_trees(est_a, radius_m: float = 1.05) -> dict[int, int]:
@@ -191,32 +205,45 @@ def main() -> None:
         "n_never_triangulated": est_b.diagnostics.n_pending_bearing_only,
         "half_chi2_final": est_b.diagnostics.half_chi2_final,
     }
-    front, est_c, front_s, resolve_s = run_own_association(vp)
-    ids_c = association_ids(front.associations, len(vp.obs_tree))
-    scores = association_scores(ids_c, vp.obs_tree)
+    front, est_online, front_s, resolve_s = run_own_association(vp)
+    ids_online = association_ids(front.associations, len(vp.obs_tree))
+    split, est_c, split_s = split_and_resolve(vp, ids_online, est_online)
+    ids_c = split.trunk_ids
     groups = near_duplicate_trees(est)
     merged_truth = [groups.get(int(t), int(t)) for t in vp.obs_tree]
-    scores_merged = association_scores(ids_c, merged_truth)
-    rms_c = ate(Trajectory2D(est_c.pose_ids * 1_000_000_000, est_c.poses_xyyaw), traj_a, align=False)
     fd = front.diagnostics
-    rows["c"] = {
-        "purity": scores.purity,
-        "purity_near_duplicate_trees_as_one": scores_merged.purity,
-        "near_duplicate_tree_groups": sorted(
-            {v for k, v in groups.items() if sum(1 for w in groups.values() if w == v) > 1}
-        ),
-        "trees_with_3_or_more": scores.eligible,
-        "trees_recovered": scores.recovered,
-        "recovered_fraction": scores.recovered_fraction,
-        "n_trunks": scores.n_trunks,
-        "sightings": scores.detections,
-        "sightings_associated": scores.associated,
-        "pose_rms_vs_a_m": rms_c.rmse_m,
-        "pose_max_vs_a_m": rms_c.max_m,
-        "front_end_time_s": front_s,
-        "re_solve_time_s": resolve_s,
-        "front_end": {k: int(v) for k, v in vars(fd).items()},
-    }
+    for key, ids, est_x in (("c_online", ids_online, est_online), ("c", ids_c, est_c)):
+        scores = association_scores(ids, vp.obs_tree)
+        rms = ate(Trajectory2D(est_x.pose_ids * 1_000_000_000, est_x.poses_xyyaw), traj_a, align=False)
+        rows[key] = {
+            "purity": scores.purity,
+            "purity_near_duplicate_trees_as_one": association_scores(ids, merged_truth).purity,
+            "trees_with_3_or_more": scores.eligible,
+            "trees_recovered": scores.recovered,
+            "recovered_fraction": scores.recovered_fraction,
+            "n_trunks": scores.n_trunks,
+            "sightings": scores.detections,
+            "sightings_associated": scores.associated,
+            "pose_rms_vs_a_m": rms.rmse_m,
+            "pose_max_vs_a_m": rms.max_m,
+        }
+    rows["c_online"].update(
+        {
+            "near_duplicate_tree_groups": sorted(
+                {v for k, v in groups.items() if sum(1 for w in groups.values() if w == v) > 1}
+            ),
+            "front_end_time_s": front_s,
+            "re_solve_time_s": resolve_s,
+            "front_end": {k: int(v) for k, v in vars(fd).items()},
+        }
+    )
+    rows["c"].update(
+        {
+            "split_pass_sigma_m": split.pass_sigma_m,
+            "splits": [{"trunk": t, "new": n, "z": z, "separation_m": d} for t, n, z, d in split.splits],
+            "split_and_re_solve_time_s": split_s,
+        }
+    )
     write_case(args.out / "a", est)
     write_case(args.out / "b", est_b)
     write_case(args.out / "c", est_c)
@@ -236,19 +263,22 @@ def main() -> None:
         f"| b (bearing only, file's ids) | {rb['pose_rms_vs_a_m']:.3f} | {rb['pose_max_vs_a_m']:.2f} | {rb['n_trees']} | "
         f"{rb['n_never_triangulated']} | {rb['time_s']:.1f} |"
     )
-    rc = rows["c"]
     print()
     print(
         "| case | purity | purity (trees < 1.05 m apart as one) | trees recovered (>= 3 sightings) | trunks | "
-        "pose RMS vs (a) m | max m | front end s | re-solve s |"
+        "pose RMS vs (a) m | max m | s |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    print(
-        f"| c (range+bearing, own associations) | {100 * rc['purity']:.2f} % | "
-        f"{100 * rc['purity_near_duplicate_trees_as_one']:.2f} % | {rc['trees_recovered']}/{rc['trees_with_3_or_more']} "
-        f"({100 * rc['recovered_fraction']:.1f} %) | {rc['n_trunks']} | {rc['pose_rms_vs_a_m']:.3f} | "
-        f"{rc['pose_max_vs_a_m']:.2f} | {rc['front_end_time_s']:.1f} | {rc['re_solve_time_s']:.1f} |"
-    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for key, label, seconds in (
+        ("c_online", "c online (own associations)", front_s + resolve_s),
+        ("c", f"c, {len(split.splits)} merged trunks split", split_s),
+    ):
+        rc = rows[key]
+        print(
+            f"| {label} | {100 * rc['purity']:.2f} % | {100 * rc['purity_near_duplicate_trees_as_one']:.2f} % | "
+            f"{rc['trees_recovered']}/{rc['trees_with_3_or_more']} ({100 * rc['recovered_fraction']:.1f} %) | "
+            f"{rc['n_trunks']} | {rc['pose_rms_vs_a_m']:.3f} | {rc['pose_max_vs_a_m']:.2f} | {seconds:.1f} |"
+        )
 
 
 if __name__ == "__main__":

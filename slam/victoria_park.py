@@ -163,6 +163,22 @@ def run_associating_slam(
     return front
 
 
+def sighting_points(
+    vp: VictoriaPark, pose_ids: NDArray[np.int64], poses_xyyaw: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(M, 2) every sighting's world point seen from the given poses (NaN where its pose is
+    not among them)."""
+    index = {int(p): n for n, p in enumerate(pose_ids)}
+    out = np.full((len(vp.obs_pose), 2), np.nan)
+    for k, p in enumerate(vp.obs_pose):
+        n = index.get(int(p))
+        if n is not None:
+            x, y, yaw = poses_xyyaw[n]
+            a = yaw + vp.obs_bearing_rad[k]
+            out[k] = (x + vp.obs_range_m[k] * math.cos(a), y + vp.obs_range_m[k] * math.sin(a))
+    return out
+
+
 def association_ids(associations: dict[int, int | None], n_sightings: int) -> NDArray[np.int64]:
     """(n_sightings,) our trunk id per sighting, -1 where rejected or never associated."""
     ids = np.full(n_sightings, -1, np.int64)
