@@ -86,3 +86,17 @@ def test_own_associations_on_the_first_3000_poses(vp):
     ).estimate(polish=True)
     rms = np.sqrt(np.mean(np.sum((ours.poses_xyyaw[:, :2] - est.poses_xyyaw[:, :2]) ** 2, axis=1)))
     assert rms < 1.0, rms
+    # the trunks that are two, split on the re-solved map (measured: 5 splits, all of single
+    # trees of the file, their passes' centres 1.4-1.8 m apart: purity unchanged, poses 0.36 ->
+    # 0.26 m from the file's solution; the pairs split only on the whole file, in the benchmark)
+    from slam.map_refinement import split_merged_trunks
+    from slam.victoria_park import sighting_points
+
+    all_ids = association_ids(front.associations, len(vp.obs_tree))
+    split = split_merged_trunks(all_ids, vp.obs_pose, sighting_points(vp, ours.pose_ids, ours.poses_xyyaw))
+    assert split.splits
+    after = association_scores(split.trunk_ids[seen], truth)
+    assert after.purity >= scores.purity and after.recovered >= scores.recovered, (after, scores)
+    refined = run_landmark_slam(vp, file_slam_settings(), last_pose=last, tree_ids=split.trunk_ids).estimate(True)
+    rms_refined = np.sqrt(np.mean(np.sum((refined.poses_xyyaw[:, :2] - est.poses_xyyaw[:, :2]) ** 2, axis=1)))
+    assert rms_refined < 0.9 * rms, (rms_refined, rms)
