@@ -338,6 +338,7 @@ class AssociatingSlam:
         poses = np.array([self._pose(p) for p, _m in window])
         bearings = np.array([m.bearing_rad for _p, m in window])
         sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in window])
+        point: NDArray[np.float64] | None
         if obj.trunk_id is not None:
             point = self._landmark(obj.trunk_id)
         else:
@@ -480,6 +481,7 @@ class AssociatingSlam:
         pose) to each trunk, the innovation covariance from ``joint`` (``_joint``: holding the
         optimised pose and the trunks), the odometry since (latest pose), the detection's noise."""
         base = self.slam.last_optimised_pose_id if pose_id is None else pose_id
+        assert base is not None  # callers check that iSAM2 has a pose
         base_key = pose_key(base)
         jac, q_acc = self._pose_chain() if pose_id is None else (np.eye(3), np.zeros((3, 3)))
         p_pose = joint.at(base_key, base_key)

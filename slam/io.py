@@ -123,7 +123,7 @@ def format_trunk_map_geojson(
             lat, lon = local_to_geodetic(np.array([[x, y]]), *origin_lat_lon_deg)
             coords = [float(lon[0]), float(lat[0])]
         c = trunk_map.covariances[i]
-        props = {
+        props: dict[str, float | int | str] = {
             "id": int(trunk_map.ids[i]),
             "x_m": x,
             "y_m": y,

@@ -76,6 +76,7 @@ def localize(
         if last_pose is None:
             front.add_first_pose(0, start_pose_xyyaw)
         else:
+            assert last_cov is not None  # set with last_pose
             increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
             front.add_odometry(n, increment, inc_cov * settings.odometry_covariance_scale)
         if known_ids is None:

@@ -442,6 +442,7 @@ def localize(
     if (model is None) == (detections is None):
         raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
     if detections is None:
+        assert model is not None  # exactly one of the two was given
         detect_to_folder(bag, model, out, annotate_every=0, progress=_progress)
         detections = out / "detections.csv"
     summary = localize_to_folder(

@@ -410,7 +410,7 @@ def group_trunk_windows(
         # points of precision); the base where the trunk's edges end, when the windows agree
         for a in [axis, *_extra_axes(edges, axis, float(np.mean(centres_u[g])), top, bottom, grouping)]:
             base = _edge_base_row(edges, a, v_base, grouping.base_agree_px)
-            u_base = None if base is None else a.u_at(base)
+            u_base = None if base is None else float(a.u_at(base))
             out.append(TrunkDetection(stamp_ns, a.u_px, base, score, "trunk", a.v_px, a.width_px, u_base))
     return _suppress_duplicates(out, grouping.merge_px)
 
