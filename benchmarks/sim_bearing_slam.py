@@ -54,6 +54,7 @@ def main() -> None:
         "--scale-prior", type=float, default=0.0, help="> 0: estimate the odometry scale (prior sigma); needs ranges"
     )
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
+    parser.add_argument("--seed", type=int, default=0, help="the draw of bearing noise and false bearings")
     args = parser.parse_args()
     bag = next(args.run.glob("*.mcap"))
     truth_dir = args.run / "truth"
@@ -74,6 +75,7 @@ def main() -> None:
         false_fraction=args.false_fraction,
         min_width_px=args.min_width_px,
         range_within_m=args.ranges_within_m,
+        seed=args.seed,
     )
     seen = seen_in_visible_csv(truth_dir, frame_stamps, bs)
     true_at_frames = poses_at(truth, frame_stamps)
@@ -109,6 +111,7 @@ def main() -> None:
         "observations": len(observations),
         "false_observations": int(np.sum(~real)),
         "sigma_deg": args.sigma_deg,
+        "seed": args.seed,
         "ranges_within_m": args.ranges_within_m,
         "odometry_covariance_scale": args.odometry_scale,
         "odometry_scale_prior": args.scale_prior,
