@@ -551,9 +551,8 @@ class AssociatingSlam:
         self._objects.remove(track)
 
     def _drop_stale_tracks(self) -> None:
-        """Tracks unseen for ``track_timeout_keyframes``: a short ranged one re-observes a mapped
-        trunk, joins a dormant track of the same trunk or goes dormant itself
-        (``dormant_tracks``); the others are dropped."""
+        """Tracks unseen for ``track_timeout_keyframes``: a short ranged one joins a dormant track
+        of the same trunk or goes dormant itself (``dormant_tracks``); the others are dropped."""
         timeout = self.settings.track_timeout_keyframes
         for obj in [o for o in self._objects if o.trunk_id is None and self._keyframe - o.last_keyframe > timeout]:
             if self.settings.dormant_tracks and any(m.range_m is not None for _p, m in obj.sightings):
@@ -610,9 +609,9 @@ class AssociatingSlam:
 
     def _point_distance2(self, a: _Object, b: _Object) -> float:
         """Squared Mahalanobis distance between two ranged tracks' mean points."""
-        pa, pb = a.sightings[-1][0], b.sightings[-1][0]
-        if pa == pb:
+        if {p for p, _m in a.sightings} & {p for p, _m in b.sightings}:
             return _NO_MATCH  # seen together: two trunks
+        pa, pb = a.sightings[-1][0], b.sightings[-1][0]
         joint = self.slam.isam.jointMarginalCovariance([pose_key(pa), pose_key(pb)])
         xa, ha, ra = self._mean_point(a, pa)
         xb, hb, rb = self._mean_point(b, pb)
@@ -622,7 +621,9 @@ class AssociatingSlam:
         nu = xa - xb
         return float(nu @ np.linalg.solve(s, nu))
 
-    def _mean_point(self, track: _Object, pose_id: int):
+    def _mean_point(
+        self, track: _Object, pose_id: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """A ranged track's mean world point (2,), its (2, 3) Jacobian with respect to pose
         ``pose_id`` (Pose2 tangent; the track's poses moved rigidly with it) and the (2, 2)
         covariance of the mean from the detections' noise."""

@@ -13,11 +13,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from slam.errors import TrajectoryFileError
+
+if TYPE_CHECKING:
+    from slam.smoother import SlamSettings
 
 FILE_NAME = "victoria_park.txt"
 
@@ -70,7 +74,7 @@ class VictoriaPark:
         return ids, poses
 
 
-def file_slam_settings():
+def file_slam_settings() -> SlamSettings:
     """SlamSettings for the file's range + bearing graphs: its own noise models, no robust
     kernel, no landmark prior, and iSAM2's Gauss-Newton steps (GTSAM's default: the graph is
     well conditioned, and dogleg costs 10x here, measured in docs/benchmarks.md)."""
@@ -168,14 +172,14 @@ def sighting_points(
 ) -> NDArray[np.float64]:
     """(M, 2) every sighting's world point seen from the given poses (NaN where its pose is
     not among them)."""
+    from slam.graph import landmark_from_observation
+
     index = {int(p): n for n, p in enumerate(pose_ids)}
     out = np.full((len(vp.obs_pose), 2), np.nan)
     for k, p in enumerate(vp.obs_pose):
         n = index.get(int(p))
         if n is not None:
-            x, y, yaw = poses_xyyaw[n]
-            a = yaw + vp.obs_bearing_rad[k]
-            out[k] = (x + vp.obs_range_m[k] * math.cos(a), y + vp.obs_range_m[k] * math.sin(a))
+            out[k] = landmark_from_observation(poses_xyyaw[n], vp.obs_bearing_rad[k], vp.obs_range_m[k])
     return out
 
 
