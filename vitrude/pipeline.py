@@ -253,8 +253,8 @@ def localize_settings(
     robust_kernel: str = "huber",
 ):
     """The back end's settings for a vineyard run: ``robust_kernel``, weak landmark priors, 5 deg
-    of parallax before a bearing-only trunk is mapped, continuity over 8 keyframes, trunks
-    beyond ``max_range_m`` not mapped,
+    of parallax before a bearing-only trunk is mapped, continuity over 8 keyframes, 4 sightings
+    before a track is a trunk, trunks beyond ``max_range_m`` not mapped,
     the odometry covariance times ``odometry_covariance_scale``, the odometry's scale estimated
     with a prior of ``odometry_scale_prior_sigma`` (0: not estimated). The defaults are the best
     of those measured on the default simulated run (docs/benchmarks.md)."""
@@ -270,8 +270,11 @@ def localize_settings(
             odometry_scale_prior_sigma=odometry_scale_prior_sigma,
         ),
         # continuity means seen a moment ago: 8 keyframes (2.4 m of travel at 0.3 m); with 25 a
-        # mapped trunk's ray took over the next trunk's track (docs/benchmarks.md)
-        association=AssociationSettings(max_range_m=max_range_m, min_parallax_deg=5.0, active_keyframes=8),
+        # mapped trunk's ray took over the next trunk's track. A track becomes a trunk at 4
+        # sightings (3 let more mixed tracks in). Both measured on two vineyards (docs/benchmarks.md)
+        association=AssociationSettings(
+            max_range_m=max_range_m, min_parallax_deg=5.0, active_keyframes=8, min_sightings=4
+        ),
         odometry_covariance_scale=odometry_covariance_scale,
     )
 
