@@ -7,7 +7,8 @@ The back end with its own association is chaotic (a handful of association decis
 error by half a metre, docs/benchmarks.md): this runs the same localization with the odometry
 covariance scaled by 1 +- 0.001 k (k = 0, 1, -1, 2, -2, ...), which moves nothing a user could
 see, and prints each draw's ATE (SE(2) aligned) beside dead reckoning's, then the median, the
-spread and how many draws beat dead reckoning. Settings as `vitrude localize`'s options.
+spread and how many draws beat dead reckoning. Each draw is `vitrude localize` itself
+(`vitrude.pipeline.localize_to_folder`, its results folder in DIR/draw_K); the options are its.
 """
 
 from __future__ import annotations
@@ -31,51 +32,46 @@ def draw_scales(n: int, step: float = 0.001) -> list[float]:
 
 
 def main() -> None:
-    from slam.io import read_tum
-    from slam.keyframes import dead_reckoning
-    from slam.localize import localize
-    from slam.metrics import ate
-    from vitrude.bags import BagReader
-    from vitrude.pipeline import localize_settings, read_detection_bearings
+    from vitrude.pipeline import localize_to_folder
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="a `vitrude simulate` folder (bag + truth/)")
     parser.add_argument("--detections", type=Path, required=True)
+    parser.add_argument("--out", type=Path, default=Path("build/localize_draws"), help="DIR/draw_K per draw")
     parser.add_argument("--draws", type=int, default=3)
-    parser.add_argument("--ranges-within-m", type=float, default=0.0)
+    parser.add_argument("--ranges-within-m", type=float, default=None)
     parser.add_argument("--odometry-scale", type=float, default=1.0, help="odometry covariance multiplier")
     parser.add_argument("--max-range-m", type=float, default=8.0)
-    parser.add_argument("--scale-prior", type=float, default=0.0, help="> 0: estimate the odometry scale")
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
     args = parser.parse_args()
     bag = next(args.run.glob("*.mcap"))
-    observations, _rows, _n = read_detection_bearings(args.detections, args.ranges_within_m or None)
-    with BagReader(bag) as reader:
-        odometry = list(reader.odometry())
-    truth = read_tum(args.run / "truth" / "trajectory.tum")
-    dead = ate(dead_reckoning(odometry), truth).rmse_m
-    print(f"{bag}: {len(observations)} bearings; dead reckoning ATE {dead:.3f} m")
-    print()
     print("| draw | odometry covariance x | ATE SE(2) m | ATE Sim(2) m | associated | s |")
     print("|---:|---:|---:|---:|---:|---:|")
-    errors = []
+    errors, dead = [], float("nan")
     for k, factor in enumerate(draw_scales(args.draws)):
-        settings = localize_settings(
-            args.odometry_scale * factor, args.max_range_m, args.scale_prior, args.robust_kernel
-        )
         t0 = time.perf_counter()
-        result = localize(odometry, observations, settings)
+        summary = localize_to_folder(  # exactly `vitrude localize BAG --detections CSV --truth ...`
+            bag,
+            args.out / f"draw_{k}",
+            args.detections,
+            args.run / "truth",
+            args.ranges_within_m,
+            args.odometry_scale * factor,
+            args.max_range_m,
+            None,
+            args.robust_kernel,
+        )
         seconds = time.perf_counter() - t0
-        e = ate(result.trajectory, truth)
-        errors.append(e.rmse_m)
-        associated = int((result.trunk_ids >= 0).sum())
+        scores = summary["truth"]
+        dead = scores["dead_reckoning_ate_rmse_m"]
+        errors.append(scores["ate_rmse_m"])
         print(
-            f"| {k} | {args.odometry_scale * factor:.4f} | {e.rmse_m:.3f} | "
-            f"{ate(result.trajectory, truth, with_scale=True).rmse_m:.3f} | {associated} | {seconds:.1f} |"
+            f"| {k} | {args.odometry_scale * factor:.4f} | {scores['ate_rmse_m']:.3f} | "
+            f"{scores['ate_sim2_rmse_m']:.3f} | {summary['bearings_associated']} | {seconds:.1f} |"
         )
     print()
     print(
-        f"median {statistics.median(errors):.3f} m, min {min(errors):.3f}, max {max(errors):.3f}; "
+        f"{bag}: median {statistics.median(errors):.3f} m, min {min(errors):.3f}, max {max(errors):.3f}; "
         f"{sum(e < dead for e in errors)} of {len(errors)} draws better than dead reckoning ({dead:.3f} m)"
     )
 

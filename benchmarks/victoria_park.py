@@ -110,13 +110,18 @@ def near_duplicate_trees(est_a, radius_m: float = 1.05) -> dict[int, int]:
     return group
 
 
+def trajectory_of(est) -> Trajectory2D:
+    """An estimate's poses as a trajectory, stamped with the file's pose id in seconds."""
+    return Trajectory2D(est.pose_ids * 1_000_000_000, est.poses_xyyaw)
+
+
 def write_associations(path: Path, ids) -> None:
     atomic_write_text(path, format_associations_csv(ids))
 
 
 def write_case(out: Path, est) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    write_tum(out / "trajectory.tum", Trajectory2D(est.pose_ids * 1_000_000_000, est.poses_xyyaw))
+    write_tum(out / "trajectory.tum", trajectory_of(est))
     (out / "trunks.csv").write_text(
         format_trunk_map_csv(TrunkMap(est.landmark_ids, est.landmarks_xy_m, est.landmark_covariances))
     )
@@ -195,8 +200,8 @@ def main() -> None:
             "n_trees": int(len(est.landmark_ids)),
         }
     }
-    traj_a = Trajectory2D(est.pose_ids * 1_000_000_000, est.poses_xyyaw)
-    rms_b = ate(Trajectory2D(est_b.pose_ids * 1_000_000_000, est_b.poses_xyyaw), traj_a, align=False)
+    traj_a = trajectory_of(est)
+    rms_b = ate(trajectory_of(est_b), traj_a, align=False)
     rows["b"] = {
         "pose_rms_vs_a_m": rms_b.rmse_m,
         "pose_max_vs_a_m": rms_b.max_m,
@@ -214,7 +219,7 @@ def main() -> None:
     fd = front.diagnostics
     for key, ids, est_x in (("c_online", ids_online, est_online), ("c", ids_c, est_c)):
         scores = association_scores(ids, vp.obs_tree)
-        rms = ate(Trajectory2D(est_x.pose_ids * 1_000_000_000, est_x.poses_xyyaw), traj_a, align=False)
+        rms = ate(trajectory_of(est_x), traj_a, align=False)
         rows[key] = {
             "purity": scores.purity,
             "purity_near_duplicate_trees_as_one": association_scores(ids, merged_truth).purity,

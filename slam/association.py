@@ -575,9 +575,8 @@ class AssociatingSlam:
             self._dormant.append(partner)
             return
         self._objects.append(partner)
-        before = len(self._trunks)
         self._resolve_track(partner, self._pose(partner.sightings[-1][0]), set())
-        if len(self._trunks) == before and partner in self._objects:  # merged objects leave
+        if partner.trunk_id is None and partner in self._objects:  # neither mapped, merged nor dropped
             self._objects.remove(partner)
             self._dormant.append(partner)
 

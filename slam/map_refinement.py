@@ -90,8 +90,8 @@ def split_merged_trunks(
         if best is None:
             continue
         first, second = best
-        separation = float(np.linalg.norm(means[first].mean(axis=0) - means[second].mean(axis=0)))
-        z = separation / (sigma * math.sqrt(1.0 / len(first) + 1.0 / len(second)))
+        separation, z_unit = _separation(means, first, second)
+        z = z_unit / sigma
         if z > null_threshold(len(groups), settings, pooled):
             for g in second:
                 out[groups[g]] = next_id
@@ -103,11 +103,13 @@ def split_merged_trunks(
 def split_statistic(means: NDArray[np.float64], min_per_side: int) -> float:
     """The best split's separation in standard errors for pass means of unit scatter."""
     best = _best_two_groups(means, min_per_side)
-    if best is None:
-        return 0.0
-    first, second = best
+    return 0.0 if best is None else _separation(means, *best)[1]
+
+
+def _separation(means: NDArray[np.float64], first: NDArray[np.int64], second: NDArray[np.int64]) -> tuple[float, float]:
+    """(distance between the two groups' means, the same in standard errors of unit scatter)."""
     separation = float(np.linalg.norm(means[first].mean(axis=0) - means[second].mean(axis=0)))
-    return separation / math.sqrt(1.0 / len(first) + 1.0 / len(second))
+    return separation, separation / math.sqrt(1.0 / len(first) + 1.0 / len(second))
 
 
 def null_threshold(n_passes: int, settings: SplitSettings, pooled: tuple[float, ...] | None = None) -> float:
