@@ -43,6 +43,7 @@ def main() -> None:
     parser.add_argument("--odometry-scale", type=float, default=1.0, help="odometry covariance multiplier")
     parser.add_argument("--max-range-m", type=float, default=8.0)
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
+    parser.add_argument("--loop-closures", action="store_true", help="re-observe trunks mapped earlier")
     args = parser.parse_args()
     bag = next(args.run.glob("*.mcap"))
     print("| draw | odometry covariance x | ATE SE(2) m | ATE Sim(2) m | associated | s |")
@@ -60,6 +61,7 @@ def main() -> None:
             args.max_range_m,
             None,
             args.robust_kernel,
+            args.loop_closures,
         )
         seconds = time.perf_counter() - t0
         scores = summary["truth"]

@@ -55,6 +55,7 @@ def main() -> None:
     )
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
     parser.add_argument("--seed", type=int, default=0, help="the draw of bearing noise and false bearings")
+    parser.add_argument("--loop-closures", action="store_true", help="re-observe trunks mapped earlier")
     args = parser.parse_args()
     bag = next(args.run.glob("*.mcap"))
     truth_dir = args.run / "truth"
@@ -81,7 +82,9 @@ def main() -> None:
     true_at_frames = poses_at(truth, frame_stamps)
     observations, obs_truth = bearings_from_truth(frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs)
 
-    settings = localize_settings(args.odometry_scale, args.max_range_m, args.scale_prior, args.robust_kernel)
+    settings = localize_settings(
+        args.odometry_scale, args.max_range_m, args.scale_prior, args.robust_kernel, args.loop_closures
+    )
     result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(true_at_frames[0]))
     oracle = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=obs_truth)
     est_ate = ate(result.trajectory, truth, align=True)
@@ -116,6 +119,7 @@ def main() -> None:
         "odometry_covariance_scale": args.odometry_scale,
         "odometry_scale_prior": args.scale_prior,
         "robust_kernel": args.robust_kernel,
+        "loop_closures": args.loop_closures,
         "odometry_scale_estimated": result.diagnostics["odometry_scale"],
         "known_ids_odometry_scale_estimated": oracle.diagnostics["odometry_scale"],
         "ate_rmse_m": est_ate.rmse_m,

@@ -63,6 +63,9 @@ class AssociationSettings:
     local_range_sigma_m: float | None = None
     local_drift_m_per_keyframe: float = 0.02  # position drift between sightings
     single_reobservation: bool = True  # a single detection may re-observe a mapped trunk
+    # a track may re-observe a mapped trunk (merge into it: a loop closure); False: a track
+    # that triangulates is always a new trunk
+    track_reobservation: bool = True
     ray_window: int = 10  # bearing-only objects predict from their latest rays
     reobservation_sightings: int = 5  # a track's latest sightings tested against a mapped trunk
     # a ranged track that times out short of min_sightings waits, dormant, for a later pass
@@ -386,7 +389,7 @@ class AssociatingSlam:
         xy = self._track_point(track)
         if xy is None:
             return
-        candidates = self._candidates(pose, seen_now)
+        candidates = self._candidates(pose, seen_now) if self.settings.track_reobservation else []
         d2 = self._reobservation_costs(track, pose, candidates)
         best = self._unique_fit(d2)
         if best is not None:

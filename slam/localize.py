@@ -110,6 +110,7 @@ def localize(
         "median_update_s": float(np.median(d.update_times_s)) if d.update_times_s else 0.0,
         "polish_s": d.polish_time_s,
         "odometry_scale": d.odometry_scale,
+        "odometry_scale_rejected": d.odometry_scale_rejected,
         "total_s": time.perf_counter() - t0,
         "association": dict(vars(front.diagnostics)),
     }

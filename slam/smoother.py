@@ -55,6 +55,10 @@ class SlamSettings:
     # > 0: the final polish also estimates one odometry scale factor, with a prior of this sigma
     # about 1 (wheels wear, tyres deflate: their scale error is systematic; ranges fix it)
     odometry_scale_prior_sigma: float = 0.0
+    # a scale estimated further from 1 than this many prior sigmas is a conflict, not a
+    # measurement (biased ranges or wrong associations shrinking the map): the polish without
+    # the scale is kept and the rejected value reported
+    odometry_scale_max_sigmas: float = 4.0
 
 
 @dataclass
@@ -69,6 +73,7 @@ class SlamDiagnostics:
     half_chi2_final: float = float("nan")
     polish_time_s: float = 0.0
     odometry_scale: float = 1.0  # estimated by the polish when asked for
+    odometry_scale_rejected: float | None = None  # the estimate, when beyond the prior's bound
 
 
 @dataclass(frozen=True)
@@ -311,10 +316,15 @@ class LandmarkSlam:
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(self.settings.polish_max_iterations)
             values = _levenberg_marquardt(graph, values, params)
-            if self.settings.odometry_scale_prior_sigma > 0 and self._odometry_factors:
-                graph, values = self._scaled_odometry_graph(values)
-                values = _levenberg_marquardt(graph, values, params)
-                d.odometry_scale = float(values.atVector(ODOMETRY_SCALE_KEY)[0])
+            sigma = self.settings.odometry_scale_prior_sigma
+            if sigma > 0 and self._odometry_factors:
+                scaled_graph, scaled = self._scaled_odometry_graph(values)
+                scaled = _levenberg_marquardt(scaled_graph, scaled, params)
+                scale = float(scaled.atVector(ODOMETRY_SCALE_KEY)[0])
+                if abs(scale - 1.0) <= self.settings.odometry_scale_max_sigmas * sigma:
+                    graph, values, d.odometry_scale = scaled_graph, scaled, scale
+                else:
+                    d.odometry_scale_rejected = scale
             d.polish_time_s = time.perf_counter() - t0
         d.half_chi2_final = float(graph.error(values))
         d.n_poses = len(self._pose_ids)

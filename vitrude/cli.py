@@ -433,6 +433,13 @@ def localize(
     robust_kernel: Annotated[
         RobustKernelOpt, typer.Option(help="Robust kernel of the observations.")
     ] = RobustKernelOpt.huber,
+    loop_closures: Annotated[
+        bool,
+        typer.Option(
+            "--loop-closures/--no-loop-closures",
+            help="Let detections re-observe trunks mapped earlier (off: on the simulated vineyards most were wrong).",
+        ),
+    ] = False,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
 ) -> None:
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
@@ -455,8 +462,14 @@ def localize(
         max_range_m,
         estimate_scale,
         robust_kernel.value,
+        loop_closures,
     )
-    if summary["odometry_scale"] is not None:
+    if summary["odometry_scale_rejected"] is not None:
+        _echo(
+            f"odometry scale: the estimate {summary['odometry_scale_rejected']:.4f} is beyond 4 sigmas of its 5 % prior "
+            "(the ranges disagree with the wheels): not used, the odometry's scale kept"
+        )
+    elif summary["odometry_scale"] is not None:
         _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
     _echo(
         f"localized: {out / 'trajectory.tum'}  ({summary['keyframes']} keyframes, {summary['trunks']} trunks, "

@@ -251,13 +251,15 @@ def localize_settings(
     max_range_m: float = 8.0,
     odometry_scale_prior_sigma: float = 0.0,
     robust_kernel: str = "huber",
+    loop_closures: bool = False,
 ):
     """The back end's settings for a vineyard run: ``robust_kernel``, weak landmark priors, 5 deg
     of parallax before a bearing-only trunk is mapped, continuity over 8 keyframes, 4 sightings
     before a track is a trunk, trunks beyond ``max_range_m`` not mapped,
     the odometry covariance times ``odometry_covariance_scale``, the odometry's scale estimated
-    with a prior of ``odometry_scale_prior_sigma`` (0: not estimated). The defaults are the best
-    of those measured on the default simulated run (docs/benchmarks.md)."""
+    with a prior of ``odometry_scale_prior_sigma`` (0: not estimated), re-observation of trunks
+    mapped earlier (loop closures) only with ``loop_closures``. The defaults are the best of
+    those measured on the simulated vineyards (docs/benchmarks.md)."""
     from slam.association import AssociationSettings
     from slam.localize import LocalizeSettings
     from slam.smoother import SlamSettings
@@ -271,9 +273,17 @@ def localize_settings(
         ),
         # continuity means seen a moment ago: 8 keyframes (2.4 m of travel at 0.3 m); with 25 a
         # mapped trunk's ray took over the next trunk's track. A track becomes a trunk at 4
-        # sightings (3 let more mixed tracks in). Both measured on two vineyards (docs/benchmarks.md)
+        # sightings (3 let more mixed tracks in). Both measured on two vineyards (docs/benchmarks.md).
+        # Loop closures off: on the simulator's truth bearings 9 in 10 of the re-observations and
+        # merges were of the wrong trunk (rows of look-alike trunks), and without them all three
+        # runs localize better (docs/benchmarks.md)
         association=AssociationSettings(
-            max_range_m=max_range_m, min_parallax_deg=5.0, active_keyframes=8, min_sightings=4
+            max_range_m=max_range_m,
+            min_parallax_deg=5.0,
+            active_keyframes=8,
+            min_sightings=4,
+            single_reobservation=loop_closures,
+            track_reobservation=loop_closures,
         ),
         odometry_covariance_scale=odometry_covariance_scale,
     )
@@ -289,6 +299,7 @@ def localize_to_folder(
     max_range_m: float = 8.0,
     estimate_scale: bool | None = None,
     robust_kernel: str = "huber",
+    loop_closures: bool = False,
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
     writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
@@ -314,7 +325,9 @@ def localize_to_folder(
         raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
     if estimate_scale is None:
         estimate_scale = ranges_within_m is not None
-    settings = localize_settings(odometry_covariance_scale, max_range_m, 0.05 if estimate_scale else 0.0, robust_kernel)
+    settings = localize_settings(
+        odometry_covariance_scale, max_range_m, 0.05 if estimate_scale else 0.0, robust_kernel, loop_closures
+    )
     result = localize(odometry, observations, settings)
     dead = dead_reckoning(odometry)
     trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv
@@ -328,7 +341,9 @@ def localize_to_folder(
         "odometry_covariance_scale": odometry_covariance_scale,
         "max_range_m": max_range_m,
         "robust_kernel": robust_kernel,
+        "loop_closures": loop_closures,
         "odometry_scale": result.diagnostics["odometry_scale"] if estimate_scale else None,
+        "odometry_scale_rejected": result.diagnostics["odometry_scale_rejected"],
         "keyframes": len(result.keyframes.stamps_ns),
         "trunks": len(result.trunk_map),
         "bearings_associated": int(np.sum(result.trunk_ids >= 0)),

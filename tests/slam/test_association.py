@@ -172,12 +172,12 @@ def test_without_continuity_gates_rows_one_metre_apart_are_confused():
     assert association_scores(est, np.array(truth_ids)).purity < 0.9
 
 
-def _two_passes(first_xy, second_xy, dormant: bool):
-    """Out along y = 0 and back along y = 0.5 (0.5 m steps); a trunk seen twice with a range
-    on each pass (``first_xy`` on the way out, ``second_xy`` on the way back), never three
-    times in a row: (AssociatingSlam, detection indices of the first and second pass)."""
+def _two_passes(first_xy, second_xy, dormant: bool, frames=((14, 15), (44, 45)), **overrides):
+    """Out along y = 0 and back along y = 0.5 (0.5 m steps); a trunk seen with a range at
+    ``frames`` of each pass (default twice, never three times in a row; ``first_xy`` on the
+    way out, ``second_xy`` on the way back): (AssociatingSlam, detection indices per pass)."""
     settings = AssociationSettings(
-        min_sightings=3, track_timeout_keyframes=5, active_keyframes=3, dormant_tracks=dormant
+        min_sightings=3, track_timeout_keyframes=5, active_keyframes=3, dormant_tracks=dormant, **overrides
     )
     front = AssociatingSlam(LandmarkSlam(SlamSettings(robust_kernel="huber")), settings)
     poses = [(0.5 * i, 0.0, 0.0) for i in range(30)] + [(0.5 * (59 - i), 0.5, math.pi) for i in range(30, 60)]
@@ -190,7 +190,7 @@ def _two_passes(first_xy, second_xy, dormant: bool):
             a = gtsam.Pose2(*poses[i - 1]).between(gtsam.Pose2(x, y, yaw))
             inc = np.array([a.x(), a.y(), a.theta()]) + rng.normal(0, [0.005, 0.005, 0.001])
             front.add_odometry(i, inc, np.diag([0.01, 0.01, 0.002]) ** 2)
-        target = first_xy if i in (14, 15) else second_xy if i in (44, 45) else None
+        target = first_xy if i in frames[0] else second_xy if i in frames[1] else None
         ms = []
         if target is not None:
             dx, dy = target[0] - x, target[1] - y
@@ -218,3 +218,22 @@ def test_a_trunk_seen_twice_on_each_of_two_passes_is_mapped_from_its_dormant_tra
     front, passes = _two_passes((10.0, 3.0), (10.0, 3.6), dormant=True)
     assert all(front.associations[k] is None for p in passes for k in p)
     assert front.diagnostics.dormant_revived == 0
+
+
+@pytest.mark.parametrize("track_reobservation", [True, False])
+def test_a_loop_closes_only_when_tracks_may_reobserve_mapped_trunks(track_reobservation):
+    """A trunk seen four times on the way out and four on the way back: the second pass's track
+    merges into the trunk (one trunk), or with ``track_reobservation`` off is a second trunk."""
+    front, passes = _two_passes(
+        (10.0, 3.0),
+        (10.0, 3.0),
+        dormant=False,
+        frames=(range(12, 16), range(42, 46)),
+        single_reobservation=False,
+        track_reobservation=track_reobservation,
+    )
+    first = {front.associations[k] for k in passes[0]}
+    second = {front.associations[k] for k in passes[1]}
+    assert len(first) == 1 and len(second) == 1 and None not in first | second, front.associations
+    assert (first == second) is track_reobservation
+    assert front.diagnostics.loop_closures == int(track_reobservation)

@@ -139,6 +139,18 @@ def test_the_polish_estimates_a_systematic_odometry_scale_from_ranges():
     assert err_fixed > 0.2 and err_scaled < 0.02
 
 
+def test_a_scale_far_outside_its_prior_is_rejected_and_the_unscaled_polish_kept():
+    """5 % long wheels against a 1 % prior: the ranges pull the scale 4.8 sigmas away, a
+    conflict the polish reports instead of following (the poses are the unscaled polish's)."""
+    _, fixed = _scaled_run(0.0)
+    _, tight = _scaled_run(0.01)
+    assert tight.diagnostics.odometry_scale == 1.0
+    assert tight.diagnostics.odometry_scale_rejected == pytest.approx(1 / 1.05, abs=5e-3)
+    np.testing.assert_allclose(tight.poses_xyyaw, fixed.poses_xyyaw, atol=1e-9)
+    _, loose = _scaled_run(0.1)
+    assert loose.diagnostics.odometry_scale_rejected is None
+
+
 def test_an_indeterminate_graph_is_one_optimizer_error_not_a_gtsam_traceback():
     """A landmark held by one bearing and no prior cannot be solved: iSAM2 raises, the caller
     gets OptimizerError (a SlamError: one line in the CLI) naming the pose."""

@@ -156,11 +156,12 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert summary["odometry_scale"] is None  # bearings only: nothing metric to estimate it from
     ranged = run(
         "--quiet", "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out",
-        str(tmp_path / "loc2"), "--ranges-within-m", "8", "--robust-kernel", "cauchy",
+        str(tmp_path / "loc2"), "--ranges-within-m", "8", "--robust-kernel", "cauchy", "--loop-closures",
     )  # fmt: skip
     assert ranged.returncode == 0, ranged.stderr
     summary2 = json.loads((tmp_path / "loc2" / "summary.json").read_text())
     assert summary2["robust_kernel"] == "cauchy" and summary2["ranges_within_m"] == 8.0
+    assert summary2["loop_closures"] is True and summary["loop_closures"] is False
     if summary2["with_range"]:
         assert 0.9 < summary2["odometry_scale"] < 1.1 and "odometry scale" in ranged.stdout
     # both inputs, or neither: one line, nothing written
