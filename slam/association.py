@@ -18,7 +18,10 @@ Two questions, answered with different evidence:
    sighting's residual. A unique consistent trunk takes over the track's sightings (the loop
    closes); several consistent trunks make the track ambiguous (its sightings are rejected,
    counted); none makes it a new trunk: range + bearing at once, bearing only once it
-   triangulates (parallax gate and in front of every ray).
+   triangulates (parallax gate and in front of every ray). Re-observation can be switched off
+   for single detections (``single_reobservation``) and for tracks (``track_reobservation``):
+   with both off every track that triangulates is a new trunk and no loop is closed (for rows
+   of look-alike trunks, where most such decisions are wrong).
 
 Tracks not seen for ``track_timeout_keyframes`` keyframes are dropped and counted, except a
 short track with a range (``dormant_tracks``): it waits, dormant, for a later pass. When another

@@ -444,7 +444,8 @@ def localize(
 ) -> None:
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
     associations.csv, summary.json, map.png."""
-    from vitrude.pipeline import detect_to_folder, localize_to_folder
+    from slam.smoother import SlamSettings
+    from vitrude.pipeline import ODOMETRY_SCALE_PRIOR_SIGMA, detect_to_folder, localize_to_folder
 
     if (model is None) == (detections is None):
         raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
@@ -466,7 +467,8 @@ def localize(
     )
     if summary["odometry_scale_rejected"] is not None:
         _echo(
-            f"odometry scale: the estimate {summary['odometry_scale_rejected']:.4f} is beyond 4 sigmas of its 5 % prior "
+            f"odometry scale: the estimate {summary['odometry_scale_rejected']:.4f} is beyond "
+            f"{SlamSettings().odometry_scale_max_sigmas:g} sigmas of its {100 * ODOMETRY_SCALE_PRIOR_SIGMA:g} % prior "
             "(the ranges disagree with the wheels): not used, the odometry's scale kept"
         )
     elif summary["odometry_scale"] is not None:

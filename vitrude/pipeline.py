@@ -197,6 +197,8 @@ def detect_to_folder(
 
 # ---- localize: bag + detections -> trajectory, trunk map, associations ---------------------------
 
+ODOMETRY_SCALE_PRIOR_SIGMA = 0.05  # the odometry scale's prior about 1, when it is estimated
+
 LOCALIZE_FILES = (
     "trajectory.tum",
     "keyframes.tum",
@@ -306,7 +308,8 @@ def localize_to_folder(
     the summary. With ``truth_dir`` (a simulated run's truth/) the summary has the ATE of the
     estimate and of dead reckoning and the map's scores against the true trunks.
     ``estimate_scale`` (None: when ranges are used) lets the final polish estimate one odometry
-    scale factor (prior 1 +- 5 %); without ranges nothing metric constrains it."""
+    scale factor (prior 1 +- ``ODOMETRY_SCALE_PRIOR_SIGMA``); without ranges nothing metric
+    constrains it."""
     import json
     import shutil
 
@@ -326,7 +329,11 @@ def localize_to_folder(
     if estimate_scale is None:
         estimate_scale = ranges_within_m is not None
     settings = localize_settings(
-        odometry_covariance_scale, max_range_m, 0.05 if estimate_scale else 0.0, robust_kernel, loop_closures
+        odometry_covariance_scale,
+        max_range_m,
+        ODOMETRY_SCALE_PRIOR_SIGMA if estimate_scale else 0.0,
+        robust_kernel,
+        loop_closures,
     )
     result = localize(odometry, observations, settings)
     dead = dead_reckoning(odometry)
