@@ -32,7 +32,7 @@ def draw_scales(n: int, step: float = 0.001) -> list[float]:
 
 
 def main() -> None:
-    from vitrude.pipeline import localize_to_folder
+    from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, localize_to_folder
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="a `vitrude simulate` folder (bag + truth/)")
@@ -40,7 +40,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("build/localize_draws"), help="DIR/draw_K per draw")
     parser.add_argument("--draws", type=int, default=3)
     parser.add_argument("--ranges-within-m", type=float, default=None)
-    parser.add_argument("--odometry-scale", type=float, default=1.0, help="odometry covariance multiplier")
+    parser.add_argument(
+        "--odometry-scale", type=float, default=DEFAULT_ODOMETRY_COVARIANCE_SCALE, help="odometry covariance multiplier"
+    )
     parser.add_argument("--max-range-m", type=float, default=8.0)
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
     parser.add_argument("--loop-closures", action="store_true", help="re-observe trunks mapped earlier")

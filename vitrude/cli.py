@@ -421,8 +421,9 @@ def localize(
         float, typer.Option(min=0.0, help="Use the detector's flat-ground ranges up to this far (0: bearings only).")
     ] = 0.0,
     odometry_scale: Annotated[
-        float, typer.Option(min=1.0, help="Inflate the odometry's covariance by this factor.")
-    ] = 1.0,
+        float | None,
+        typer.Option(min=1.0, help="Inflate the odometry's covariance by this factor (default: the pipeline's, 3)."),
+    ] = None,
     max_range_m: Annotated[float, typer.Option(min=1.0, help="Trunks farther than this are not mapped.")] = 8.0,
     estimate_scale: Annotated[
         bool | None,
@@ -445,7 +446,12 @@ def localize(
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
     associations.csv, summary.json, map.png."""
     from slam.smoother import SlamSettings
-    from vitrude.pipeline import ODOMETRY_SCALE_PRIOR_SIGMA, detect_to_folder, localize_to_folder
+    from vitrude.pipeline import (
+        DEFAULT_ODOMETRY_COVARIANCE_SCALE,
+        ODOMETRY_SCALE_PRIOR_SIGMA,
+        detect_to_folder,
+        localize_to_folder,
+    )
 
     if (model is None) == (detections is None):
         raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
@@ -459,7 +465,7 @@ def localize(
         detections,
         truth,
         ranges_within_m or None,
-        odometry_scale,
+        DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale,
         max_range_m,
         estimate_scale,
         robust_kernel.value,

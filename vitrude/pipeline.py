@@ -198,6 +198,9 @@ def detect_to_folder(
 # ---- localize: bag + detections -> trajectory, trunk map, associations ---------------------------
 
 ODOMETRY_SCALE_PRIOR_SIGMA = 0.05  # the odometry scale's prior about 1, when it is estimated
+# a wheel driver's covariance is its nominal noise, not its scale error, heading drift or slips:
+# x3 localized better than x1 on all three simulated vineyards (docs/benchmarks.md)
+DEFAULT_ODOMETRY_COVARIANCE_SCALE = 3.0
 
 LOCALIZE_FILES = (
     "trajectory.tum",
@@ -249,7 +252,7 @@ def read_detection_bearings(path: Path, ranges_within_m: float | None = None) ->
 
 
 def localize_settings(
-    odometry_covariance_scale: float = 1.0,
+    odometry_covariance_scale: float = DEFAULT_ODOMETRY_COVARIANCE_SCALE,
     max_range_m: float = 8.0,
     odometry_scale_prior_sigma: float = 0.0,
     robust_kernel: str = "huber",
@@ -258,7 +261,8 @@ def localize_settings(
     """The back end's settings for a vineyard run: ``robust_kernel``, weak landmark priors, 5 deg
     of parallax before a bearing-only trunk is mapped, continuity over 8 keyframes, 4 sightings
     before a track is a trunk, trunks beyond ``max_range_m`` not mapped,
-    the odometry covariance times ``odometry_covariance_scale``, the odometry's scale estimated
+    the odometry covariance times ``odometry_covariance_scale`` (default
+    ``DEFAULT_ODOMETRY_COVARIANCE_SCALE``), the odometry's scale estimated
     with a prior of ``odometry_scale_prior_sigma`` (0: not estimated), re-observation of trunks
     mapped earlier (loop closures) only with ``loop_closures``. The defaults are the best of
     those measured on the simulated vineyards (docs/benchmarks.md)."""
@@ -297,7 +301,7 @@ def localize_to_folder(
     detections: Path,
     truth_dir: Path | None = None,
     ranges_within_m: float | None = None,
-    odometry_covariance_scale: float = 1.0,
+    odometry_covariance_scale: float = DEFAULT_ODOMETRY_COVARIANCE_SCALE,
     max_range_m: float = 8.0,
     estimate_scale: bool | None = None,
     robust_kernel: str = "huber",
