@@ -3,8 +3,9 @@
     vitrude detect RUN/default.mcap --model MODEL --out DET
     python benchmarks/localize_draws.py --run RUN --detections DET/detections.csv [--draws 5]
 
-The back end with its own association is chaotic (a handful of association decisions flips the
-error by half a metre, docs/benchmarks.md): this runs the same localization with the odometry
+The back end with its own association can be chaotic (with loop closures on, a handful of
+association decisions flipped the error by half a metre, docs/benchmarks.md): this runs the
+same localization with the odometry
 covariance scaled by 1 +- 0.001 k (k = 0, 1, -1, 2, -2, ...), which moves nothing a user could
 see, and prints each draw's ATE (SE(2) aligned) beside dead reckoning's, then the median, the
 spread and how many draws beat dead reckoning. Each draw is `vitrude localize` itself
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -31,51 +33,96 @@ def draw_scales(n: int, step: float = 0.001) -> list[float]:
     return out
 
 
-def main() -> None:
+@dataclass(frozen=True)
+class Draw:
+    """One draw: its odometry covariance factor, ATE (SE(2), Sim(2)) m, bearings associated, s."""
+
+    covariance_scale: float
+    ate_m: float
+    ate_sim2_m: float
+    associated: int
+    seconds: float
+
+
+def localize_draws(
+    run: Path,
+    detections: Path,
+    out: Path,
+    draws: int = 3,
+    ranges_within_m: float | None = None,
+    odometry_scale: float | None = None,
+    max_range_m: float = 8.0,
+    robust_kernel: str = "huber",
+    loop_closures: bool = False,
+) -> tuple[list[Draw], float]:
+    """`vitrude localize` over ``draws`` draws of one simulated run (results in out/draw_K):
+    the draws and dead reckoning's ATE (m)."""
     from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, localize_to_folder
 
+    base = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale
+    bag = next(Path(run).glob("*.mcap"))
+    out_draws, dead = [], float("nan")
+    for k, factor in enumerate(draw_scales(draws)):
+        t0 = time.perf_counter()
+        summary = localize_to_folder(  # exactly `vitrude localize BAG --detections CSV --truth ...`
+            bag,
+            Path(out) / f"draw_{k}",
+            detections,
+            Path(run) / "truth",
+            ranges_within_m,
+            base * factor,
+            max_range_m,
+            None,
+            robust_kernel,
+            loop_closures,
+        )
+        scores = summary["truth"]
+        dead = scores["dead_reckoning_ate_rmse_m"]
+        out_draws.append(
+            Draw(
+                base * factor,
+                scores["ate_rmse_m"],
+                scores["ate_sim2_rmse_m"],
+                summary["bearings_associated"],
+                time.perf_counter() - t0,
+            )
+        )
+    return out_draws, dead
+
+
+def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="a `vitrude simulate` folder (bag + truth/)")
     parser.add_argument("--detections", type=Path, required=True)
     parser.add_argument("--out", type=Path, default=Path("build/localize_draws"), help="DIR/draw_K per draw")
     parser.add_argument("--draws", type=int, default=3)
     parser.add_argument("--ranges-within-m", type=float, default=None)
-    parser.add_argument(
-        "--odometry-scale", type=float, default=DEFAULT_ODOMETRY_COVARIANCE_SCALE, help="odometry covariance multiplier"
-    )
+    parser.add_argument("--odometry-scale", type=float, default=None, help="odometry covariance multiplier")
     parser.add_argument("--max-range-m", type=float, default=8.0)
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
     parser.add_argument("--loop-closures", action="store_true", help="re-observe trunks mapped earlier")
     args = parser.parse_args()
-    bag = next(args.run.glob("*.mcap"))
+    draws, dead = localize_draws(
+        args.run,
+        args.detections,
+        args.out,
+        args.draws,
+        args.ranges_within_m,
+        args.odometry_scale,
+        args.max_range_m,
+        args.robust_kernel,
+        args.loop_closures,
+    )
     print("| draw | odometry covariance x | ATE SE(2) m | ATE Sim(2) m | associated | s |")
     print("|---:|---:|---:|---:|---:|---:|")
-    errors, dead = [], float("nan")
-    for k, factor in enumerate(draw_scales(args.draws)):
-        t0 = time.perf_counter()
-        summary = localize_to_folder(  # exactly `vitrude localize BAG --detections CSV --truth ...`
-            bag,
-            args.out / f"draw_{k}",
-            args.detections,
-            args.run / "truth",
-            args.ranges_within_m,
-            args.odometry_scale * factor,
-            args.max_range_m,
-            None,
-            args.robust_kernel,
-            args.loop_closures,
-        )
-        seconds = time.perf_counter() - t0
-        scores = summary["truth"]
-        dead = scores["dead_reckoning_ate_rmse_m"]
-        errors.append(scores["ate_rmse_m"])
+    for k, d in enumerate(draws):
         print(
-            f"| {k} | {args.odometry_scale * factor:.4f} | {scores['ate_rmse_m']:.3f} | "
-            f"{scores['ate_sim2_rmse_m']:.3f} | {summary['bearings_associated']} | {seconds:.1f} |"
+            f"| {k} | {d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {d.associated} | {d.seconds:.1f} |"
         )
+    errors = [d.ate_m for d in draws]
     print()
     print(
-        f"{bag}: median {statistics.median(errors):.3f} m, min {min(errors):.3f}, max {max(errors):.3f}; "
+        f"{args.run}: median {statistics.median(errors):.3f} m, min {min(errors):.3f}, max {max(errors):.3f}; "
         f"{sum(e < dead for e in errors)} of {len(errors)} draws better than dead reckoning ({dead:.3f} m)"
     )
 
