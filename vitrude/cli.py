@@ -422,7 +422,10 @@ def localize(
     ] = 0.0,
     odometry_scale: Annotated[
         float | None,
-        typer.Option(min=1.0, help="Inflate the odometry's covariance by this factor (default: the pipeline's, 3)."),
+        typer.Option(
+            min=1.0,
+            help="Inflate the odometry's covariance by this factor (default: the vineyard default; see summary.json).",
+        ),
     ] = None,
     max_range_m: Annotated[float, typer.Option(min=1.0, help="Trunks farther than this are not mapped.")] = 8.0,
     estimate_scale: Annotated[
