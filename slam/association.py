@@ -597,41 +597,37 @@ class AssociatingSlam:
         """The one dormant track whose point agrees with ``track``'s (squared Mahalanobis
         distance within the gate, with iSAM2's joint marginal of the two tracks'
         latest poses: after a loop both carry the same drift)."""
-        xy = self._track_point(track)
-        if xy is None or not self._dormant:
+        if not self._dormant:
             return None
+        mine = self._mean_point(track)
         close = [
-            d
-            for d in self._dormant
-            if (p := self._track_point(d)) is not None and math.dist(p, xy) < self.settings.dormant_search_m
+            (other, theirs)
+            for other in self._dormant
+            if math.dist((theirs := self._mean_point(other))[0], mine[0]) < self.settings.dormant_search_m
         ]
         if not close:
             return None
         gate = gate_chi2(self.settings.gate_probability, 2)
-        d2 = [self._point_distance2(track, other) for other in close]
+        d2 = [self._point_distance2(track, mine, other, theirs) for other, theirs in close]
         best = self._unique_fit([d if d < gate else _NO_MATCH for d in d2])
-        return None if best is None else close[best]
+        return None if best is None else close[best][0]
 
-    def _point_distance2(self, a: _Object, b: _Object) -> float:
-        """Squared Mahalanobis distance between two ranged tracks' mean points."""
+    def _point_distance2(self, a: _Object, point_a: tuple, b: _Object, point_b: tuple) -> float:
+        """Squared Mahalanobis distance between two ranged tracks' mean points (``_mean_point``)."""
         if {p for p, _m in a.sightings} & {p for p, _m in b.sightings}:
             return _NO_MATCH  # seen together: two trunks
-        pa, pb = a.sightings[-1][0], b.sightings[-1][0]
-        joint = self.slam.isam.jointMarginalCovariance([pose_key(pa), pose_key(pb)])
-        xa, ha, ra = self._mean_point(a, pa)
-        xb, hb, rb = self._mean_point(b, pb)
-        ka, kb = pose_key(pa), pose_key(pb)
+        ka, kb = pose_key(a.sightings[-1][0]), pose_key(b.sightings[-1][0])
+        joint = self.slam.isam.jointMarginalCovariance([ka, kb])
+        (xa, ha, ra), (xb, hb, rb) = point_a, point_b
         cross = ha @ joint.at(ka, kb) @ hb.T
         s = ha @ joint.at(ka, ka) @ ha.T + hb @ joint.at(kb, kb) @ hb.T - cross - cross.T + ra + rb
         nu = xa - xb
         return float(nu @ np.linalg.solve(s, nu))
 
-    def _mean_point(
-        self, track: _Object, pose_id: int
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """A ranged track's mean world point (2,), its (2, 3) Jacobian with respect to pose
-        ``pose_id`` (Pose2 tangent; the track's poses moved rigidly with it) and the (2, 2)
-        covariance of the mean from the detections' noise."""
+    def _mean_point(self, track: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """A ranged track's mean world point (2,), its (2, 3) Jacobian with respect to the pose
+        of its latest sighting (Pose2 tangent; the track's poses moved rigidly with it) and the
+        (2, 2) covariance of the mean from the detections' noise."""
         points, covs = [], []
         for p, m in track.sightings:
             if m.range_m is not None:
@@ -639,7 +635,7 @@ class AssociatingSlam:
                 points.append(point)
                 covs.append(cov)
         mean = np.mean(points, axis=0)
-        x, y, yaw = self._pose(pose_id)
+        x, y, yaw = self._pose(track.sightings[-1][0])
         c, s = math.cos(yaw), math.sin(yaw)
         lx, ly = c * (mean[0] - x) + s * (mean[1] - y), -s * (mean[0] - x) + c * (mean[1] - y)
         h = np.array([[c, -s], [s, c]]) @ np.array([[1.0, 0.0, -ly], [0.0, 1.0, lx]])

@@ -54,6 +54,11 @@ def test_bad_file(tmp_path):
         load_victoria_park(bad)
 
 
+def _position_rms(a, b) -> float:
+    """RMS distance (m) between two estimates' positions, pose by pose."""
+    return float(np.sqrt(np.mean(np.sum((a.poses_xyyaw[:, :2] - b.poses_xyyaw[:, :2]) ** 2, axis=1))))
+
+
 def test_own_associations_on_the_first_3000_poses(vp):
     """Case (c) on the first 3000 poses: the front end's associations against the file's ids.
     Trees of the file closer than 1.05 m to each other at the file's own solution (4 such
@@ -66,7 +71,8 @@ def test_own_associations_on_the_first_3000_poses(vp):
     front = run_associating_slam(vp, last_pose=last)
     seen = np.array(sorted(front.associations))
     assert len(seen) == int(np.sum(vp.obs_pose <= last))
-    ids = association_ids(front.associations, len(vp.obs_tree))[seen]
+    all_ids = association_ids(front.associations, len(vp.obs_tree))
+    ids = all_ids[seen]
     truth = vp.obs_tree[seen]
     scores = association_scores(ids, truth)
     assert scores.purity >= 0.96, scores
@@ -78,13 +84,8 @@ def test_own_associations_on_the_first_3000_poses(vp):
     assert merged.purity >= 0.99, merged
     # the same run, re-solved with the file's noise and our ids, is near the file's solution
     est = run_landmark_slam(vp, file_slam_settings(), last_pose=last).estimate(polish=True)
-    ours = run_landmark_slam(
-        vp,
-        file_slam_settings(),
-        last_pose=last,
-        tree_ids=association_ids(front.associations, len(vp.obs_tree)),
-    ).estimate(polish=True)
-    rms = np.sqrt(np.mean(np.sum((ours.poses_xyyaw[:, :2] - est.poses_xyyaw[:, :2]) ** 2, axis=1)))
+    ours = run_landmark_slam(vp, file_slam_settings(), last_pose=last, tree_ids=all_ids).estimate(polish=True)
+    rms = _position_rms(ours, est)
     assert rms < 1.0, rms
     # the trunks that are two, split on the re-solved map (measured: 5 splits, all of single
     # trees of the file, their passes' centres 1.4-1.8 m apart: purity unchanged, poses 0.36 ->
@@ -92,11 +93,10 @@ def test_own_associations_on_the_first_3000_poses(vp):
     from slam.map_refinement import split_merged_trunks
     from slam.victoria_park import sighting_points
 
-    all_ids = association_ids(front.associations, len(vp.obs_tree))
     split = split_merged_trunks(all_ids, vp.obs_pose, sighting_points(vp, ours.pose_ids, ours.poses_xyyaw))
     assert split.splits
     after = association_scores(split.trunk_ids[seen], truth)
     assert after.purity >= scores.purity and after.recovered >= scores.recovered, (after, scores)
     refined = run_landmark_slam(vp, file_slam_settings(), last_pose=last, tree_ids=split.trunk_ids).estimate(True)
-    rms_refined = np.sqrt(np.mean(np.sum((refined.poses_xyyaw[:, :2] - est.poses_xyyaw[:, :2]) ** 2, axis=1)))
+    rms_refined = _position_rms(refined, est)
     assert rms_refined < 0.9 * rms, (rms_refined, rms)
