@@ -55,7 +55,14 @@ def main() -> None:
     )
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
     parser.add_argument("--seed", type=int, default=0, help="the draw of bearing noise and false bearings")
-    parser.add_argument("--loop-closures", action="store_true", help="re-observe trunks mapped earlier")
+    parser.add_argument(
+        "--ranged-only",
+        action="store_true",
+        help="only the trunks within --ranges-within-m are seen (false detections get a range too)",
+    )
+    parser.add_argument(
+        "--loop-closures", action="store_true", help="close loops after the run (slam.loop_closure; ranged trunks)"
+    )
     args = parser.parse_args()
     bag = next(args.run.glob("*.mcap"))
     truth_dir = args.run / "truth"
@@ -77,6 +84,7 @@ def main() -> None:
         min_width_px=args.min_width_px,
         range_within_m=args.ranges_within_m,
         seed=args.seed,
+        ranged_only=args.ranged_only,
     )
     seen = seen_in_visible_csv(truth_dir, frame_stamps, bs)
     true_at_frames = poses_at(truth, frame_stamps)
@@ -119,6 +127,7 @@ def main() -> None:
         "odometry_covariance_scale": args.odometry_scale,
         "odometry_scale_prior": args.scale_prior,
         "robust_kernel": args.robust_kernel,
+        "ranged_only": args.ranged_only,
         "loop_closures": args.loop_closures,
         "odometry_scale_estimated": result.diagnostics["odometry_scale"],
         "known_ids_odometry_scale_estimated": oracle.diagnostics["odometry_scale"],
@@ -153,7 +162,7 @@ def main() -> None:
         est_sim.alignment.apply_xy(result.trajectory.poses_xyyaw[:, :2]),
         est_sim.alignment.apply_xy(result.trunk_map.positions_xy_m),
         dead_sim.alignment.apply_xy(dead.poses_xyyaw[:, :2]),
-        "bearing-only SLAM on the simulator's truth bearings (Sim(2)-aligned)",
+        f"{'range + bearing' if args.ranges_within_m else 'bearing-only'} SLAM on the simulator's truth (Sim(2)-aligned)",
         truth.poses_xyyaw[:, :2],
         trunk_xy,
         required_xy,

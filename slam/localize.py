@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from slam.association import AssociatingSlam, AssociationSettings, Measurement
 from slam.errors import RecordError
 from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
+from slam.loop_closure import RegistrationSettings, TrunkSightings, closure_pairs, find_closures, merge_ids
 from slam.smoother import LandmarkSlam, SlamSettings
 from slam.types import BearingObservation, Odometry, Trajectory2D, TrunkMap
 
@@ -30,6 +31,10 @@ class LocalizeSettings:
     slam: SlamSettings = field(default_factory=SlamSettings)
     association: AssociationSettings = field(default_factory=AssociationSettings)
     odometry_covariance_scale: float = 1.0  # > 1 when the odometry's covariance is optimistic
+    # after the run, stretches of the map registered onto the older map close loops
+    # (slam.loop_closure; None: not tried); each round re-solves the run with the merged ids
+    loop_closure: RegistrationSettings | None = None
+    loop_closure_rounds: int = 3
 
 
 @dataclass(frozen=True)
@@ -49,11 +54,55 @@ def localize(
     observations: Sequence[BearingObservation],
     settings: LocalizeSettings = LocalizeSettings(),
     start_pose_xyyaw=(0.0, 0.0, 0.0),
-    known_ids: Sequence[int] | None = None,
+    known_ids: Sequence[int] | NDArray[np.int64] | None = None,
 ) -> SlamResult:
     """Run the back end over a recorded run (see the module). The map frame is the pose
     ``start_pose_xyyaw`` at the first keyframe. ``known_ids`` (one per observation, < 0:
-    leave it out) replaces the data association, e.g. to measure what association costs."""
+    leave it out) replaces the data association, e.g. to measure what association costs.
+    With ``settings.loop_closure`` (and no ``known_ids``) the run is then re-solved with the
+    ids that registering its map's stretches merged, for up to ``loop_closure_rounds`` rounds."""
+    t0 = time.perf_counter()
+    result = _solve(odometry, observations, settings, start_pose_xyyaw, known_ids)
+    if known_ids is not None or settings.loop_closure is None:
+        return result
+    association = result.diagnostics["association"]
+    rounds = []
+    for _ in range(settings.loop_closure_rounds):
+        stretches = find_closures(trunk_sightings(result, observations), settings.loop_closure)
+        pairs = closure_pairs(stretches)
+        rounds.append(
+            {"stretches": len(stretches), "closed": sum(s.accepted for s in stretches), "merged_trunks": len(pairs)}
+        )
+        if not pairs:
+            break
+        result = _solve(odometry, observations, settings, start_pose_xyyaw, merge_ids(result.trunk_ids, pairs))
+    result.diagnostics["association"] = association
+    result.diagnostics["loop_closure_rounds"] = rounds
+    result.diagnostics["total_s"] = time.perf_counter() - t0
+    return result
+
+
+def trunk_sightings(result: SlamResult, observations: Sequence[BearingObservation]) -> TrunkSightings:
+    """What ``slam.loop_closure`` registers: each observation's trunk, keyframe and range,
+    and the map."""
+    stamps = result.keyframes.stamps_ns
+    obs_stamps = np.array([o.stamp_ns for o in observations], np.int64)
+    keyframes = np.clip(np.searchsorted(stamps, obs_stamps), 0, len(stamps) - 1)
+    ranged = np.array([o.range_m is not None for o in observations], bool)
+    bearings = np.array([o.bearing_rad for o in observations], np.float64)
+    return TrunkSightings(
+        result.trunk_ids, keyframes, ranged, bearings, result.trunk_map.ids, result.trunk_map.positions_xy_m
+    )
+
+
+def _solve(
+    odometry: Sequence[Odometry],
+    observations: Sequence[BearingObservation],
+    settings: LocalizeSettings,
+    start_pose_xyyaw,
+    known_ids: Sequence[int] | NDArray[np.int64] | None,
+) -> SlamResult:
+    """One pass of the back end over the run: associated by the front end, or ``known_ids``."""
     t0 = time.perf_counter()
     track = OdometryTrack(odometry)
     by_stamp: dict[int, list[int]] = {}

@@ -441,7 +441,8 @@ def localize(
         bool,
         typer.Option(
             "--loop-closures/--no-loop-closures",
-            help="Let detections re-observe trunks mapped earlier (off: on the simulated vineyards most were wrong).",
+            help="After the run, close loops by registering stretches of the trunk map onto the older map "
+            "(trunks with ranges only: give --ranges-within-m).",
         ),
     ] = False,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
@@ -482,6 +483,11 @@ def localize(
         )
     elif summary["odometry_scale"] is not None:
         _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
+    for k, r in enumerate(summary["diagnostics"].get("loop_closure_rounds", [])):
+        _echo(
+            f"loop closure, round {k + 1}: {r['closed']} of {r['stretches']} stretches registered onto the older map, "
+            f"{r['merged_trunks']} trunks merged"
+        )
     _echo(
         f"localized: {out / 'trajectory.tum'}  ({summary['keyframes']} keyframes, {summary['trunks']} trunks, "
         f"{summary['bearings_associated']}/{summary['bearings']} bearings associated)"

@@ -263,11 +263,14 @@ def localize_settings(
     before a track is a trunk, trunks beyond ``max_range_m`` not mapped,
     the odometry covariance times ``odometry_covariance_scale`` (default
     ``DEFAULT_ODOMETRY_COVARIANCE_SCALE``), the odometry's scale estimated
-    with a prior of ``odometry_scale_prior_sigma`` (0: not estimated), re-observation of trunks
-    mapped earlier (loop closures) only with ``loop_closures``. The defaults are the best of
-    those measured on the simulated vineyards (docs/benchmarks.md)."""
+    with a prior of ``odometry_scale_prior_sigma`` (0: not estimated). No detection re-observes
+    a trunk mapped long ago (online, in rows of look-alike trunks, most such decisions were
+    wrong); with ``loop_closures`` the loops are closed after the run instead, by registering
+    stretches of the map onto the older map (``slam.loop_closure``: trunks with ranges only).
+    The defaults are the best of those measured on the simulated vineyards (docs/benchmarks.md)."""
     from slam.association import AssociationSettings
     from slam.localize import LocalizeSettings
+    from slam.loop_closure import RegistrationSettings
     from slam.smoother import SlamSettings
 
     return LocalizeSettings(
@@ -280,18 +283,19 @@ def localize_settings(
         # continuity means seen a moment ago: 8 keyframes (2.4 m of travel at 0.3 m); with 25 a
         # mapped trunk's ray took over the next trunk's track. A track becomes a trunk at 4
         # sightings (3 let more mixed tracks in). Both measured on two vineyards (docs/benchmarks.md).
-        # Loop closures off: on the simulator's truth bearings 9 in 10 of the re-observations and
-        # merges were of the wrong trunk (rows of look-alike trunks), and without them all three
-        # runs localize better (docs/benchmarks.md)
+        # No online re-observation: on the simulator's truth bearings 9 in 10 of the
+        # re-observations and merges were of the wrong trunk (rows of look-alike trunks), and
+        # without them all three runs localize better (docs/benchmarks.md)
         association=AssociationSettings(
             max_range_m=max_range_m,
             min_parallax_deg=5.0,
             active_keyframes=8,
             min_sightings=4,
-            single_reobservation=loop_closures,
-            track_reobservation=loop_closures,
+            single_reobservation=False,
+            track_reobservation=False,
         ),
         odometry_covariance_scale=odometry_covariance_scale,
+        loop_closure=RegistrationSettings() if loop_closures else None,
     )
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam.types import BearingObservation, Trajectory2D
+from vitrude.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,13 @@ class TruthBearingSettings:
     range_within_m: float | None = None  # trunks nearer than this also get a range ...
     range_sigma_fraction: float = 0.12  # ... with this relative sigma (the detector's flat-ground
     # ranges: robust sigma 0.35 m within 4 m, docs/detection.md)
+    # only the trunks within range_within_m are seen, and the false detections have a range too
+    # (uniform from 1 m to range_within_m): a sensor that ranges everything it reports
+    ranged_only: bool = False
+
+    def __post_init__(self) -> None:
+        if self.ranged_only and self.range_within_m is None:
+            raise ConfigError("truth bearings: ranged_only needs range_within_m (the range a sensor ranges within)")
 
 
 def bearings_from_truth(
@@ -48,10 +56,13 @@ def bearings_from_truth(
     truth: list[int] = []
     for stamp, pose, ids in zip(frame_stamps_ns, true_poses_xyyaw, seen_ids, strict=True):
         x, y, yaw = pose
+        n_before = len(truth)
         for t in ids:
             tx, ty = trunk_xy_m[index[int(t)]]
             b = math.atan2(ty - y, tx - x) - yaw + rng.normal(0, sigma)
             r = math.hypot(tx - x, ty - y)
+            if settings.ranged_only and r > settings.range_within_m:  # type: ignore[operator]
+                continue
             range_m = range_sigma = None
             if settings.range_within_m is not None and r <= settings.range_within_m:
                 range_sigma = settings.range_sigma_fraction * r
@@ -60,8 +71,14 @@ def bearings_from_truth(
                 BearingObservation(int(stamp), float(math.remainder(b, 2 * math.pi)), sigma, range_m, range_sigma)
             )
             truth.append(int(t))
-        for _ in range(rng.binomial(len(ids), settings.false_fraction) if len(ids) else 0):
-            obs.append(BearingObservation(int(stamp), float(rng.uniform(-1, 1) * settings.half_fov_rad), sigma))
+        n_seen = sum(1 for t in truth[n_before:] if t >= 0)
+        for _ in range(rng.binomial(n_seen, settings.false_fraction) if n_seen else 0):
+            bearing = float(rng.uniform(-1, 1) * settings.half_fov_rad)
+            if settings.ranged_only:
+                r = float(rng.uniform(1.0, settings.range_within_m))  # type: ignore[arg-type]
+                obs.append(BearingObservation(int(stamp), bearing, sigma, r, settings.range_sigma_fraction * r))
+            else:
+                obs.append(BearingObservation(int(stamp), bearing, sigma))
             truth.append(-1)
     return obs, np.array(truth, np.int64)
 

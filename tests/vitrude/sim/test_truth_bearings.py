@@ -1,0 +1,45 @@
+import math
+
+import numpy as np
+import pytest
+
+from vitrude.errors import ConfigError
+from vitrude.sim.truth_bearings import TruthBearingSettings, bearings_from_truth
+
+
+def _scene():
+    """Two frames of a robot at the origin (yaw 0, then 90 deg) seeing trunks 2, 4 and 9 m ahead."""
+    stamps = np.array([10, 20], np.int64)
+    poses = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, math.pi / 2]])
+    ids = np.array([7, 8, 9], np.int64)
+    xy = np.array([[2.0, 0.0], [4.0, 0.5], [9.0, -1.0]])
+    seen = [ids, ids]
+    return stamps, poses, seen, ids, xy
+
+
+def test_noise_free_bearings_and_ranges_are_the_geometry():
+    stamps, poses, seen, ids, xy = _scene()
+    settings = TruthBearingSettings(sigma_deg=1e-9, false_fraction=0.0, range_within_m=5.0, range_sigma_fraction=1e-12)
+    obs, truth = bearings_from_truth(stamps, poses, seen, ids, xy, settings)
+    assert truth.tolist() == [7, 8, 9, 7, 8, 9]
+    expected = [math.atan2(y, x) for x, y in xy]
+    np.testing.assert_allclose([o.bearing_rad for o in obs[:3]], expected, atol=1e-9)
+    np.testing.assert_allclose(
+        [o.bearing_rad for o in obs[3:]], [math.remainder(b - math.pi / 2, 2 * math.pi) for b in expected], atol=1e-9
+    )
+    # ranges only within 5 m
+    assert [o.range_m is not None for o in obs[:3]] == [True, True, False]
+    assert obs[1].range_m == pytest.approx(math.hypot(4.0, 0.5), abs=1e-9)
+
+
+def test_ranged_only_sees_the_near_trunks_and_ranges_its_false_detections():
+    stamps, poses, seen, ids, xy = _scene()
+    settings = TruthBearingSettings(false_fraction=1.0, range_within_m=5.0, ranged_only=True, seed=3)
+    obs, truth = bearings_from_truth(stamps, poses, seen, ids, xy, settings)
+    assert 9 not in truth.tolist()  # 9.06 m away: not seen
+    assert all(o.range_m is not None for o in obs)
+    false = [o for o, t in zip(obs, truth, strict=True) if t < 0]
+    assert len(false) == 4  # one per true detection (false_fraction 1)
+    assert all(1.0 <= o.range_m <= 5.0 for o in false)
+    with pytest.raises(ConfigError):
+        TruthBearingSettings(ranged_only=True)
