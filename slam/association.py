@@ -4,7 +4,8 @@ Two questions, answered with different evidence:
 
 1. **Continuity** (is this the trunk I saw a moment ago?). Every object seen within the last
    ``active_keyframes`` keyframes (a mapped trunk or a tentative track) predicts the new
-   detection from its last sighting, moved with the current pose estimate: over a few
+   detection from its latest sightings (the world points of those with a range fused, else
+   its rays), moved with the current pose estimate: over a few
    keyframes the odometry is accurate, so the gate is the sensor's own noise
    (``local_bearing_sigma_rad``, ``local_range_sigma_m``) plus a little drift per keyframe.
    Detections and objects are assigned globally per keyframe with the Hungarian method
@@ -70,6 +71,9 @@ class AssociationSettings:
     # that triangulates is always a new trunk
     track_reobservation: bool = True
     ray_window: int = 10  # bearing-only objects predict from their latest rays
+    # objects with ranges predict from the fused world points of their latest ranged sightings
+    # (False: from the latest one alone; its gate let false detections in, docs/benchmarks.md)
+    fuse_ranged_sightings: bool = True
     reobservation_sightings: int = 5  # a track's latest sightings tested against a mapped trunk
     # a ranged track that times out short of min_sightings waits, dormant, for a later pass
     # to see its trunk again (its sightings then count together)
@@ -181,6 +185,14 @@ def world_point(pose_xyyaw: NDArray[np.float64], m: Measurement, r_meas: NDArray
     a = float(pose_xyyaw[2]) + m.bearing_rad
     j = np.array([[-r * math.sin(a), math.cos(a)], [r * math.cos(a), math.sin(a)]])
     return point, j @ r_meas @ j.T
+
+
+def fuse_points(points: list[tuple[NDArray[np.float64], NDArray[np.float64]]]):
+    """Independent estimates (point (2,), covariance (2, 2)) of one point fused: the
+    information-weighted mean and its covariance."""
+    info = sum(np.linalg.inv(cov) for _p, cov in points)
+    cov = np.linalg.inv(info)
+    return cov @ sum(np.linalg.solve(c, p) for p, c in points), cov
 
 
 class AssociatingSlam:
@@ -310,13 +322,22 @@ class AssociatingSlam:
 
     def _predictor(self, obj: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """What ``obj`` predicts from, computed once per keyframe: (point, its (2, 2)
-        covariance), or None for a bearing-only track whose rays do not meet yet. The world
-        point of its latest sighting with a range (a detector gives ranges only sometimes),
-        else its rays' point."""
-        for pose_id, m in reversed(obj.sightings[-self.settings.ray_window :]):
-            if m.range_m is not None:
-                return world_point(self._pose(pose_id), m, self._local_cov(m))
-        return self._bearing_only_point(obj)
+        covariance), or None for a bearing-only track whose rays do not meet yet. With ranged
+        sightings among its latest ``ray_window``: their world points fused (information-weighted
+        mean; a detector gives ranges only sometimes), else its rays' point."""
+        ranged = [(p, m) for p, m in obj.sightings[-self.settings.ray_window :] if m.range_m is not None]
+        if not ranged:
+            return self._bearing_only_point(obj)
+        if not self.settings.fuse_ranged_sightings:
+            ranged = ranged[-1:]
+        # an older sighting's point drifts against the latest's as a random walk over the poses between
+        latest = obj.sightings[-1][0]
+        drift = self.settings.local_drift_m_per_keyframe
+        points = []
+        for p, m in ranged:
+            point, cov = world_point(self._pose(p), m, self._local_cov(m))
+            points.append((point, cov + drift**2 * (latest - p) * np.eye(2)))
+        return fuse_points(points)
 
     def _continuity_cost(self, obj: _Object, predictor, pose: NDArray[np.float64], m: Measurement) -> float:
         """Squared Mahalanobis distance of ``m`` to what ``obj`` predicts (``_predictor``)."""

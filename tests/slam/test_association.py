@@ -46,13 +46,16 @@ def _rows_world(spacing_m=1.0, length_m=30.0, half_width_m=1.4):
     return np.vstack([left, right])
 
 
-def _drive(trunks, with_range, false_rate=0.1, seed=0, step_m=0.25, n_steps=100):
-    """Drive down the alley; returns (AssociatingSlam, true ids per detection index, truth poses)."""
+def _drive(trunks, with_range, false_rate=0.1, seed=0, step_m=0.25, n_steps=100, range_sigma_fraction=None, **assoc):
+    """Drive down the alley; returns (AssociatingSlam, true ids per detection index, truth
+    poses). Ranges have a 5 cm sigma, or ``range_sigma_fraction`` of the range;  ``assoc``
+    overrides association settings."""
     rng = np.random.default_rng(seed)
-    sigma_b, sigma_r = 0.01, 0.05
+    sigma_b = 0.01
     settings = SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0)
     front = AssociatingSlam(
-        LandmarkSlam(settings), AssociationSettings(min_parallax_deg=5.0, max_range_m=10.0, active_keyframes=8)
+        LandmarkSlam(settings),
+        AssociationSettings(min_parallax_deg=5.0, max_range_m=10.0, active_keyframes=8, **assoc),
     )
     poses = np.column_stack(
         [np.arange(n_steps) * step_m - 2.0, 0.05 * np.sin(np.arange(n_steps) / 9.0), np.zeros(n_steps)]
@@ -75,6 +78,7 @@ def _drive(trunks, with_range, false_rate=0.1, seed=0, step_m=0.25, n_steps=100)
             r = math.hypot(dx, dy)
             b = math.atan2(dy, dx) - yaw
             if 0.8 < r < 6.0 and abs(b) < math.radians(60):
+                sigma_r = 0.05 if range_sigma_fraction is None else range_sigma_fraction * r
                 truth_ids.append(j)
                 measurements.append(
                     Measurement(
@@ -88,15 +92,10 @@ def _drive(trunks, with_range, false_rate=0.1, seed=0, step_m=0.25, n_steps=100)
         n_false = rng.binomial(len(measurements), false_rate)
         for _ in range(n_false):  # clutter: anywhere in the field of view
             truth_ids.append(-1)
-            measurements.append(
-                Measurement(
-                    len(truth_ids) - 1,
-                    rng.uniform(-1.0, 1.0),
-                    sigma_b,
-                    rng.uniform(1.0, 6.0) if with_range else None,
-                    sigma_r if with_range else None,
-                )
-            )
+            bearing = rng.uniform(-1.0, 1.0)
+            r = rng.uniform(1.0, 6.0) if with_range else None
+            sigma = None if r is None else 0.05 if range_sigma_fraction is None else range_sigma_fraction * r
+            measurements.append(Measurement(len(truth_ids) - 1, bearing, sigma_b, r, sigma))
         front.observe(measurements)
         front.update()
     front.finish()
@@ -138,6 +137,25 @@ def test_rows_of_trunks_one_metre_apart_with_false_detections(
     assert np.median(errors) < map_median_m, np.round(np.sort(errors), 3)
     if map_max_m is not None:
         assert np.max(errors) < map_max_m, np.round(np.sort(errors)[-5:], 3)
+
+
+def test_loose_ranges_gate_tightly_once_an_objects_sightings_are_fused():
+    """Ranges with a 12 % sigma (the simulator check's) and 10 % clutter: a track predicting
+    from its latest sighting alone gates 0.5 m along the ray and hops to the next trunk of the
+    row (measured 97.0 % purity); its ranged sightings fused, 98.2 % (seeds 1-3: 99.3-99.7 %
+    against 95.3-96.7 %)."""
+    purity = {}
+    for fuse in (True, False):
+        front, truth, _poses = _drive(
+            _rows_world(), True, false_rate=0.1, range_sigma_fraction=0.12, fuse_ranged_sightings=fuse
+        )
+        est_ids = np.full(len(truth), -1)
+        for k, t in front.associations.items():
+            if t is not None:
+                est_ids[k] = t
+        real = truth >= 0
+        purity[fuse] = association_scores(est_ids[real], truth[real]).purity
+    assert purity[True] >= 0.98 and purity[True] - purity[False] >= 0.01, purity
 
 
 def test_without_continuity_gates_rows_one_metre_apart_are_confused():
