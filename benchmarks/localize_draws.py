@@ -3,7 +3,7 @@
     vitrude detect RUN/default.mcap --model MODEL --out DET
     python benchmarks/localize_draws.py --run RUN --detections DET/detections.csv [--draws 5]
 
-The back end with its own association can be chaotic (with loop closures on, a handful of
+The back end with its own association can be chaotic (with online re-observation on, a handful of
 association decisions flipped the error by half a metre, docs/benchmarks.md): this runs the
 same localization with the odometry
 covariance scaled by 1 +- 0.001 k (k = 0, 1, -1, 2, -2, ...), which moves nothing a user could
@@ -100,7 +100,9 @@ def main() -> None:
     parser.add_argument("--odometry-scale", type=float, default=None, help="odometry covariance multiplier")
     parser.add_argument("--max-range-m", type=float, default=8.0)
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
-    parser.add_argument("--loop-closures", action="store_true", help="re-observe trunks mapped earlier")
+    parser.add_argument(
+        "--loop-closures", action="store_true", help="close loops after the run (slam.loop_closure; ranged trunks)"
+    )
     args = parser.parse_args()
     draws, dead = localize_draws(
         args.run,

@@ -45,7 +45,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("build/localize_vineyards"))
     parser.add_argument("--seeds", nargs="+", default=["default", "11", "12"], help="'default' or scene seeds")
     parser.add_argument("--draws", type=int, default=3)
-    parser.add_argument("--loop-closures", action="store_true", help="re-observe trunks mapped earlier")
+    parser.add_argument(
+        "--loop-closures", action="store_true", help="close loops after the run (slam.loop_closure; ranged trunks)"
+    )
     args = parser.parse_args()
     rows = []
     for seed in args.seeds:

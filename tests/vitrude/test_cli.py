@@ -162,6 +162,9 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     summary2 = json.loads((tmp_path / "loc2" / "summary.json").read_text())
     assert summary2["robust_kernel"] == "cauchy" and summary2["ranges_within_m"] == 8.0
     assert summary2["loop_closures"] is True and summary["loop_closures"] is False
+    # loops closed after the run: one round tried (3 s of driving: nothing older to register onto)
+    assert len(summary2["diagnostics"]["loop_closure_rounds"]) == 1 and "loop closure, round 1" in ranged.stdout
+    assert "loop_closure_rounds" not in summary["diagnostics"]
     assert summary["odometry_covariance_scale"] == 3.0  # the vineyard default (docs/benchmarks.md)
     if summary2["with_range"]:
         assert 0.9 < summary2["odometry_scale"] < 1.1 and "odometry scale" in ranged.stdout
