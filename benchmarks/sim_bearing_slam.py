@@ -1,9 +1,9 @@
 """The SLAM back end on the simulator's truth (issue 4): bearings of the trunks visible.csv
 says are seen, plus noise and 10 % false bearings, no detector, no ids (bearing only unless
---ranges-within-m); wheel odometry from the run's bag. Scored against truth/: ATE (SE(2)- and Sim(2)-aligned: bearings
-carry no scale, so the odometry's scale error stays) beside dead reckoning's and beside the
-same back end given the true ids, map recall / precision / RMSE (the trunks seen from >= 5
-keyframes), association purity.
+--ranges-within-m); wheel odometry from the run's bag. Scored against truth/: ATE (SE(2)- and
+Sim(2)-aligned: bearings carry no scale, so the odometry's scale error stays) beside dead
+reckoning's and beside the same back end given the true ids, map recall / precision / RMSE
+(the trunks seen from >= 5 keyframes), association purity.
 
     vitrude simulate --scene default --out RUN      # once
     python benchmarks/sim_bearing_slam.py --run RUN --out DIR

@@ -330,7 +330,8 @@ class AssociatingSlam:
             return self._bearing_only_point(obj)
         if not self.settings.fuse_ranged_sightings:
             ranged = ranged[-1:]
-        # an older sighting's point drifts against the latest's as a random walk over the poses between
+        # an older sighting's point drifts against the latest's as a random walk over the poses
+        # between (pose ids count keyframes)
         latest = obj.sightings[-1][0]
         drift = self.settings.local_drift_m_per_keyframe
         points = []

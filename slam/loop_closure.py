@@ -12,14 +12,24 @@ is moved rigidly over a grid of rotations and translations (about its centroid, 
 ``search_deg`` and ``search_m``) and each placement is scored by how well its trunks land on the
 older ones: the sum over the stretch of a Gaussian kernel of ``point_sigma_m`` on the distance to
 the nearest older trunk (a correlative scan matcher: Olson, "Real-time correlative scan
-matching", ICRA 2009). The stretch closes the loop when its best placement scores at least
-``min_score_ratio`` times the best placement ``rival_distance_m`` or more away from it (the
-next vine, the next row) and puts ``min_inliers`` trunks within ``inlier_distance_m`` of an
-older trunk, one to one; those trunks are then the older ones (their ids are merged).
+matching", ICRA 2009). The stretch closes the loop when its best placement
+
+- scores at least ``min_score_ratio`` times the best placement ``rival_distance_m`` or more
+  away from it (the next vine, the next row),
+- puts ``min_inliers`` trunks within ``inlier_distance_m`` of an older trunk, one to one, with
+  ``min_inliers_per_side`` of them on each side of the robot (an alley revisited shows both of
+  its rows),
+- and an overlapping stretch passes too, pairing the trunks both hold with the same older ones
+  (a chance alias rarely repeats from one stretch to the next);
+
+those trunks are then the older ones (their ids are merged). What no test here can tell apart
+is a whole alley one terrace away when the drift brings it within the search: the rows are laid
+out alike (``search_m`` bounds the drift believed possible).
 
 Only trunks mapped from range + bearing sightings take part (``min_ranged_sightings``): a
 bearing-only map of a stretch is too loose to show the pattern (measured: its best placements
-score a third of a ranged stretch's and are never the right ones).
+score a third of a ranged stretch's and are never the right ones; keeping only the trunks whose
+rays span 15 deg, none passed).
 
 Plain numpy and scipy: trunk positions and ids in, pairs of ids out; ``slam.localize`` re-solves
 the run with the merged ids.
@@ -152,17 +162,17 @@ def best_and_rival(
 ) -> tuple[Placement, Placement | None]:
     """The best placement and the best one whose translation is at least ``rival_distance_m``
     from the best's (any rotation); None when the search holds no such placement."""
-    k, i, j = np.unravel_index(int(np.argmax(scores)), scores.shape)
-    best = Placement(float(scores[k, i, j]), float(rotations[k]), (float(translations[j]), float(translations[i])))
+
+    def at_max(values: NDArray[np.float64]) -> Placement:
+        k, i, j = np.unravel_index(int(np.argmax(values)), values.shape)
+        return Placement(float(scores[k, i, j]), float(rotations[k]), (float(translations[j]), float(translations[i])))
+
+    best = at_max(scores)
     ty, tx = np.meshgrid(translations, translations, indexing="ij")
     far = np.hypot(tx - best.translation_m[0], ty - best.translation_m[1]) >= rival_distance_m
     if not far.any():
         return best, None
-    masked = np.where(far[None, :, :], scores, -np.inf)
-    k, i, j = np.unravel_index(int(np.argmax(masked)), masked.shape)
-    return best, Placement(
-        float(scores[k, i, j]), float(rotations[k]), (float(translations[j]), float(translations[i]))
-    )
+    return best, at_max(np.where(far[None, :, :], scores, -np.inf))
 
 
 def place(stretch_xy_m: NDArray[np.float64], placement: Placement) -> NDArray[np.float64]:

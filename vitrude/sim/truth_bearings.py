@@ -71,7 +71,7 @@ def bearings_from_truth(
                 BearingObservation(int(stamp), float(math.remainder(b, 2 * math.pi)), sigma, range_m, range_sigma)
             )
             truth.append(int(t))
-        n_seen = sum(1 for t in truth[n_before:] if t >= 0)
+        n_seen = len(truth) - n_before  # the trunks of this frame seen (no false ones yet)
         for _ in range(rng.binomial(n_seen, settings.false_fraction) if n_seen else 0):
             bearing = float(rng.uniform(-1, 1) * settings.half_fov_rad)
             if settings.ranged_only:
