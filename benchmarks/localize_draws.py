@@ -3,10 +3,9 @@
     vitrude detect RUN/default.mcap --model MODEL --out DET
     python benchmarks/localize_draws.py --run RUN --detections DET/detections.csv [--draws 5]
 
-The back end with its own association can be chaotic (with online re-observation on, a handful of
-association decisions flipped the error by half a metre, docs/benchmarks.md): this runs the
-same localization with the odometry
-covariance scaled by 1 +- 0.001 k (k = 0, 1, -1, 2, -2, ...), which moves nothing a user could
+The back end with its own association can be chaotic (with online re-observation on, a handful
+of association decisions flipped the error by half a metre, docs/benchmarks.md): this runs the
+same localization with the odometry covariance scaled by 1 +- 0.001 k (k = 0, 1, -1, 2, -2, ...), which moves nothing a user could
 see, and prints each draw's ATE (SE(2) aligned) beside dead reckoning's, then the median, the
 spread and how many draws beat dead reckoning. Each draw is `vitrude localize` itself
 (`vitrude.pipeline.localize_to_folder`, its results folder in DIR/draw_K); the options are its.

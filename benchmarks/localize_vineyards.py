@@ -6,7 +6,8 @@
 For each vineyard (the default scene, or the default scene with `--seed N`) this runs what a
 user would: `vitrude simulate` (DIR/<name>/run), `vitrude detect` on its bag with the truth
 (DIR/<name>/detections), then `vitrude localize` over near-identical draws
-(`localize_draws.py`: odometry covariance x1, x1.001, x0.999 ...; DIR/<name>/localize/draw_K).
+(`localize_draws.py`: the default odometry covariance factor times 1, 1.001, 0.999 ...;
+DIR/<name>/localize/draw_K).
 A vineyard already simulated or detected in DIR is reused. Prints, per vineyard, dead
 reckoning's ATE, each draw's and how many draws beat dead reckoning.
 """

@@ -334,11 +334,10 @@ class AssociatingSlam:
         # between (pose ids count keyframes)
         latest = obj.sightings[-1][0]
         drift = self.settings.local_drift_m_per_keyframe
-        points = []
-        for p, m in ranged:
-            point, cov = world_point(self._pose(p), m, self._local_cov(m))
-            points.append((point, cov + drift**2 * (latest - p) * np.eye(2)))
-        return fuse_points(points)
+        points = self._world_points(ranged, self._local_cov)
+        return fuse_points(
+            [(x, c + drift**2 * (latest - p) * np.eye(2)) for (p, _m), (x, c) in zip(ranged, points, strict=True)]
+        )
 
     def _continuity_cost(self, obj: _Object, predictor, pose: NDArray[np.float64], m: Measurement) -> float:
         """Squared Mahalanobis distance of ``m`` to what ``obj`` predicts (``_predictor``)."""
@@ -357,6 +356,11 @@ class AssociatingSlam:
         if cached is None:
             cached = self._pose_cache[pose_id] = self.slam.pose_xyyaw(pose_id)
         return cached
+
+    def _world_points(self, ranged: list[tuple[int, Measurement]], noise=_noise) -> list[tuple[NDArray, NDArray]]:
+        """Ranged sightings (pose id, detection) as world points with their (2, 2) covariances,
+        from the current pose estimates and ``noise(m)`` (the detection's own, by default)."""
+        return [world_point(self._pose(p), m, noise(m)) for p, m in ranged]
 
     def _bearing_only_point(self, obj: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """A point for a bearing-only object and its (2, 2) covariance from its rays (weak
@@ -544,7 +548,7 @@ class AssociatingSlam:
         sightings = track.sightings
         ranged = [(p, m) for p, m in sightings if m.range_m is not None]
         if ranged:
-            return np.mean([world_point(self._pose(p), m, _noise(m))[0] for p, m in ranged], axis=0)
+            return np.mean([x for x, _c in self._world_points(ranged)], axis=0)
         poses = np.array([self._pose(p) for p, _m in sightings])
         bearings = np.array([m.bearing_rad for _p, m in sightings])
         if parallax_rad(poses, bearings) < math.radians(self.settings.min_parallax_deg):
@@ -650,13 +654,9 @@ class AssociatingSlam:
         """A ranged track's mean world point (2,), its (2, 3) Jacobian with respect to the pose
         of its latest sighting (Pose2 tangent; the track's poses moved rigidly with it) and the
         (2, 2) covariance of the mean from the detections' noise."""
-        points, covs = [], []
-        for p, m in track.sightings:
-            if m.range_m is not None:
-                point, cov = world_point(self._pose(p), m, _noise(m))
-                points.append(point)
-                covs.append(cov)
-        mean = np.mean(points, axis=0)
+        points = self._world_points([(p, m) for p, m in track.sightings if m.range_m is not None])
+        covs = [c for _x, c in points]
+        mean = np.mean([x for x, _c in points], axis=0)
         x, y, yaw = self._pose(track.sightings[-1][0])
         c, s = math.cos(yaw), math.sin(yaw)
         lx, ly = c * (mean[0] - x) + s * (mean[1] - y), -s * (mean[0] - x) + c * (mean[1] - y)

@@ -66,9 +66,10 @@ def localize(
     if known_ids is not None or settings.loop_closure is None:
         return result
     association = result.diagnostics["association"]
+    columns = _observation_columns(observations)
     rounds = []
     for _ in range(settings.loop_closure_rounds):
-        stretches = find_closures(trunk_sightings(result, observations), settings.loop_closure)
+        stretches = find_closures(trunk_sightings(result, columns), settings.loop_closure)
         pairs = closure_pairs(stretches)
         rounds.append(
             {"stretches": len(stretches), "closed": sum(s.accepted for s in stretches), "merged_trunks": len(pairs)}
@@ -82,14 +83,21 @@ def localize(
     return result
 
 
-def trunk_sightings(result: SlamResult, observations: Sequence[BearingObservation]) -> TrunkSightings:
+def _observation_columns(observations: Sequence[BearingObservation]):
+    """Per observation (n,): stamp (ns), whether it has a range, bearing (rad)."""
+    return (
+        np.array([o.stamp_ns for o in observations], np.int64),
+        np.array([o.range_m is not None for o in observations], bool),
+        np.array([o.bearing_rad for o in observations], np.float64),
+    )
+
+
+def trunk_sightings(result: SlamResult, columns) -> TrunkSightings:
     """What ``slam.loop_closure`` registers: each observation's trunk, keyframe and range,
-    and the map."""
-    stamps = result.keyframes.stamps_ns
-    obs_stamps = np.array([o.stamp_ns for o in observations], np.int64)
-    keyframes = np.clip(np.searchsorted(stamps, obs_stamps), 0, len(stamps) - 1)
-    ranged = np.array([o.range_m is not None for o in observations], bool)
-    bearings = np.array([o.bearing_rad for o in observations], np.float64)
+    and the map. ``columns``: the observations' (stamps, ranged, bearings), as
+    ``_observation_columns`` gives them (the same for every round)."""
+    stamps, ranged, bearings = columns
+    keyframes = np.clip(np.searchsorted(result.keyframes.stamps_ns, stamps), 0, len(result.keyframes.stamps_ns) - 1)
     return TrunkSightings(
         result.trunk_ids, keyframes, ranged, bearings, result.trunk_map.ids, result.trunk_map.positions_xy_m
     )

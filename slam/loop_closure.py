@@ -38,13 +38,14 @@ the run with the merged ids.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from slam.errors import RecordError
+from slam.map_refinement import passes
 
 
 @dataclass(frozen=True)
@@ -218,12 +219,6 @@ class TrunkSightings:
     trunk_xy_m: NDArray[np.float64]
 
 
-def _passes_ending(keyframes: NDArray[np.int64], gap: int) -> NDArray[np.int64]:
-    """The last keyframe of each pass of one trunk's sorted sighting keyframes."""
-    breaks = np.flatnonzero(np.diff(keyframes) > gap)
-    return np.append(keyframes[breaks], keyframes[-1])
-
-
 def find_closures(
     sightings: TrunkSightings, settings: RegistrationSettings = RegistrationSettings()
 ) -> list[StretchRegistration]:
@@ -239,7 +234,8 @@ def find_closures(
     last = max(int(e[-1]) for e in pass_ends.values())
     for k0 in range(0, last + 1, max(settings.window_keyframes // 2, 1)):
         stretch = [t for t, f in first.items() if k0 <= f < k0 + settings.window_keyframes]
-        older = [t for t, ends in pass_ends.items() if t not in stretch and ends[0] < k0 - settings.min_gap_keyframes]
+        # a stretch's trunks are first seen in it: their first pass cannot have ended before it
+        older = [t for t, ends in pass_ends.items() if ends[0] < k0 - settings.min_gap_keyframes]
         if len(stretch) < settings.min_trunks or len(older) < settings.min_trunks:
             continue
         s_xy = np.array([position[t] for t in stretch])
@@ -263,11 +259,8 @@ def find_closures(
     out = []
     for i, (reg, passed) in enumerate(tried):
         neighbours = [tried[j] for j in (i - 1, i + 1) if 0 <= j < len(tried)]
-        confirmed = passed and any(ok and _agree(reg, other, settings) for other, ok in neighbours)
         out.append(
-            StretchRegistration(
-                reg.first_keyframe, reg.n_stretch, reg.n_older, reg.best, reg.rival, reg.pairs, confirmed
-            )
+            replace(reg, accepted=passed and any(ok and _agree(reg, other, settings) for other, ok in neighbours))
         )
     return out
 
@@ -296,15 +289,17 @@ def _agree(a: StretchRegistration, b: StretchRegistration, settings: Registratio
 def _ranged_trunks(sightings: TrunkSightings, settings: RegistrationSettings):
     """Per trunk with ``min_ranged_sightings``: its first keyframe, the last keyframe of each
     of its passes, and whether it was seen on the left (the median bearing of its sightings)."""
-    obs_ids = sightings.observation_trunk_ids
+    order = np.argsort(sightings.observation_trunk_ids, kind="stable")
+    ids, starts = np.unique(sightings.observation_trunk_ids[order], return_index=True)
+    rows = dict(zip(ids.tolist(), np.split(order, starts[1:]), strict=True))  # observations per trunk
     first, pass_ends, left = {}, {}, {}
     for t in (int(t) for t in sightings.trunk_ids):
-        sel = obs_ids == t
+        sel = rows.get(t, order[:0])
         if int(np.sum(sightings.observation_ranged[sel])) < settings.min_ranged_sightings:
             continue
         kfs = np.sort(sightings.observation_keyframes[sel])
         first[t] = int(kfs[0])
-        pass_ends[t] = _passes_ending(kfs, settings.pass_gap_keyframes)
+        pass_ends[t] = np.array([kfs[g].max() for g in passes(kfs, settings.pass_gap_keyframes)])
         left[t] = bool(np.median(sightings.observation_bearings_rad[sel]) > 0)
     return first, pass_ends, left
 
