@@ -15,7 +15,10 @@ the file's noise models and our associations, so that (c) and (a) differ by the 
 only. Then the trunks that are two are split (slam.map_refinement: a trunk whose passes form
 two groups further apart than one tree's passes scatter) and the map re-solved: case (c) is
 that refined map; the online one is printed beside it. Scored against the file's ids (purity,
-trees recovered) and (a)'s poses.
+trees recovered) and (a)'s poses. Beside them, the purity geometry allows: every sighting given
+to the tree it fits best in (a)'s own map from (a)'s poses (slam.victoria_park.nearest_tree_ids),
+the most favourable map and poses there are; where the file's ids disagree with that, no
+association from the sightings' geometry can agree with them.
 
     python benchmarks/victoria_park.py --out DIR
 writes DIR/summary.json and, per case, DIR/<case>/trajectory.tum (one row per pose, timestamp =
@@ -50,6 +53,7 @@ from slam.victoria_park import (
     association_ids,
     file_slam_settings,
     load_victoria_park,
+    nearest_tree_ids,
     run_associating_slam,
     run_landmark_slam,
     sighting_points,
@@ -217,6 +221,15 @@ def main() -> None:
     groups = near_duplicate_trees(est)
     merged_truth = [groups.get(int(t), int(t)) for t in vp.obs_tree]
     fd = front.diagnostics
+    bound = nearest_tree_ids(vp, est.pose_ids, est.poses_xyyaw, est.landmark_ids, est.landmarks_xy_m)
+    bound_scores = association_scores(bound, vp.obs_tree)
+    rows["c_bound"] = {
+        "what": "each sighting to the tree it fits best in (a)'s map from (a)'s poses (per pose, one to one)",
+        "purity": bound_scores.purity,
+        "agreement_with_file": float((bound == vp.obs_tree).mean()),
+        "trees_recovered": bound_scores.recovered,
+        "trees_with_3_or_more": bound_scores.eligible,
+    }
     for key, ids, est_x in (("c_online", ids_online, est_online), ("c", ids_c, est_c)):
         scores = association_scores(ids, vp.obs_tree)
         rms = ate(trajectory_of(est_x), traj_a, align=False)
@@ -284,6 +297,11 @@ def main() -> None:
             f"{rc['trees_recovered']}/{rc['trees_with_3_or_more']} ({100 * rc['recovered_fraction']:.1f} %) | "
             f"{rc['n_trunks']} | {rc['pose_rms_vs_a_m']:.3f} | {rc['pose_max_vs_a_m']:.2f} | {seconds:.1f} |"
         )
+    rb = rows["c_bound"]
+    print(
+        f"| bound: (a)'s map and poses, each sighting to its best-fitting tree | {100 * rb['purity']:.2f} % | | "
+        f"{rb['trees_recovered']}/{rb['trees_with_3_or_more']} | {len(est.landmark_ids)} | 0 | 0 | |"
+    )
 
 
 if __name__ == "__main__":

@@ -168,6 +168,7 @@ def _solve(
         "polish_s": d.polish_time_s,
         "odometry_scale": d.odometry_scale,
         "odometry_scale_rejected": d.odometry_scale_rejected,
+        "landmark_covariances": d.landmark_covariances,
         "total_s": time.perf_counter() - t0,
         "association": dict(vars(front.diagnostics)),
     }

@@ -74,6 +74,7 @@ class SlamDiagnostics:
     polish_time_s: float = 0.0
     odometry_scale: float = 1.0  # estimated by the polish when asked for
     odometry_scale_rejected: float | None = None  # the estimate, when beyond the prior's bound
+    landmark_covariances: str = ""  # from the "batch" marginals at the final estimate, or "isam2"
 
 
 @dataclass(frozen=True)
@@ -355,8 +356,21 @@ class LandmarkSlam:
     def _landmark_covariances(
         self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ids: NDArray[np.int64]
     ) -> NDArray[np.float64]:
+        """(M, 2, 2) marginal covariances at the final estimate; where its linear system is
+        singular (e.g. a wrongly associated landmark pulled onto a pose that sees it: a
+        bearing at zero range has no Jacobian) iSAM2's, at its own linearisation point; NaN
+        where neither can be had. ``diagnostics.landmark_covariances`` says which."""
         try:
             marginals = gtsam.Marginals(graph, values)
+            self.diagnostics.landmark_covariances = "batch"
             return np.array([marginals.marginalCovariance(landmark_key(int(j))) for j in ids]).reshape(-1, 2, 2)
         except RuntimeError:
-            return np.full((len(ids), 2, 2), np.nan)
+            pass
+        out = np.full((len(ids), 2, 2), np.nan)
+        for n, j in enumerate(ids):
+            try:
+                out[n] = self.isam.marginalCovariance(landmark_key(int(j)))
+            except (RuntimeError, IndexError):  # singular there too, or not in iSAM2
+                continue
+        self.diagnostics.landmark_covariances = "isam2" if np.all(np.isfinite(out)) else "isam2, some missing"
+        return out

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
 
 from slam.errors import TrajectoryFileError
 
@@ -180,6 +181,42 @@ def sighting_points(
         n = index.get(int(p))
         if n is not None:
             out[k] = landmark_from_observation(poses_xyyaw[n], vp.obs_bearing_rad[k], vp.obs_range_m[k])
+    return out
+
+
+def nearest_tree_ids(
+    vp: VictoriaPark,
+    pose_ids: NDArray[np.int64],
+    poses_xyyaw: NDArray[np.float64],
+    tree_ids: NDArray[np.int64],
+    trees_xy_m: NDArray[np.float64],
+    bearing_sigma_rad: float = 0.034,
+    range_sigma_m: float = 0.14,
+) -> NDArray[np.int64]:
+    """(M,) for every sighting, the tree of a given map it fits best from the given poses: per
+    pose, a one-to-one assignment (Hungarian) of its sightings to the trees by the squared
+    Mahalanobis distance of each sighting's world point (along the ray ``range_sigma_m``,
+    across it ``range * bearing_sigma_rad``; the defaults are the robust residual spread at the
+    file's optimum). -1 where the sighting's pose is not among ``pose_ids``. With the file's own
+    solution as the map and poses, this is what geometry alone says each sighting is."""
+    index = {int(p): n for n, p in enumerate(pose_ids)}
+    trees = np.asarray(trees_xy_m, np.float64)
+    out = np.full(len(vp.obs_pose), -1, np.int64)
+    for pose, sightings in vp.observations_by_pose().items():
+        n = index.get(pose)
+        if n is None:
+            continue
+        k = np.asarray(sightings)
+        x, y, yaw = poses_xyyaw[n]
+        angle = yaw + vp.obs_bearing_rad[k]
+        along = np.column_stack([np.cos(angle), np.sin(angle)])  # (S, 2)
+        points = np.array([x, y]) + vp.obs_range_m[k, None] * along
+        offset = trees[None, :, :] - points[:, None, :]  # (S, T, 2)
+        d_along = np.einsum("stc,sc->st", offset, along)
+        d_across = offset[..., 1] * along[:, None, 0] - offset[..., 0] * along[:, None, 1]
+        cost = (d_along / range_sigma_m) ** 2 + (d_across / (vp.obs_range_m[k, None] * bearing_sigma_rad)) ** 2
+        rows, cols = linear_sum_assignment(cost)
+        out[k[rows]] = np.asarray(tree_ids, np.int64)[cols]
     return out
 
 

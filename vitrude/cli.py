@@ -483,6 +483,16 @@ def localize(
         )
     elif summary["odometry_scale"] is not None:
         _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
+    if summary["diagnostics"]["landmark_covariances"] != "batch":
+        _echo(
+            "trunk covariances: iSAM2's at its own linearisation point (the final estimate's system is "
+            "singular, usually a wrongly associated trunk on top of a pose)"
+            + (
+                "; some missing (NaN in trunks.csv)"
+                if "missing" in summary["diagnostics"]["landmark_covariances"]
+                else ""
+            )
+        )
     for k, r in enumerate(summary["diagnostics"].get("loop_closure_rounds", [])):
         _echo(
             f"loop closure, round {k + 1}: {r['closed']} of {r['stretches']} stretches registered onto the older map, "

@@ -46,6 +46,42 @@ def test_noise_free_observations_recover_landmarks_to_1e_6(with_range):
     assert np.all(np.linalg.eigvalsh(est.landmark_covariances) > 0)
 
 
+def test_landmark_covariances_fall_back_to_isam2_where_the_final_system_is_singular():
+    """A final graph in which trunk 9 is one ray (its range unconstrained): the batch marginals
+    cannot be had, iSAM2's (which saw every sighting) are; a trunk iSAM2 never saw stays NaN."""
+    import gtsam
+
+    from slam.graph import landmark_key, pose_key
+
+    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
+    slam.add_first_pose(0, POSES[0])
+    for i, pose in enumerate(POSES):
+        if i > 0:
+            slam.add_odometry(i, _increment(POSES[i - 1], pose), np.diag([1e-4, 1e-4, 1e-5]))
+        for j, point in LANDMARKS.items():
+            slam.add_observation(j, _bearing(pose, point), 0.01, float(np.hypot(*(point - pose[:2]))), 0.05)
+        slam.update()
+    values = slam.isam.calculateEstimate()
+    assert slam._landmark_covariances(slam.graph, values, np.array([7, 9])).shape == (2, 2, 2)
+    assert slam.diagnostics.landmark_covariances == "batch"
+    one_ray = gtsam.NonlinearFactorGraph()
+    for i in range(slam.graph.size()):
+        if landmark_key(9) not in slam.graph.at(i).keys():
+            one_ray.add(slam.graph.at(i))
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, 0.01)
+    one_ray.add(
+        gtsam.BearingFactor2D(pose_key(0), landmark_key(9), gtsam.Rot2(_bearing(POSES[0], LANDMARKS[9])), noise)
+    )
+    covs = slam._landmark_covariances(one_ray, values, np.array([7, 9]))
+    assert slam.diagnostics.landmark_covariances == "isam2"
+    for n, j in enumerate([7, 9]):
+        assert covs[n] == pytest.approx(slam.isam.marginalCovariance(landmark_key(j)))
+        assert np.all(np.linalg.eigvalsh(covs[n]) > 0)
+    covs = slam._landmark_covariances(one_ray, values, np.array([7, 9, 11]))
+    assert np.all(np.isnan(covs[2])) and np.all(np.isfinite(covs[:2]))
+    assert slam.diagnostics.landmark_covariances == "isam2, some missing"
+
+
 def test_bearing_only_landmark_waits_for_parallax():
     slam = LandmarkSlam(SlamSettings(min_parallax_deg=45.0))
     slam.add_first_pose(0)

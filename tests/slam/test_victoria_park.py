@@ -54,6 +54,37 @@ def test_bad_file(tmp_path):
         load_victoria_park(bad)
 
 
+def test_nearest_tree_ids_assigns_each_pose_one_to_one():
+    """Two trees 0.5 m apart seen from one pose, a third from another; a pose not given: -1."""
+    from slam.victoria_park import VictoriaPark, nearest_tree_ids
+
+    poses = np.array([[0.0, 0.0, 0.5], [10.0, 0.0, -1.0]])
+    trees = np.array([[5.0, 3.0], [5.0, 3.5], [12.0, -4.0]])
+    seen_from = np.array([1, 1, 2, 1, 3])  # pose ids; pose 3 is not in the map's poses
+    tree = np.array([7, 8, 9, 7, 9])
+    rel = trees[[0, 1, 2, 0, 2]] - poses[[0, 0, 1, 0, 1], :2]
+    bearing = np.arctan2(rel[:, 1], rel[:, 0]) - poses[[0, 0, 1, 0, 1], 2]
+    rng = np.hypot(*rel.T)
+    bearing[1] += 0.04  # the second tree's sighting drifts towards the first: still its own
+    rng[3] += 0.3  # a second sighting of tree 7 from pose 1: one to one, it takes what is left
+    vp = VictoriaPark(
+        odom_from=np.array([1]),
+        odom_to=np.array([2]),
+        odom_xyyaw=np.zeros((1, 3)),
+        odom_covariance=np.tile(np.eye(3), (1, 1, 1)),
+        obs_pose=seen_from,
+        obs_tree=tree,
+        obs_bearing_rad=bearing,
+        obs_range_m=rng,
+        obs_sigma_bearing_rad=np.full(5, 0.03),
+        obs_sigma_range_m=np.full(5, 0.1),
+    )
+    out = nearest_tree_ids(vp, np.array([1, 2]), poses, np.array([7, 8, 9]), trees)
+    assert out.tolist()[:3] == [7, 8, 9]
+    assert out[3] in (7, 8, 9) and len(set(out[[0, 1, 3]].tolist())) == 3
+    assert out[4] == -1
+
+
 def _position_rms(a, b) -> float:
     """RMS distance (m) between two estimates' positions, pose by pose."""
     return float(np.sqrt(np.mean(np.sum((a.poses_xyyaw[:, :2] - b.poses_xyyaw[:, :2]) ** 2, axis=1))))
@@ -65,7 +96,13 @@ def test_own_associations_on_the_first_3000_poses(vp):
     pairs; nearest neighbour disagrees with the file for 18-40 % of their sightings even there)
     are counted as one tree in the second purity."""
     from slam.metrics import association_scores
-    from slam.victoria_park import association_ids, file_slam_settings, run_associating_slam, run_landmark_slam
+    from slam.victoria_park import (
+        association_ids,
+        file_slam_settings,
+        nearest_tree_ids,
+        run_associating_slam,
+        run_landmark_slam,
+    )
 
     last = 3000
     front = run_associating_slam(vp, last_pose=last)
@@ -87,6 +124,12 @@ def test_own_associations_on_the_first_3000_poses(vp):
     ours = run_landmark_slam(vp, file_slam_settings(), last_pose=last, tree_ids=all_ids).estimate(polish=True)
     rms = _position_rms(ours, est)
     assert rms < 1.0, rms
+    # what geometry allows: each sighting to its best-fitting tree of the file's own solution
+    # agrees with the file's ids on the other trees, not on the close pairs (measured 99.87 %, 90.2 %)
+    best = nearest_tree_ids(vp, est.pose_ids, est.poses_xyyaw, est.landmark_ids, est.landmarks_xy_m)
+    in_pair = np.isin(truth, list(group) + list(group.values()))
+    assert np.mean(best[seen][~in_pair] == truth[~in_pair]) >= 0.995
+    assert np.mean(best[seen][in_pair] == truth[in_pair]) <= 0.95
     # the trunks that are two, split on the re-solved map (measured: 5 splits, all of single
     # trees of the file, their passes' centres 1.4-1.8 m apart: purity unchanged, poses 0.36 ->
     # 0.26 m from the file's solution; the pairs split only on the whole file, in the benchmark)
