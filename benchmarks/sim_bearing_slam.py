@@ -3,7 +3,10 @@ says are seen, plus noise and 10 % false bearings, no detector, no ids (bearing 
 --ranges-within-m); wheel odometry from the run's bag. Scored against truth/: ATE (SE(2)- and
 Sim(2)-aligned: bearings carry no scale, so the odometry's scale error stays) beside dead
 reckoning's and beside the same back end given the true ids, map recall / precision / RMSE
-(the trunks seen from >= 5 keyframes), association purity.
+(the trunks seen from >= 5 keyframes), association purity. With --decompose, two more solves
+say where the gap to the true ids is: our ids with every sighting not of its trunk's majority
+tree (and every false one) taken out (what the mistakes cost), and the true ids with each pass
+over a trunk its own trunk (what linking passes, closing loops, is worth).
 
     vitrude simulate --scene default --out RUN      # once
     python benchmarks/sim_bearing_slam.py --run RUN --out DIR
@@ -27,7 +30,7 @@ def main() -> None:
     from slam.io import format_trunk_map_csv, read_tum, write_tum
     from slam.keyframes import dead_reckoning
     from slam.localize import localize
-    from slam.metrics import association_scores, ate, map_scores
+    from slam.metrics import association_scores, ate, majority_only_ids, map_scores, per_pass_ids
     from slam.types import Trajectory2D
     from vitrude.bags import BagReader
     from vitrude.pipeline import localize_settings
@@ -64,6 +67,11 @@ def main() -> None:
     )
     parser.add_argument(
         "--loop-closures", action="store_true", help="close loops after the run (slam.loop_closure; ranged trunks)"
+    )
+    parser.add_argument(
+        "--decompose",
+        action="store_true",
+        help="also solve with our ids minus their mistakes, and with the true ids one trunk per pass",
     )
     args = parser.parse_args()
     bag = next(args.run.glob("*.mcap"))
@@ -155,6 +163,29 @@ def main() -> None:
         "false_observations_associated": false_associated,
         "diagnostics": result.diagnostics,
     }
+    references = []
+    if args.decompose:
+        stamps = np.array([o.stamp_ns for o in observations], np.int64)
+        keyframe = np.searchsorted(result.keyframes.stamps_ns, stamps)
+        for key, label, ids in (
+            (
+                "own_ids_mistakes_removed",
+                "own association, its mistakes removed",
+                majority_only_ids(result.trunk_ids, obs_truth),
+            ),
+            (
+                "known_ids_one_trunk_per_pass",
+                "known ids, one trunk per pass (no pass linked)",
+                per_pass_ids(obs_truth, keyframe, 25),
+            ),
+        ):
+            ref = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=ids)
+            ref_ate = ate(ref.trajectory, truth, align=True)
+            ref_sim = ate(ref.trajectory, truth, align=True, with_scale=True)
+            summary[f"{key}_ate_rmse_m"] = ref_ate.rmse_m
+            summary[f"{key}_ate_sim2_rmse_m"] = ref_sim.rmse_m
+            summary[f"{key}_trunks"] = len(ref.trunk_map)
+            references.append((label, ref_ate.rmse_m, ref_sim.rmse_m, len(ref.trunk_map), ref.diagnostics["total_s"]))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     write_tum(args.out / "trajectory.tum", result.trajectory)
@@ -189,6 +220,8 @@ def main() -> None:
         f"{100 * scores.precision:.1f} % | {scores.rmse_m:.3f} | {100 * purity.purity:.1f} % | "
         f"{result.diagnostics['total_s']:.1f} |"
     )
+    for label, ref_se2, ref_sim2, n_trunks, seconds in references:
+        print(f"| {label} ({n_trunks} trunks) | {ref_se2:.3f} | {ref_sim2:.3f} | | | | | {seconds:.1f} |")
 
 
 if __name__ == "__main__":

@@ -300,7 +300,7 @@ def main() -> None:
     rb = rows["c_bound"]
     print(
         f"| bound: (a)'s map and poses, each sighting to its best-fitting tree | {100 * rb['purity']:.2f} % | | "
-        f"{rb['trees_recovered']}/{rb['trees_with_3_or_more']} | {len(est.landmark_ids)} | 0 | 0 | |"
+        f"{rb['trees_recovered']}/{rb['trees_with_3_or_more']} | {len(est.landmark_ids)} | (a)'s | (a)'s | |"
     )
 
 

@@ -267,3 +267,44 @@ def association_scores(
         eligible=len(eligible),
         recovered=len(eligible & majority_of),
     )
+
+
+def majority_only_ids(estimated: NDArray[np.int64], truth: NDArray[np.int64]) -> NDArray[np.int64]:
+    """``estimated`` (N,) with every detection that is not of its trunk's majority object set
+    to -1 (false detections, ``truth`` < 0, too; the majority counts true objects only): the
+    associations with their mistakes taken out and their splits and merges of passes kept, to
+    measure what the mistakes cost."""
+    est = np.asarray(estimated, np.int64)
+    tru = np.asarray(truth, np.int64)
+    if est.shape != tru.shape:
+        raise ValueError(f"majority_only_ids: {est.shape} estimated ids for {tru.shape} true ones")
+    out = np.full_like(est, -1)
+    for t in np.unique(est[est >= 0]):
+        members = np.flatnonzero((est == t) & (tru >= 0))
+        if len(members) == 0:
+            continue
+        values, counts = np.unique(tru[members], return_counts=True)
+        keep = members[tru[members] == values[np.argmax(counts)]]
+        out[keep] = t
+    return out
+
+
+def per_pass_ids(truth: NDArray[np.int64], pose_index: NDArray[np.int64], gap: int) -> NDArray[np.int64]:
+    """(N,) ids that give each pass over a true object its own trunk (a pass: that object's
+    detections at most ``gap`` poses apart, as ``slam.map_refinement.passes``; ``truth`` < 0
+    stays -1): perfect association within passes and none across them, to measure what
+    linking the passes (closing loops) is worth."""
+    from slam.map_refinement import passes
+
+    tru = np.asarray(truth, np.int64)
+    index = np.asarray(pose_index, np.int64)
+    if tru.shape != index.shape:
+        raise ValueError(f"per_pass_ids: {tru.shape} ids for {index.shape} pose indices")
+    out = np.full_like(tru, -1)
+    next_id = 0
+    for t in np.unique(tru[tru >= 0]):
+        members = np.flatnonzero(tru == t)
+        for group in passes(index[members], gap):
+            out[members[group]] = next_id
+            next_id += 1
+    return out

@@ -357,9 +357,10 @@ class LandmarkSlam:
         self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ids: NDArray[np.int64]
     ) -> NDArray[np.float64]:
         """(M, 2, 2) marginal covariances at the final estimate; where its linear system is
-        singular (e.g. a wrongly associated landmark pulled onto a pose that sees it: a
-        bearing at zero range has no Jacobian) iSAM2's, at its own linearisation point; NaN
-        where neither can be had. ``diagnostics.landmark_covariances`` says which."""
+        singular there (seen after a wrong loop-closure merge on a simulated ranged run: the
+        merged trunk had been pulled onto the pose of one of its sightings) iSAM2's, at its own
+        linearisation point; NaN where neither can be had. ``diagnostics.landmark_covariances``
+        says which."""
         try:
             marginals = gtsam.Marginals(graph, values)
             self.diagnostics.landmark_covariances = "batch"

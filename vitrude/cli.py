@@ -486,7 +486,7 @@ def localize(
     if summary["diagnostics"]["landmark_covariances"] != "batch":
         _echo(
             "trunk covariances: iSAM2's at its own linearisation point (the final estimate's system is "
-            "singular, usually a wrongly associated trunk on top of a pose)"
+            "singular there, as after a wrong association)"
             + (
                 "; some missing (NaN in trunks.csv)"
                 if "missing" in summary["diagnostics"]["landmark_covariances"]

@@ -102,3 +102,30 @@ def test_map_scores_known_answer():
     assert (s.n_matched, s.precision, s.recall) == (3, 0.75, 0.75)
     assert s.rmse_m == pytest.approx(math.sqrt((0.05**2 + 0.1**2 + 0.1**2) / 3))
     assert s.nees == pytest.approx((0.0025 + 0.01 + 0.01) / 0.01 / 3)
+
+
+def test_majority_only_ids_drops_the_minority_and_false_detections():
+    from slam.metrics import association_scores, majority_only_ids
+
+    # trunk 5: object 1 x3, object 2 x1, a false detection; trunk 6: object 2 x2; one unassociated
+    est = np.array([5, 5, 5, 5, 5, 6, 6, -1])
+    tru = np.array([1, 1, 1, 2, -1, 2, 2, 3])
+    out = majority_only_ids(est, tru)
+    assert out.tolist() == [5, 5, 5, -1, -1, 6, 6, -1]
+    assert association_scores(out[tru >= 0], tru[tru >= 0]).purity == 1.0
+    # a trunk of false detections only keeps nothing
+    assert majority_only_ids(np.array([4, 4]), np.array([-1, -1])).tolist() == [-1, -1]
+    with pytest.raises(ValueError):
+        majority_only_ids(est, tru[:3])
+
+
+def test_per_pass_ids_splits_each_object_at_gaps():
+    from slam.metrics import per_pass_ids
+
+    tru = np.array([7, 7, 7, 7, 8, 8, -1])
+    pose = np.array([0, 2, 40, 41, 3, 5, 6])
+    out = per_pass_ids(tru, pose, gap=25)
+    assert out[0] == out[1] and out[2] == out[3] and out[0] != out[2]
+    assert out[4] == out[5] and out[4] not in (out[0], out[2])
+    assert out[6] == -1
+    assert per_pass_ids(tru, pose, gap=100)[:4].tolist() == [out[0]] * 4
