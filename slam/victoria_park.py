@@ -197,7 +197,8 @@ def nearest_tree_ids(
     pose, a one-to-one assignment (Hungarian) of its sightings to the trees by the squared
     Mahalanobis distance of each sighting's world point (along the ray ``range_sigma_m``,
     across it ``range * bearing_sigma_rad``; the defaults are the robust residual spread at the
-    file's optimum). -1 where the sighting's pose is not among ``pose_ids``. With the file's own
+    file's optimum; no gate: a pose's sightings always take trees, far ones when the near are
+    taken). -1 where the sighting's pose is not among ``pose_ids``. With the file's own
     solution as the map and poses, this is what geometry alone says each sighting is."""
     index = {int(p): n for n, p in enumerate(pose_ids)}
     trees = np.asarray(trees_xy_m, np.float64)

@@ -65,7 +65,7 @@ def test_nearest_tree_ids_assigns_each_pose_one_to_one():
     rel = trees[[0, 1, 2, 0, 2]] - poses[[0, 0, 1, 0, 1], :2]
     bearing = np.arctan2(rel[:, 1], rel[:, 0]) - poses[[0, 0, 1, 0, 1], 2]
     rng = np.hypot(*rel.T)
-    bearing[1] += 0.04  # the second tree's sighting drifts towards the first: still its own
+    bearing[1] -= 0.03  # tree 8's sighting moved towards tree 7 (0.18 m from 8, 0.36 m from 7)
     rng[3] += 0.3  # a second sighting of tree 7 from pose 1: one to one, it takes what is left
     vp = VictoriaPark(
         odom_from=np.array([1]),
@@ -80,9 +80,7 @@ def test_nearest_tree_ids_assigns_each_pose_one_to_one():
         obs_sigma_range_m=np.full(5, 0.1),
     )
     out = nearest_tree_ids(vp, np.array([1, 2]), poses, np.array([7, 8, 9]), trees)
-    assert out.tolist()[:3] == [7, 8, 9]
-    assert out[3] in (7, 8, 9) and len(set(out[[0, 1, 3]].tolist())) == 3
-    assert out[4] == -1
+    assert out.tolist() == [7, 8, 9, 9, -1]
 
 
 def _position_rms(a, b) -> float:
