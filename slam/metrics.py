@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam.errors import RecordError
+from slam.map_refinement import passes
 from slam.types import Trajectory2D, TrunkMap
 
 
@@ -252,10 +253,9 @@ def association_scores(
     majority_total = 0
     majority_of: set[int] = set()
     for t in np.unique(est[assoc]):
-        members = tru[est == t]
-        values, counts = np.unique(members, return_counts=True)
-        majority_total += int(counts.max())
-        majority_of.add(int(values[np.argmax(counts)]))
+        obj, count = _majority(tru[est == t])
+        majority_total += count
+        majority_of.add(obj)
     objects, counts = np.unique(tru, return_counts=True)
     eligible = {int(o) for o, c in zip(objects, counts, strict=True) if c >= min_detections}
     n_assoc = int(assoc.sum())
@@ -267,6 +267,12 @@ def association_scores(
         eligible=len(eligible),
         recovered=len(eligible & majority_of),
     )
+
+
+def _majority(objects: NDArray[np.int64]) -> tuple[int, int]:
+    """The most frequent object id among one trunk's detections (the lowest on a tie) and its count."""
+    values, counts = np.unique(objects, return_counts=True)
+    return int(values[np.argmax(counts)]), int(counts.max())
 
 
 def majority_only_ids(estimated: NDArray[np.int64], truth: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -283,9 +289,7 @@ def majority_only_ids(estimated: NDArray[np.int64], truth: NDArray[np.int64]) ->
         members = np.flatnonzero((est == t) & (tru >= 0))
         if len(members) == 0:
             continue
-        values, counts = np.unique(tru[members], return_counts=True)
-        keep = members[tru[members] == values[np.argmax(counts)]]
-        out[keep] = t
+        out[members[tru[members] == _majority(tru[members])[0]]] = t
     return out
 
 
@@ -294,8 +298,6 @@ def per_pass_ids(truth: NDArray[np.int64], pose_index: NDArray[np.int64], gap: i
     detections at most ``gap`` poses apart, as ``slam.map_refinement.passes``; ``truth`` < 0
     stays -1): perfect association within passes and none across them, to measure what
     linking the passes (closing loops) is worth."""
-    from slam.map_refinement import passes
-
     tru = np.asarray(truth, np.int64)
     index = np.asarray(pose_index, np.int64)
     if tru.shape != index.shape:

@@ -202,17 +202,16 @@ def nearest_tree_ids(
     solution as the map and poses, this is what geometry alone says each sighting is."""
     index = {int(p): n for n, p in enumerate(pose_ids)}
     trees = np.asarray(trees_xy_m, np.float64)
+    all_points = sighting_points(vp, pose_ids, poses_xyyaw)
     out = np.full(len(vp.obs_pose), -1, np.int64)
     for pose, sightings in vp.observations_by_pose().items():
         n = index.get(pose)
         if n is None:
             continue
         k = np.asarray(sightings)
-        x, y, yaw = poses_xyyaw[n]
-        angle = yaw + vp.obs_bearing_rad[k]
+        angle = poses_xyyaw[n][2] + vp.obs_bearing_rad[k]
         along = np.column_stack([np.cos(angle), np.sin(angle)])  # (S, 2)
-        points = np.array([x, y]) + vp.obs_range_m[k, None] * along
-        offset = trees[None, :, :] - points[:, None, :]  # (S, T, 2)
+        offset = trees[None, :, :] - all_points[k][:, None, :]  # (S, T, 2)
         d_along = np.einsum("stc,sc->st", offset, along)
         d_across = offset[..., 1] * along[:, None, 0] - offset[..., 0] * along[:, None, 1]
         cost = (d_along / range_sigma_m) ** 2 + (d_across / (vp.obs_range_m[k, None] * bearing_sigma_rad)) ** 2

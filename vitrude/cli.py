@@ -483,15 +483,12 @@ def localize(
         )
     elif summary["odometry_scale"] is not None:
         _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
-    if summary["diagnostics"]["landmark_covariances"] != "batch":
+    covariances = summary["diagnostics"]["landmark_covariances"]
+    if covariances != "batch":
         _echo(
             "trunk covariances: iSAM2's at its own linearisation point (the final estimate's system is "
             "singular there, as after a wrong association)"
-            + (
-                "; some missing (NaN in trunks.csv)"
-                if "missing" in summary["diagnostics"]["landmark_covariances"]
-                else ""
-            )
+            + ("; some missing (NaN in trunks.csv)" if covariances == "isam2, some missing" else "")
         )
     for k, r in enumerate(summary["diagnostics"].get("loop_closure_rounds", [])):
         _echo(
