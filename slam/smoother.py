@@ -47,6 +47,11 @@ class SlamSettings:
     min_sightings: int = 3
     min_parallax_deg: float = 5.0
     relinearize_threshold: float = 0.1  # GTSAM's default
+    # iSAM2 checks for relinearisation every this many updates (GTSAM's default 10). A
+    # bearing to a trunk passed at 1-2 m is far from linear: between checks the new poses'
+    # errors piled up (0.5 chi2 1113 -> 3259 in 9 keyframes) and the check then threw trunks
+    # hundreds of metres along their rays (docs/benchmarks.md, session 8)
+    relinearize_skip: int = 1
     # iSAM2's step: Powell's dogleg (a trust region) or GTSAM's default Gauss-Newton. Gauss-
     # Newton steps from freshly triangulated bearing-only trunks can overshoot, and the run
     # then ends in a different local minimum for a 1e-4 change of the inputs (docs/benchmarks.md)
@@ -111,6 +116,7 @@ class LandmarkSlam:
         self.settings = settings
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(settings.relinearize_threshold)
+        params.relinearizeSkip = settings.relinearize_skip
         if settings.isam2_optimizer == "dogleg":
             params.setOptimizationParams(gtsam.ISAM2DoglegParams())
         self.isam = gtsam.ISAM2(params)

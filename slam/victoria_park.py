@@ -77,11 +77,14 @@ class VictoriaPark:
 
 def file_slam_settings() -> SlamSettings:
     """SlamSettings for the file's range + bearing graphs: its own noise models, no robust
-    kernel, no landmark prior, and iSAM2's Gauss-Newton steps (GTSAM's default: the graph is
-    well conditioned, and dogleg costs 10x here, measured in docs/benchmarks.md)."""
+    kernel, no landmark prior, and GTSAM's iSAM2 defaults, Gauss-Newton steps and a
+    relinearisation check every 10 updates (the graph is well conditioned: dogleg costs 10x
+    here and a check every update 2.1x, measured in docs/benchmarks.md)."""
     from slam.smoother import SlamSettings
 
-    return SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None, isam2_optimizer="gauss-newton")
+    return SlamSettings(
+        robust_kernel="none", landmark_prior_sigma_m=None, isam2_optimizer="gauss-newton", relinearize_skip=10
+    )
 
 
 def run_landmark_slam(

@@ -199,3 +199,44 @@ def test_an_indeterminate_graph_is_one_optimizer_error_not_a_gtsam_traceback():
     with pytest.raises(OptimizerError, match="iSAM2 failed at pose 1") as err:
         slam.update()
     assert isinstance(err.value, SlamError)
+
+
+def _row_passing_run(settings: SlamSettings, seed: int) -> tuple[float, float]:
+    """A robot passing rows of trunks 0.7 m and 2.9 m to each side (1.2 m apart along the rows),
+    bearing-only with known ids, its wheels 10 % long; (0.5 chi2 of iSAM2's estimate, after
+    the polish)."""
+    rng = np.random.default_rng(seed)
+    along = np.arange(-2.0, 52.0, 1.2)
+    trunks = [(x, side * 0.7) for x in along for side in (1, -1)]
+    trunks += [(x + 0.6, side * 2.9) for x in along for side in (1, -1)]
+    sigma = math.radians(0.5)
+    slam = LandmarkSlam(settings)
+    slam.add_first_pose(0, (0.0, 0.0, 0.0))
+    poses: list[np.ndarray] = []
+    for k in range(120):
+        pose = np.array([k * 0.35, 0.1 * math.sin(k / 10), 0.05 * math.sin(k / 15)])
+        if k:
+            increment = _increment(poses[-1], pose)
+            increment[:2] *= 1.1
+            slam.add_odometry(k, increment, np.diag([0.02**2, 0.01**2, 0.005**2]))
+        poses.append(pose)
+        for j, point in enumerate(np.array(trunks)):
+            r = float(np.hypot(*(point - pose[:2])))
+            b = math.remainder(_bearing(pose, point), 2 * math.pi)
+            if 0.5 < r < 10.0 and abs(b) < math.radians(60):
+                slam.add_observation(j, b + rng.normal(0, sigma), sigma)
+        slam.update()
+    d = slam.estimate(polish=True).diagnostics
+    return d.half_chi2_incremental, d.half_chi2_final
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_isam2_relinearises_each_update_so_bearings_of_near_trunks_stay_at_the_optimum(seed):
+    """Bearings to trunks passed at 0.7 m are far from linear in the pose: with GTSAM's default
+    relinearisation check every 10 updates iSAM2's estimate drifts off the optimum between
+    checks (measured: 0.5 chi2 68144 and 2016 against 1376 and 1367 after the polish); checked
+    every update (the default) it stays within 3 % of it."""
+    incremental, final = _row_passing_run(SlamSettings(), seed)
+    assert incremental <= 1.03 * final
+    gtsam_default, _ = _row_passing_run(SlamSettings(relinearize_skip=10), seed)
+    assert gtsam_default > 1.3 * final
