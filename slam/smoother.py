@@ -48,10 +48,11 @@ class SlamSettings:
     min_parallax_deg: float = 5.0
     relinearize_threshold: float = 0.1  # GTSAM's default
     # iSAM2 checks for relinearisation every this many updates (GTSAM's default 10). A
-    # bearing to a trunk passed at 1-2 m is far from linear: between checks the new poses'
-    # errors piled up (0.5 chi2 1113 -> 3259 in 9 keyframes) and the check then threw trunks
-    # hundreds of metres along their rays (docs/benchmarks.md, session 8)
-    relinearize_skip: int = 1
+    # bearing to a trunk passed at 1-2 m is far from linear: with 10 the new poses' errors
+    # piled up between checks (0.5 chi2 1113 -> 3259 in 9 keyframes) and the check then threw
+    # trunks hundreds of metres along their rays. 1 to 5 all cure it; 5 costs less, and our
+    # association did better with it than with 1 on the vineyard runs (docs/benchmarks.md)
+    relinearize_skip: int = 5
     # iSAM2's step: Powell's dogleg (a trust region) or GTSAM's default Gauss-Newton. Gauss-
     # Newton steps from freshly triangulated bearing-only trunks can overshoot, and the run
     # then ends in a different local minimum for a 1e-4 change of the inputs (docs/benchmarks.md)
