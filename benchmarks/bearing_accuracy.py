@@ -21,7 +21,7 @@ import numpy as np
 
 def main() -> None:
     from slam.io import read_tum
-    from vitrude.evaluate import seen_trunks, truth_axis_columns
+    from vitrude.evaluate import detection_truth_ids
     from vitrude.sim.simulate import read_truth_trunks, read_visible_by_stamp
     from vitrude.sim.truth_bearings import poses_at
 
@@ -36,22 +36,14 @@ def main() -> None:
     trunk_xy = {int(i): (float(x), float(y)) for i, (x, y) in zip(ids, xy, strict=True)}
     stamps = det["stamp_ns"].astype(np.int64)
     poses = poses_at(read_tum(truth_dir / "trajectory.tum"), stamps)
+    v_px = det["v_px"] if "v_px" in det.dtype.names else np.full(len(det), np.nan)
+    true_ids = detection_truth_ids(stamps, det["u_px"], v_px, visible, empty)
     b_err, b_norm, r_err, r_norm, r_true = [], [], [], [], []
     for k in range(len(det)):
-        if not np.isfinite(det["bearing_rad"][k]):
-            continue
-        rows = visible.get(int(stamps[k]), empty)
-        seen = seen_trunks(rows)
-        if not np.any(seen):
-            continue
-        v = det["v_px"][k] if "v_px" in det.dtype.names else np.nan
-        axis_u = truth_axis_columns(rows, np.array([v]))[0]
-        dist = np.where(seen, np.abs(axis_u - det["u_px"][k]), np.inf)
-        j = int(np.argmin(dist))
-        if dist[j] > max(rows["width_px"][j] / 2, 1.5):
+        if not np.isfinite(det["bearing_rad"][k]) or true_ids[k] < 0:
             continue
         x, y, yaw = poses[k]
-        tx, ty = trunk_xy[int(rows["trunk_id"][j])]
+        tx, ty = trunk_xy[int(true_ids[k])]
         bearing = math.atan2(ty - y, tx - x) - yaw
         err = math.remainder(det["bearing_rad"][k] - bearing, 2 * math.pi)
         b_err.append(err)

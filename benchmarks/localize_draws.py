@@ -9,6 +9,9 @@ same localization with the odometry covariance scaled by 1 +- 0.001 k (k = 0, 1,
 see, and prints each draw's ATE (SE(2) aligned) beside dead reckoning's, then the median, the
 spread and how many draws beat dead reckoning. Each draw is `vitrude localize` itself
 (`vitrude.pipeline.localize_to_folder`, its results folder in DIR/draw_K); the options are its.
+With --known-ids one more row: the same back end given the true trunk of each detection (the
+seen trunk whose axis is nearest its column, within half a width: as bearing_accuracy.py), no
+association: where the back end stands apart from the association, and not chaotic.
 """
 
 from __future__ import annotations
@@ -89,6 +92,62 @@ def localize_draws(
     return out_draws, dead
 
 
+def known_ids_draw(
+    run: Path,
+    detections: Path,
+    ranges_within_m: float | None = None,
+    odometry_scale: float | None = None,
+    max_range_m: float = 8.0,
+    robust_kernel: str = "huber",
+) -> Draw:
+    """The back end of `vitrude localize` with the options given, each detection's true trunk
+    as its id (``vitrude.evaluate.detection_truth_ids``; unmatched detections left out)."""
+    import csv
+
+    import numpy as np
+
+    from slam.io import read_tum
+    from slam.localize import localize
+    from slam.metrics import ate
+    from vitrude.bags import BagReader
+    from vitrude.evaluate import detection_truth_ids
+    from vitrude.pipeline import (
+        DEFAULT_ODOMETRY_COVARIANCE_SCALE,
+        ODOMETRY_SCALE_PRIOR_SIGMA,
+        localize_settings,
+        read_detection_bearings,
+    )
+    from vitrude.sim.simulate import read_visible_by_stamp
+
+    t0 = time.perf_counter()
+    observations, rows, _n = read_detection_bearings(detections, ranges_within_m)
+    with Path(detections).open(newline="", encoding="utf-8") as fh:
+        table = list(csv.DictReader(fh))
+    picked = [table[int(k)] for k in rows]
+    visible, empty = read_visible_by_stamp(Path(run) / "truth")
+    ids = detection_truth_ids(
+        np.array([int(r["stamp_ns"]) for r in picked], np.int64),
+        np.array([float(r["u_px"]) for r in picked]),
+        np.array([float(r["v_px"]) if r.get("v_px") else np.nan for r in picked]),
+        visible,
+        empty,
+    )
+    with BagReader(next(Path(run).glob("*.mcap"))) as reader:
+        odometry = list(reader.odometry())
+    scale = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale
+    prior = ODOMETRY_SCALE_PRIOR_SIGMA if ranges_within_m is not None else 0.0
+    settings = localize_settings(scale, max_range_m, prior, robust_kernel, False)
+    result = localize(odometry, observations, settings, known_ids=ids)
+    truth = read_tum(Path(run) / "truth" / "trajectory.tum")
+    return Draw(
+        scale,
+        ate(result.trajectory, truth, align=True).rmse_m,
+        ate(result.trajectory, truth, align=True, with_scale=True).rmse_m,
+        int(np.sum(result.trunk_ids >= 0)),
+        time.perf_counter() - t0,
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="a `vitrude simulate` folder (bag + truth/)")
@@ -102,6 +161,7 @@ def main() -> None:
     parser.add_argument(
         "--loop-closures", action="store_true", help="close loops after the run (slam.loop_closure; ranged trunks)"
     )
+    parser.add_argument("--known-ids", action="store_true", help="also the back end given each detection's true trunk")
     args = parser.parse_args()
     draws, dead = localize_draws(
         args.run,
@@ -119,6 +179,13 @@ def main() -> None:
     for k, d in enumerate(draws):
         print(
             f"| {k} | {d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {d.associated} | {d.seconds:.1f} |"
+        )
+    if args.known_ids:
+        d = known_ids_draw(
+            args.run, args.detections, args.ranges_within_m, args.odometry_scale, args.max_range_m, args.robust_kernel
+        )
+        print(
+            f"| known ids | {d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {d.associated} | {d.seconds:.1f} |"
         )
     errors = [d.ate_m for d in draws]
     print()

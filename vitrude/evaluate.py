@@ -144,6 +144,31 @@ def truth_axis_columns(visible_rows, detected_v: NDArray[np.float64]) -> NDArray
     return np.where(np.isnan(v), u_mid, on_axis)
 
 
+def detection_truth_ids(
+    stamps_ns: NDArray[np.int64],
+    u_px: NDArray[np.float64],
+    v_px: NDArray[np.float64],
+    visible_by_stamp: dict[int, NDArray],
+    empty: NDArray,
+) -> NDArray[np.int64]:
+    """(n,) the true trunk of each detection (frame stamp, column, row; row NaN: unknown), -1
+    for none: the seen trunk (``seen_trunks``) whose axis at the detection's row is nearest its
+    column, within half the trunk's width (1.5 px at least). ``visible_by_stamp`` and ``empty``
+    as ``vitrude.sim.simulate.read_visible_by_stamp`` gives them."""
+    out = np.full(len(stamps_ns), -1, np.int64)
+    for k, stamp in enumerate(np.asarray(stamps_ns, np.int64)):
+        rows = visible_by_stamp.get(int(stamp), empty)
+        seen = seen_trunks(rows)
+        if not np.any(seen):
+            continue
+        axis_u = truth_axis_columns(rows, np.array([v_px[k]], np.float64))[0]
+        dist = np.where(seen, np.abs(axis_u - u_px[k]), np.inf)
+        j = int(np.argmin(dist))
+        if dist[j] <= max(rows["width_px"][j] / 2, 1.5):
+            out[k] = int(rows["trunk_id"][j])
+    return out
+
+
 def seen_trunks(visible_rows, max_occluded: float = 0.9) -> NDArray[np.bool_]:
     """Which rows of a frame's visibility truth can explain a detection: at least
     1 - ``max_occluded`` of the trunk's pixels are in the image."""

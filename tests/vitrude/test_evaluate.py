@@ -1,6 +1,6 @@
 import numpy as np
 
-from vitrude.evaluate import InstanceScores, seen_trunks, truth_axis_columns
+from vitrude.evaluate import InstanceScores, detection_truth_ids, seen_trunks, truth_axis_columns
 
 _COLUMNS = ("u_px", "v_base_px", "v_top_px", "width_px", "occluded_fraction", "u_base_px", "u_top_px")
 
@@ -48,3 +48,27 @@ def test_leaning_trunks_are_scored_at_the_detection_row():
     s = InstanceScores()
     s.add_frame(np.array([91.0]), rows["u_px"], rows["width_px"], np.array([True]))  # at mid-height: 19 px off
     assert s.required_matched == 0
+
+
+def test_each_detection_gets_the_seen_trunk_whose_axis_is_nearest_within_half_its_width():
+    def frame(*trunks):  # (trunk id, u, width, occluded, u at the base, u at the top)
+        rows = np.zeros(len(trunks), [(n, float) for n in ("trunk_id", *_COLUMNS)])
+        for i, (tid, u, w, occ, ub, ut) in enumerate(trunks):
+            rows[i] = (tid, u, 400, 100, w, occ, ub, ut)
+        return rows
+
+    visible = {
+        10: frame((7, 100, 20, 0.0, 100, 100), (8, 112, 6, 0.95, 112, 112)),  # 8: hidden
+        20: frame((9, 110, 10, 0.0, 90, 130)),  # leaning: u 90 at the base row 400
+    }
+    empty = frame()[:0]
+    ids = detection_truth_ids(
+        np.array([10, 10, 10, 20, 20, 30]),
+        np.array([109.0, 95.0, 140.0, 91.0, 110.0, 50.0]),
+        np.array([np.nan, np.nan, np.nan, 400.0, 400.0, np.nan]),
+        visible,
+        empty,
+    )
+    # 109: 7 (the hidden 8 is nearer but not seen); 95: 7; 140: beyond half a width; 91 at
+    # the base row: 9's axis there; 110 at the base row: 20 px off its axis; stamp 30: no truth
+    assert ids.tolist() == [7, 7, -1, 9, -1, -1]
