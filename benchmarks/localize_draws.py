@@ -102,8 +102,6 @@ def known_ids_draw(
 ) -> Draw:
     """The back end of `vitrude localize` with the options given, each detection's true trunk
     as its id (``vitrude.evaluate.detection_truth_ids``; unmatched detections left out)."""
-    import csv
-
     import numpy as np
 
     from slam.io import read_tum
@@ -121,17 +119,10 @@ def known_ids_draw(
 
     t0 = time.perf_counter()
     observations, rows, _n = read_detection_bearings(detections, ranges_within_m)
-    with Path(detections).open(newline="", encoding="utf-8") as fh:
-        table = list(csv.DictReader(fh))
-    picked = [table[int(k)] for k in rows]
+    det = np.atleast_1d(np.genfromtxt(detections, delimiter=",", names=True, dtype=None, encoding="utf-8"))[rows]
+    v_px = det["v_px"] if "v_px" in (det.dtype.names or ()) else np.full(len(det), np.nan)
     visible, empty = read_visible_by_stamp(Path(run) / "truth")
-    ids = detection_truth_ids(
-        np.array([int(r["stamp_ns"]) for r in picked], np.int64),
-        np.array([float(r["u_px"]) for r in picked]),
-        np.array([float(r["v_px"]) if r.get("v_px") else np.nan for r in picked]),
-        visible,
-        empty,
-    )
+    ids = detection_truth_ids(det["stamp_ns"].astype(np.int64), det["u_px"], v_px, visible, empty)
     with BagReader(next(Path(run).glob("*.mcap"))) as reader:
         odometry = list(reader.odometry())
     scale = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale
