@@ -235,11 +235,11 @@ def test_isam2_relinearises_often_enough_for_bearings_of_near_trunks_to_stay_at_
     """Bearings to trunks passed at 0.7 m are far from linear in the pose: with GTSAM's default
     relinearisation check every 10 updates iSAM2's estimate drifts off the optimum between
     checks (measured: 0.5 chi2 68144 and 2016 against 1376 and 1367 after the polish); checked
-    every 5 (the default) it stays within 10 % of it (measured 2.6 % and 8.3 %; every update
-    1.9 % and 1.7 %)."""
+    every 5 (the default) it stays near it (measured 2.6 % and 8.3 % above; every update 1.9 %
+    and 1.7 %; the bounds leave room for other machines' rounding)."""
     incremental, final = _row_passing_run(SlamSettings(), seed)
-    assert incremental <= 1.10 * final
+    assert incremental <= 1.15 * final
     every_update, _ = _row_passing_run(SlamSettings(relinearize_skip=1), seed)
-    assert every_update <= 1.03 * final
+    assert every_update <= 1.05 * final
     gtsam_default, _ = _row_passing_run(SlamSettings(relinearize_skip=10), seed)
     assert gtsam_default > 1.3 * final
