@@ -29,7 +29,8 @@ import numpy as np
 def main() -> None:
     from slam.io import format_trunk_map_csv, read_tum, write_tum
     from slam.keyframes import dead_reckoning
-    from slam.localize import localize
+    from slam.localize import localize, observation_keyframes
+    from slam.loop_closure import RegistrationSettings
     from slam.metrics import association_scores, ate, majority_only_ids, map_scores, per_pass_ids
     from slam.types import Trajectory2D
     from vitrude.bags import BagReader
@@ -165,8 +166,8 @@ def main() -> None:
     }
     references = []
     if args.decompose:
-        stamps = np.array([o.stamp_ns for o in observations], np.int64)
-        keyframe = np.searchsorted(result.keyframes.stamps_ns, stamps)
+        keyframe = observation_keyframes(result, np.array([o.stamp_ns for o in observations], np.int64))
+        pass_gap = RegistrationSettings().pass_gap_keyframes  # the loop closure's passes
         for key, label, ids in (
             (
                 "own_ids_mistakes_removed",
@@ -176,7 +177,7 @@ def main() -> None:
             (
                 "known_ids_one_trunk_per_pass",
                 "known ids, one trunk per pass (no pass linked)",
-                per_pass_ids(obs_truth, keyframe, 25),
+                per_pass_ids(obs_truth, keyframe, pass_gap),
             ),
         ):
             ref = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=ids)

@@ -92,14 +92,25 @@ def _observation_columns(observations: Sequence[BearingObservation]):
     )
 
 
+def observation_keyframes(result: SlamResult, stamps_ns: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(n,) the index of the keyframe at or after each observation stamp (the last keyframe
+    for stamps after it)."""
+    n = len(result.keyframes.stamps_ns)
+    return np.clip(np.searchsorted(result.keyframes.stamps_ns, stamps_ns), 0, n - 1)
+
+
 def trunk_sightings(result: SlamResult, columns) -> TrunkSightings:
     """What ``slam.loop_closure`` registers: each observation's trunk, keyframe and range,
     and the map. ``columns``: the observations' (stamps, ranged, bearings), as
     ``_observation_columns`` gives them (the same for every round)."""
     stamps, ranged, bearings = columns
-    keyframes = np.clip(np.searchsorted(result.keyframes.stamps_ns, stamps), 0, len(result.keyframes.stamps_ns) - 1)
     return TrunkSightings(
-        result.trunk_ids, keyframes, ranged, bearings, result.trunk_map.ids, result.trunk_map.positions_xy_m
+        result.trunk_ids,
+        observation_keyframes(result, stamps),
+        ranged,
+        bearings,
+        result.trunk_map.ids,
+        result.trunk_map.positions_xy_m,
     )
 
 

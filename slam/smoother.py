@@ -67,6 +67,12 @@ class SlamSettings:
     odometry_scale_max_sigmas: float = 4.0
 
 
+# where SlamDiagnostics.landmark_covariances says the trunk covariances come from
+COVARIANCES_BATCH = "batch"  # the batch marginals at the final estimate
+COVARIANCES_ISAM2 = "isam2"  # iSAM2's, the final estimate's system being singular
+COVARIANCES_ISAM2_SOME_MISSING = "isam2, some missing"  # ... and NaN for trunks iSAM2 could not give
+
+
 @dataclass
 class SlamDiagnostics:
     n_poses: int = 0
@@ -80,7 +86,7 @@ class SlamDiagnostics:
     polish_time_s: float = 0.0
     odometry_scale: float = 1.0  # estimated by the polish when asked for
     odometry_scale_rejected: float | None = None  # the estimate, when beyond the prior's bound
-    landmark_covariances: str = ""  # from the "batch" marginals at the final estimate, or "isam2"
+    landmark_covariances: str = ""  # one of the COVARIANCES_* above
 
 
 @dataclass(frozen=True)
@@ -370,7 +376,7 @@ class LandmarkSlam:
         says which."""
         try:
             marginals = gtsam.Marginals(graph, values)
-            self.diagnostics.landmark_covariances = "batch"
+            self.diagnostics.landmark_covariances = COVARIANCES_BATCH
             return np.array([marginals.marginalCovariance(landmark_key(int(j))) for j in ids]).reshape(-1, 2, 2)
         except RuntimeError:
             pass
@@ -380,5 +386,6 @@ class LandmarkSlam:
                 out[n] = self.isam.marginalCovariance(landmark_key(int(j)))
             except (RuntimeError, IndexError):  # singular there too, or not in iSAM2
                 continue
-        self.diagnostics.landmark_covariances = "isam2" if np.all(np.isfinite(out)) else "isam2, some missing"
+        complete = np.all(np.isfinite(out))
+        self.diagnostics.landmark_covariances = COVARIANCES_ISAM2 if complete else COVARIANCES_ISAM2_SOME_MISSING
         return out

@@ -449,7 +449,7 @@ def localize(
 ) -> None:
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
     associations.csv, summary.json, map.png."""
-    from slam.smoother import SlamSettings
+    from slam.smoother import COVARIANCES_BATCH, COVARIANCES_ISAM2_SOME_MISSING, SlamSettings
     from vitrude.pipeline import (
         DEFAULT_ODOMETRY_COVARIANCE_SCALE,
         ODOMETRY_SCALE_PRIOR_SIGMA,
@@ -484,11 +484,11 @@ def localize(
     elif summary["odometry_scale"] is not None:
         _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
     covariances = summary["diagnostics"]["landmark_covariances"]
-    if covariances != "batch":
+    if covariances != COVARIANCES_BATCH:
         _echo(
             "trunk covariances: iSAM2's at its own linearisation point (the final estimate's system is "
             "singular there, as after a wrong association)"
-            + ("; some missing (NaN in trunks.csv)" if covariances == "isam2, some missing" else "")
+            + ("; some missing (NaN in trunks.csv)" if covariances == COVARIANCES_ISAM2_SOME_MISSING else "")
         )
     for k, r in enumerate(summary["diagnostics"].get("loop_closure_rounds", [])):
         _echo(

@@ -155,17 +155,20 @@ def detection_truth_ids(
     for none: the seen trunk (``seen_trunks``) whose axis at the detection's row is nearest its
     column, within half the trunk's width (1.5 px at least). ``visible_by_stamp`` and ``empty``
     as ``vitrude.sim.simulate.read_visible_by_stamp`` gives them."""
-    out = np.full(len(stamps_ns), -1, np.int64)
-    for k, stamp in enumerate(np.asarray(stamps_ns, np.int64)):
+    stamps = np.asarray(stamps_ns, np.int64)
+    u, v = np.asarray(u_px, np.float64), np.asarray(v_px, np.float64)
+    out = np.full(len(stamps), -1, np.int64)
+    order = np.argsort(stamps, kind="stable")
+    frames, starts = np.unique(stamps[order], return_index=True)
+    for stamp, members in zip(frames, np.split(order, starts[1:]), strict=True):  # one frame at a time
         rows = visible_by_stamp.get(int(stamp), empty)
         seen = seen_trunks(rows)
         if not np.any(seen):
             continue
-        axis_u = truth_axis_columns(rows, np.array([v_px[k]], np.float64))[0]
-        dist = np.where(seen, np.abs(axis_u - u_px[k]), np.inf)
-        j = int(np.argmin(dist))
-        if dist[j] <= max(rows["width_px"][j] / 2, 1.5):
-            out[k] = int(rows["trunk_id"][j])
+        dist = np.where(seen[None, :], np.abs(truth_axis_columns(rows, v[members]) - u[members, None]), np.inf)
+        nearest = np.argmin(dist, axis=1)
+        within = dist[np.arange(len(members)), nearest] <= np.maximum(rows["width_px"][nearest] / 2, 1.5)
+        out[members[within]] = rows["trunk_id"][nearest[within]].astype(np.int64)
     return out
 
 
