@@ -66,6 +66,7 @@ def localize(
     if known_ids is not None or settings.loop_closure is None:
         return result
     association = result.diagnostics["association"]
+    rebuilds = list(result.diagnostics["isam2_rebuilds"])  # every solve's, in order
     columns = _observation_columns(observations)
     rounds = []
     for _ in range(settings.loop_closure_rounds):
@@ -77,7 +78,9 @@ def localize(
         if not pairs:
             break
         result = _solve(odometry, observations, settings, start_pose_xyyaw, merge_ids(result.trunk_ids, pairs))
+        rebuilds += result.diagnostics["isam2_rebuilds"]
     result.diagnostics["association"] = association
+    result.diagnostics["isam2_rebuilds"] = rebuilds
     result.diagnostics["loop_closure_rounds"] = rounds
     result.diagnostics["total_s"] = time.perf_counter() - t0
     return result
@@ -180,6 +183,7 @@ def _solve(
         "odometry_scale": d.odometry_scale,
         "odometry_scale_rejected": d.odometry_scale_rejected,
         "landmark_covariances": d.landmark_covariances,
+        "isam2_rebuilds": list(d.isam2_rebuilds),
         "total_s": time.perf_counter() - t0,
         "association": dict(vars(front.diagnostics)),
     }

@@ -87,6 +87,9 @@ class SlamDiagnostics:
     odometry_scale: float = 1.0  # estimated by the polish when asked for
     odometry_scale_rejected: float | None = None  # the estimate, when beyond the prior's bound
     landmark_covariances: str = ""  # one of the COVARIANCES_* above
+    # incremental updates iSAM2 could not solve, recovered by a fresh iSAM2 over every factor
+    # (pose ids of the updates)
+    isam2_rebuilds: list[int] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -121,12 +124,7 @@ class LandmarkSlam:
 
     def __init__(self, settings: SlamSettings = SlamSettings()) -> None:
         self.settings = settings
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(settings.relinearize_threshold)
-        params.relinearizeSkip = settings.relinearize_skip
-        if settings.isam2_optimizer == "dogleg":
-            params.setOptimizationParams(gtsam.ISAM2DoglegParams())
-        self.isam = gtsam.ISAM2(params)
+        self.isam = self._new_isam2()
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the final polish
         self._odometry_factors: list[tuple] = []  # (index in graph, i, j, increment, covariance)
         self._new = gtsam.NonlinearFactorGraph()
@@ -298,23 +296,61 @@ class LandmarkSlam:
             return self._new_values.atPose2(key)
         return self.isam.calculateEstimatePose2(key)
 
-    def update(self) -> None:
-        """Hand the pending factors and values to iSAM2."""
+    def _new_isam2(self) -> gtsam.ISAM2:
+        s = self.settings
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(s.relinearize_threshold)
+        params.relinearizeSkip = s.relinearize_skip
+        if s.isam2_optimizer == "dogleg":
+            params.setOptimizationParams(gtsam.ISAM2DoglegParams())
+        return gtsam.ISAM2(params)
+
+    def update(self, rebuild: bool = False) -> None:
+        """Hand the pending factors and values to iSAM2. Where iSAM2 cannot solve the update
+        (an indeterminate system: its older linearisations, of trunks wrongly estimated at
+        the robot's feet, seen on a simulated bearing-only run) or with ``rebuild``, a fresh
+        iSAM2 is given every factor at the current estimate; :class:`OptimizerError` when
+        that fails too."""
         self._try_triangulate()
         t0 = time.perf_counter()
         try:
-            self.isam.update(self._new, self._new_values)
+            if rebuild:
+                self._rebuild("a rebuild asked for")
+            else:
+                self.isam.update(self._new, self._new_values)
         except RuntimeError as err:  # gtsam's IndeterminateLinearSystemException and kin
-            raise OptimizerError(
-                f"iSAM2 failed at pose {self._last_pose_id} ({_first_line(err)}): the graph is "
-                "indeterminate, usually after a wrong association; try stricter association gates"
-            ) from None
+            self._rebuild(_first_line(err))
         self.diagnostics.update_times_s.append(time.perf_counter() - t0)
         self._new = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         if self._last_pose_id is not None:
             self._last_pose = self.isam.calculateEstimatePose2(pose_key(self._last_pose_id))
             self._optimised_pose_id = self._last_pose_id
+
+    def _rebuild(self, failure: str) -> None:
+        """A fresh iSAM2 over every factor (``graph``), started from the old iSAM2's estimate
+        and the pending values of variables it did not have; ``failure`` says why."""
+        try:
+            values = self.isam.calculateEstimate()
+        except RuntimeError:
+            values = gtsam.Values(self.isam.getLinearizationPoint())
+        pending = gtsam.Values(self._new_values)
+        for key in pending.keys():
+            if values.exists(key):
+                pending.erase(key)
+        values.insert(pending)
+        isam = self._new_isam2()
+        try:
+            isam.update(self.graph, values)
+        except RuntimeError as err:
+            raise OptimizerError(
+                f"iSAM2 failed at pose {self._last_pose_id} ({failure}; solved again from every "
+                f"factor: {_first_line(err)}): the graph is indeterminate, usually after a wrong "
+                "association; try stricter association gates"
+            ) from None
+        self.isam = isam
+        if self._last_pose_id is not None:
+            self.diagnostics.isam2_rebuilds.append(self._last_pose_id)
 
     # ---- results -----------------------------------------------------------------------------
     def estimate(self, polish: bool = True) -> SlamEstimate:

@@ -490,6 +490,12 @@ def localize(
             "singular there, as after a wrong association)"
             + ("; some missing (NaN in trunks.csv)" if covariances == COVARIANCES_ISAM2_SOME_MISSING else "")
         )
+    rebuilds = summary["diagnostics"]["isam2_rebuilds"]
+    if rebuilds:
+        _echo(
+            f"iSAM2 could not solve {len(rebuilds)} update(s) incrementally (keyframe(s) "
+            f"{', '.join(map(str, rebuilds[:5]))}{', ...' if len(rebuilds) > 5 else ''}): solved again from every factor"
+        )
     for k, r in enumerate(summary["diagnostics"].get("loop_closure_rounds", [])):
         _echo(
             f"loop closure, round {k + 1}: {r['closed']} of {r['stretches']} stretches registered onto the older map, "

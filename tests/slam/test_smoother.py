@@ -196,21 +196,44 @@ def test_an_indeterminate_graph_is_one_optimizer_error_not_a_gtsam_traceback():
     slam.add_first_pose(0)
     slam.add_odometry(1, (1.0, 0.0, 0.0), np.diag([1e-4, 1e-4, 1e-6]))
     slam.add_landmark(7, np.array([3.0, 2.0]), [(1, 0.5, 0.01, None, None)])
-    with pytest.raises(OptimizerError, match="iSAM2 failed at pose 1") as err:
+    with pytest.raises(OptimizerError, match="iSAM2 failed at pose 1.*solved again from every factor") as err:
         slam.update()
     assert isinstance(err.value, SlamError)
+
+
+def test_a_fresh_isam2_over_every_factor_carries_on_from_the_same_estimate():
+    """The recovery from an update iSAM2 cannot solve (``update(rebuild=True)`` takes the same
+    path): a fresh iSAM2 given every factor at the old one's estimate plus the pending values.
+    Halfway through a bearing-only run, with
+    a new pose and observations pending, it reaches what iSAM2 had reached, and the run then
+    ends at the same polished estimate as without it."""
+    rebuilt_at = 60
+    (_, plain), (_, rebuilt) = (_row_passing_estimate(seed=0, rebuild_at=k) for k in (None, rebuilt_at))
+    assert plain.diagnostics.isam2_rebuilds == []
+    assert rebuilt.diagnostics.isam2_rebuilds == [rebuilt_at]
+    assert rebuilt.poses_xyyaw == pytest.approx(plain.poses_xyyaw, abs=1e-4)
+    assert rebuilt.landmarks_xy_m == pytest.approx(plain.landmarks_xy_m, abs=1e-3)
+    assert rebuilt.diagnostics.half_chi2_final == pytest.approx(plain.diagnostics.half_chi2_final, rel=1e-4)
 
 
 def _row_passing_run(settings: SlamSettings, seed: int) -> tuple[float, float]:
     """A robot passing rows of trunks 0.7 m and 2.9 m to each side (1.2 m apart along the rows),
     bearing-only with known ids, its wheels 10 % long; (0.5 chi2 of iSAM2's estimate, after
     the polish)."""
+    d = _row_passing_estimate(seed, settings)[1].diagnostics
+    return d.half_chi2_incremental, d.half_chi2_final
+
+
+def _row_passing_estimate(seed: int, settings: SlamSettings | None = None, rebuild_at: int | None = None):
+    """The run of ``_row_passing_run``: (its LandmarkSlam, the polished estimate); with
+    ``rebuild_at`` iSAM2 is rebuilt from every factor (the failure recovery) at that pose,
+    before its update."""
     rng = np.random.default_rng(seed)
     along = np.arange(-2.0, 52.0, 1.2)
     trunks = [(x, side * 0.7) for x in along for side in (1, -1)]
     trunks += [(x + 0.6, side * 2.9) for x in along for side in (1, -1)]
     sigma = math.radians(0.5)
-    slam = LandmarkSlam(settings)
+    slam = LandmarkSlam(settings or SlamSettings())
     slam.add_first_pose(0, (0.0, 0.0, 0.0))
     poses: list[np.ndarray] = []
     for k in range(120):
@@ -225,9 +248,8 @@ def _row_passing_run(settings: SlamSettings, seed: int) -> tuple[float, float]:
             b = math.remainder(_bearing(pose, point), 2 * math.pi)
             if 0.5 < r < 10.0 and abs(b) < math.radians(60):
                 slam.add_observation(j, b + rng.normal(0, sigma), sigma)
-        slam.update()
-    d = slam.estimate(polish=True).diagnostics
-    return d.half_chi2_incremental, d.half_chi2_final
+        slam.update(rebuild=k == rebuild_at)
+    return slam, slam.estimate(polish=True)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
