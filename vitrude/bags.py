@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vitrude.camera import CameraIntrinsics, CameraMount, matrix_from_quaternion
+from vitrude.cvarrays import u8
 from vitrude.errors import BagError, ImageDecodeError, OutputError
 from vitrude.records import Frame, GnssFix, Odometry, Pose2D
 
@@ -679,7 +680,7 @@ def decode_compressed(data: bytes, fmt: str = "jpeg") -> NDArray[np.uint8]:
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise ImageDecodeError("compressed image cannot be decoded (corrupt data)")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return u8(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
 
 
 def decode_raw(
@@ -713,9 +714,9 @@ def decode_raw(
     if enc == "mono16":
         arr = rows.copy().view(">u2" if bigendian else "<u2").reshape(height, width)
         gray = (arr >> 8).astype(np.uint8)
-        return cv2.cvtColor(gray, cv2.COLOR_GRAY2RGB)
+        return u8(cv2.cvtColor(gray, cv2.COLOR_GRAY2RGB))
     if enc in _BAYER:
-        return cv2.cvtColor(np.ascontiguousarray(rows), _BAYER[enc])
+        return u8(cv2.cvtColor(np.ascontiguousarray(rows), _BAYER[enc]))
     pix = np.ascontiguousarray(rows).reshape(height, width, bpp)
     if enc == "rgb8":
         return pix.copy()
@@ -726,10 +727,10 @@ def decode_raw(
     if enc == "bgra8":
         return pix[:, :, 2::-1].copy()
     if enc == "mono8":
-        return cv2.cvtColor(pix[:, :, 0], cv2.COLOR_GRAY2RGB)
+        return u8(cv2.cvtColor(pix[:, :, 0], cv2.COLOR_GRAY2RGB))
     if enc in ("yuv422", "uyvy"):
-        return cv2.cvtColor(pix, cv2.COLOR_YUV2RGB_UYVY)
-    return cv2.cvtColor(pix, cv2.COLOR_YUV2RGB_YUY2)
+        return u8(cv2.cvtColor(pix, cv2.COLOR_YUV2RGB_UYVY))
+    return u8(cv2.cvtColor(pix, cv2.COLOR_YUV2RGB_YUY2))
 
 
 def _short(err: BaseException) -> str:

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.cvarrays import u8
 from vitrude.errors import ImageDecodeError, VitrudeError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
@@ -72,7 +73,7 @@ def _iter_source(source: Path, image_topic: str | None) -> Iterator[tuple[str, i
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             raise ImageDecodeError(f"{path}: cannot read this image (corrupt or not an image)")
-        yield path.name, 0, cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        yield path.name, 0, u8(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
 
 
 def _bearing_columns(detection, camera, ground_slope_deg: float = 3.0) -> list[str]:
@@ -157,6 +158,7 @@ def detect_to_folder(
                     matched_truth += rows is not None
                     if rows is None:  # no trunk in view in this frame
                         rows = no_rows
+                    assert rows is not None  # read together with truth
                     scores.add_frame(
                         np.array([d.u_px for d in found]),
                         truth_axis_columns(rows, np.array([np.nan if d.v_px is None else d.v_px for d in found])),

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.cvarrays import u8
 from vitrude.data.patches import CLASSES_2, PATCH_MARGIN_PX, DatasetError, PatchDataset
 from vitrude.detect.keypoints import WINDOW_HEIGHT_PX, WINDOW_WIDTH_PX
 
@@ -47,13 +48,13 @@ def _read_rgb(path: Path) -> NDArray[np.uint8]:
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise DatasetError(f"{path}: cannot read this image (corrupt or not an image)")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return u8(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
 
 
 def _to_patch(region: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """Resize a window region (with its margin) to the patch size."""
     size = (WINDOW_WIDTH_PX + 2 * PATCH_MARGIN_PX, WINDOW_HEIGHT_PX + 2 * PATCH_MARGIN_PX)
-    return cv2.resize(region, size, interpolation=cv2.INTER_AREA)
+    return u8(cv2.resize(region, size, interpolation=cv2.INTER_AREA))
 
 
 def import_dataset(fmt: ImportFormat, src: Path, name: str | None = None) -> PatchDataset:
@@ -99,13 +100,15 @@ def _import_folders(src: Path, name: str) -> PatchDataset:
                 if path.suffix.lower() not in _IMAGE_SUFFIXES:
                     continue
                 rgb = _read_rgb(path)
-                patch = cv2.copyMakeBorder(
-                    cv2.resize(rgb, (WINDOW_WIDTH_PX, WINDOW_HEIGHT_PX), interpolation=cv2.INTER_AREA),
-                    PATCH_MARGIN_PX,
-                    PATCH_MARGIN_PX,
-                    PATCH_MARGIN_PX,
-                    PATCH_MARGIN_PX,
-                    cv2.BORDER_REPLICATE,
+                patch = u8(
+                    cv2.copyMakeBorder(
+                        cv2.resize(rgb, (WINDOW_WIDTH_PX, WINDOW_HEIGHT_PX), interpolation=cv2.INTER_AREA),
+                        PATCH_MARGIN_PX,
+                        PATCH_MARGIN_PX,
+                        PATCH_MARGIN_PX,
+                        PATCH_MARGIN_PX,
+                        cv2.BORDER_REPLICATE,
+                    )
                 )
                 source = str(path.relative_to(src))
                 items.append((patch, label, source, split or _hash_split(source)))
@@ -127,7 +130,7 @@ def windows_from_mask(
     if win_w > w:
         return []
     margin = max(1, int(round(PATCH_MARGIN_PX * win_w / WINDOW_WIDTH_PX)))
-    padded = cv2.copyMakeBorder(rgb, margin, margin, margin, margin, cv2.BORDER_REPLICATE)
+    padded = u8(cv2.copyMakeBorder(rgb, margin, margin, margin, margin, cv2.BORDER_REPLICATE))
     step_x = max(1, int(win_w * stride_frac))
     step_y = max(1, int(win_h * stride_frac))
     out = []

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from vitrude.config import DATASETS_DIR, require, resolve_recipe
 from vitrude.config import load_recipe as load_recipe_file
+from vitrude.cvarrays import u8
 from vitrude.data.patches import CLASSES_2, CLASSES_4, PATCH_MARGIN_PX, DatasetError, PatchDataset, cut_patch
 from vitrude.detect.keypoints import WINDOW_HEIGHT_PX, WINDOW_WIDTH_PX, lattice_keypoints
 
@@ -138,7 +139,7 @@ def _frame_candidates(
             left = int(np.clip(row["u_px"] + rng.normal(0, 2.0) - WINDOW_WIDTH_PX / 2, 0, w - WINDOW_WIDTH_PX))
             if _window_class(labels, top, left, four) == _TRUNK:
                 out.append((_TRUNK, top, left))
-    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    gray = u8(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
     corners = list(map(tuple, lattice_keypoints(gray)))
     corners += [
         (int(rng.integers(0, h - WINDOW_HEIGHT_PX + 1)), int(rng.integers(0, w - WINDOW_WIDTH_PX + 1)))
@@ -185,7 +186,7 @@ def build_simulated_dataset(
             if labels is None:
                 raise DatasetError(f"{folder}: no label mask for frame {frame.stamp_ns}")
             rows = by_stamp.get(frame.stamp_ns, no_rows)
-            for cls, top, left in _frame_candidates(frame.image, labels, rows, four, rng, recipe.hard_negatives):
+            for cls, top, left in _frame_candidates(frame.image, u8(labels), rows, four, rng, recipe.hard_negatives):
                 candidates.append((i, to_label[cls], top, left))
             frame_stamps.append(frame.stamp_ns)
     n_frames = len(frame_stamps)

@@ -112,7 +112,8 @@ def band_votes(
         allowed &= inner < settings.max_inner_edge * sides
     for axis in exclude:
         allowed &= (
-            np.abs(mid[None] - axis.u_at(rows_v)[:, None, None]) >= 0.5 * (sep + axis.width_px)[None] - overlap_px
+            np.abs(mid[None] - np.asarray(axis.u_at(rows_v))[:, None, None])
+            >= 0.5 * (sep + axis.width_px)[None] - overlap_px
         )
     if foliage is not None:  # a trunk's inside is not leaves
         q = np.concatenate(

@@ -29,6 +29,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.cvarrays import f32
+
 N_COLOURS = 8
 COLOUR_NAMES: tuple[str, ...] = ("dark", "bright", "grey", "red", "orange", "yellow-green", "green", "blue-violet")
 QUANTISER_VERSION = "hsv8-v1"
@@ -95,4 +97,4 @@ def excess_green(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
     c = rgb.astype(np.float32)
     numerator = cv2.transform(c, np.array([[-1.0, 2.0, -1.0]], np.float32))
     total = cv2.transform(c, np.array([[1.0, 1.0, 1.0]], np.float32)) + np.float32(1e-3)
-    return cv2.divide(numerator, total)
+    return f32(cv2.divide(numerator, total))

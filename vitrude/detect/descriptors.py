@@ -19,6 +19,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.cvarrays import u8
 from vitrude.detect.colour import N_COLOURS, QUANTISER_VERSION, colour_classes
 from vitrude.detect.lbp import lbp_codes, n_codes
 
@@ -58,7 +59,7 @@ def code_maps(rgb: NDArray[np.uint8], settings: DescriptorSettings, gray: NDArra
     import cv2
 
     if gray is None:
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        gray = u8(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
     lbp = lbp_codes(gray, settings.lbp_points, settings.lbp_radius, settings.lbp_method)  # type: ignore[arg-type]
     return CodeMaps(lbp=lbp, colour=colour_classes(rgb))
 

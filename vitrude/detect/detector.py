@@ -18,11 +18,13 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.cvarrays import f32, u8
 from vitrude.detect.axis import AxisSettings, TrunkAxis, band_votes, base_row, fit_axis
 from vitrude.detect.colour import excess_green
 from vitrude.detect.descriptors import CodeMaps, DescriptorSettings, code_maps, patch_descriptors, window_descriptors
@@ -97,7 +99,7 @@ class _FrameImages:
 
     @classmethod
     def of(cls, rgb: NDArray[np.uint8], keypoints: KeypointSettings) -> _FrameImages:
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        gray = u8(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
         return cls(rgb, gray, edge_mask(gray, keypoints))
 
 
@@ -272,7 +274,7 @@ class TrunkDetector:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         m = self.model
-        arrays = {
+        arrays: dict[str, Any] = {
             "header": np.frombuffer(json.dumps(self.header()).encode(), np.uint8),
             "feature_min": m.feature_min,
             "feature_scale": m.feature_scale,
@@ -512,10 +514,10 @@ def _horizontal_gradient(
 ) -> NDArray[np.float32]:
     """(H, W) 3 x 3 Sobel x of the grey image after a Gaussian blur of ``blur_px`` sigma (none
     at 0), float32."""
-    gray = (cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if gray is None else gray).astype(np.float32)
+    grey = (cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if gray is None else gray).astype(np.float32)
     if blur_px > 0:
-        gray = cv2.GaussianBlur(gray, (0, 0), blur_px)
-    return cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+        grey = f32(cv2.GaussianBlur(grey, (0, 0), blur_px))
+    return f32(cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3))
 
 
 def _base_row(

@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.cvarrays import i16
+
 WINDOW_HEIGHT_PX = 100
 WINDOW_WIDTH_PX = 30
 LATTICE_SPACING_PX = 30
@@ -43,7 +45,7 @@ def sobel_l1(gray: NDArray[np.uint8]) -> NDArray[np.int16]:
     keypoints (the L1 magnitude: cheaper than the L2 one and as good for a threshold)."""
     gx = cv2.Sobel(gray, cv2.CV_16S, 1, 0, ksize=3)
     gy = cv2.Sobel(gray, cv2.CV_16S, 0, 1, ksize=3)
-    return cv2.add(cv2.absdiff(gx, 0), cv2.absdiff(gy, 0))
+    return i16(cv2.add(cv2.absdiff(gx, 0), cv2.absdiff(gy, 0)))  # type: ignore[call-overload]
 
 
 def edge_mask(gray: NDArray[np.uint8], settings: KeypointSettings = KeypointSettings()) -> NDArray[np.bool_]:

@@ -18,7 +18,7 @@ about 50x faster than scikit-image's.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import numba
 import numpy as np
@@ -130,7 +130,7 @@ def _interior_kernel(points: int, radius: float):
                 f"            code |= ((1 - dr) * top + dr * bottom - centre >= 0) * {1 << i}",
             ]
     lines.append("            out[r, c] = code")
-    namespace: dict[str, object] = {"float": float}
+    namespace: dict[str, Any] = {"float": float}
     exec("\n".join(lines), namespace)  # noqa: S102 - generated from constants above
     kernel = numba.njit(nogil=True)(namespace["kernel"])
     _INTERIOR_KERNELS[key] = kernel

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vitrude.camera import pixel_rays_optical
+from vitrude.cvarrays import f32
 from vitrude.errors import ConfigError
 from vitrude.sim.scene import CameraConfig, RenderConfig
 from vitrude.sim.textures import TextureSet, build_textures
@@ -105,7 +106,7 @@ class Renderer:
         self.ray_sec = np.sqrt(1 + self.ray_m**2)
         grid = rays_base.reshape(k.height_px, k.width_px, 3)[2::4, 2::4]
         grid_hl = np.hypot(grid[..., 0], grid[..., 1]) + np.float32(1e-9)
-        self._sky_grid = {
+        self._sky_grid: dict[str, Any] = {
             "bx": grid[..., 0] / grid_hl,
             "by": grid[..., 1] / grid_hl,
             "hl": grid_hl,
@@ -218,7 +219,7 @@ class Renderer:
         c, s = np.float32(math.cos(pose_xyyaw[2])), np.float32(math.sin(pose_xyyaw[2]))
         ux = c * self.ray_bx - s * self.ray_by  # horizontal unit direction of each ray, world
         uy = s * self.ray_bx + c * self.ray_by
-        hit_r, piece, geometry = self._cast_terrain(cam_pos, ux, uy)
+        hit_r, piece, geometry = self._cast_terrain(cam_pos, f32(ux), f32(uy))
         geometry["yaw_cos"], geometry["yaw_sin"] = c, s
         sun_gain = self._sun_visibility(t_s)
         colour, kind = self._shade_background(cam_pos, hit_r, piece, geometry, sun_gain, t_s)
@@ -415,7 +416,7 @@ class Renderer:
         hl = self._sky_grid["hl"]
         dirs = np.stack([(yaw_c * bx - yaw_s * by) * hl, (yaw_s * bx + yaw_c * by) * hl, self._sky_grid["dz"]], axis=-1)
         small = self._sky_colour(dirs.reshape(-1, 3), t_s).reshape(*self._sky_grid["shape"], 3)
-        return cv2.resize(small, (self.width, self.height), interpolation=cv2.INTER_LINEAR).reshape(-1, 3)
+        return f32(cv2.resize(small, (self.width, self.height), interpolation=cv2.INTER_LINEAR)).reshape(-1, 3)
 
     def _sky_colour(self, dirs: NDArray[np.float32], t_s: float) -> NDArray[np.float32]:
         el = np.clip(dirs[:, 2], 0.0, 1.0)
@@ -802,11 +803,11 @@ def _remap_points(
     mv = np.zeros(rows * cols, np.float32)
     mu[:n] = np.mod(u, w)
     mv[:n] = np.mod(v, h) if wrap_v else np.clip(v, 0, h - 1)
-    mu, mv = mu.reshape(rows, cols), mv.reshape(rows, cols)
+    map_u, map_v = mu.reshape(rows, cols), mv.reshape(rows, cols)
     border = cv2.BORDER_WRAP if wrap_v else cv2.BORDER_REFLECT
     parts = []
     for chunk in chunks:
-        out = cv2.remap(chunk, mu, mv, interpolation=cv2.INTER_LINEAR, borderMode=border)
+        out = f32(cv2.remap(chunk, map_u, map_v, interpolation=cv2.INTER_LINEAR, borderMode=border))
         parts.append(out.reshape(rows * cols, -1)[:n])
     return np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
 
@@ -837,7 +838,7 @@ def _with_alpha(rgb: NDArray[np.float32]) -> NDArray[np.float32]:
 def _merge3(w: NDArray[np.float32]) -> NDArray[np.float32]:
     """(N,) -> (N, 3) with the value repeated per channel (cv2.merge: far faster than numpy)."""
     w = np.ascontiguousarray(w, dtype=np.float32)
-    return cv2.merge([w, w, w]).reshape(-1, 3)
+    return f32(cv2.merge([w, w, w])).reshape(-1, 3)
 
 
 def _scale_rows(colour: NDArray[np.float32], w: NDArray[np.float32]) -> None:

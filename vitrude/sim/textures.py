@@ -21,6 +21,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.cvarrays import f32
+
 PROFILE_MATRICES: dict[str, NDArray[np.float32]] = {
     "rgb": np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0]], np.float32),
     "noir": np.array([[0.62, 0, 0, 0.55], [0, 0.70, 0, 0.30], [0, 0, 0.70, 0.38]], np.float32),
@@ -87,7 +89,7 @@ def mip_levels(texture: NDArray[np.float32], n_levels: int) -> list[NDArray[np.f
     levels = [texture]
     for _ in range(n_levels - 1):
         t = levels[-1]
-        levels.append(cv2.resize(t, (t.shape[1] // 2, t.shape[0] // 2), interpolation=cv2.INTER_AREA))
+        levels.append(f32(cv2.resize(t, (t.shape[1] // 2, t.shape[0] // 2), interpolation=cv2.INTER_AREA)))
     return levels
 
 
@@ -221,6 +223,6 @@ def build_textures(profile: str, cloud_cover: float, rng: np.random.Generator) -
         cloud_colour=to_profile(CLOUD, profile),
         haze=to_profile(HAZE, profile),
         wire=to_profile(WIRE, profile),
-        leaf_mean=to_profile((LEAF + LEAF_LIGHT) / 2, profile),
+        leaf_mean=to_profile((LEAF + LEAF_LIGHT) * np.float32(0.5), profile),
         soil_mean=to_profile(SOIL, profile),
     )
