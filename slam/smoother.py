@@ -87,8 +87,8 @@ class SlamDiagnostics:
     odometry_scale: float = 1.0  # estimated by the polish when asked for
     odometry_scale_rejected: float | None = None  # the estimate, when beyond the prior's bound
     landmark_covariances: str = ""  # one of the COVARIANCES_* above
-    # incremental updates iSAM2 could not solve, recovered by a fresh iSAM2 over every factor
-    # (pose ids of the updates)
+    # updates solved by a fresh iSAM2 over every factor instead of incrementally (the latest
+    # pose id of each): those iSAM2 could not solve, and those asked for (update(rebuild=True))
     isam2_rebuilds: list[int] = field(default_factory=list)
 
 

@@ -204,9 +204,8 @@ def test_an_indeterminate_graph_is_one_optimizer_error_not_a_gtsam_traceback():
 def test_a_fresh_isam2_over_every_factor_carries_on_from_the_same_estimate():
     """The recovery from an update iSAM2 cannot solve (``update(rebuild=True)`` takes the same
     path): a fresh iSAM2 given every factor at the old one's estimate plus the pending values.
-    Halfway through a bearing-only run, with
-    a new pose and observations pending, it reaches what iSAM2 had reached, and the run then
-    ends at the same polished estimate as without it."""
+    Halfway through a bearing-only run, with a new pose and its observations pending, the run
+    then ends at the same polished estimate as without it."""
     rebuilt_at = 60
     (_, plain), (_, rebuilt) = (_row_passing_estimate(seed=0, rebuild_at=k) for k in (None, rebuilt_at))
     assert plain.diagnostics.isam2_rebuilds == []
@@ -226,8 +225,8 @@ def _row_passing_run(settings: SlamSettings, seed: int) -> tuple[float, float]:
 
 def _row_passing_estimate(seed: int, settings: SlamSettings | None = None, rebuild_at: int | None = None):
     """The run of ``_row_passing_run``: (its LandmarkSlam, the polished estimate); with
-    ``rebuild_at`` iSAM2 is rebuilt from every factor (the failure recovery) at that pose,
-    before its update."""
+    ``rebuild_at`` that pose's update is the failure recovery (a fresh iSAM2 over every
+    factor) instead of an incremental one."""
     rng = np.random.default_rng(seed)
     along = np.arange(-2.0, 52.0, 1.2)
     trunks = [(x, side * 0.7) for x in along for side in (1, -1)]
