@@ -12,6 +12,10 @@ over a trunk its own trunk (what linking passes, closing loops, is worth).
     python benchmarks/sim_bearing_slam.py --run RUN --out DIR
     python benchmarks/sim_bearing_slam.py --run RUN --out DIR --ranges-within-m 5 --ranged-only \
         --scale-prior 0.05 --loop-closures               # near trunks ranged, loops closed after the run
+    python benchmarks/sim_bearing_slam.py --run RUN --out DIR --set association.gate_probability=0.99
+
+(``--set``: any back-end setting, a dotted path into slam.localize.LocalizeSettings, applied to
+the vineyard defaults; repeatable; what experiments change without editing the code.)
 
 prints a table and writes DIR/summary.json, DIR/trajectory.tum, DIR/trunks.csv and
 DIR/map.png (estimate aligned on the truth).
@@ -34,6 +38,7 @@ def main() -> None:
     from slam.metrics import association_scores, ate, majority_only_ids, map_scores, per_pass_ids
     from slam.types import Trajectory2D
     from vitrude.bags import BagReader
+    from vitrude.config import to_mapping, with_assignments
     from vitrude.pipeline import localize_settings
     from vitrude.plot import plot_localization
     from vitrude.sim.simulate import read_truth_trunks
@@ -62,6 +67,13 @@ def main() -> None:
     parser.add_argument("--robust-kernel", choices=("none", "huber", "cauchy"), default="huber")
     parser.add_argument("--seed", type=int, default=0, help="the draw of bearing noise and false bearings")
     parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a back-end setting (slam.localize.LocalizeSettings), e.g. association.gate_probability=0.99; repeatable",
+    )
+    parser.add_argument(
         "--ranged-only",
         action="store_true",
         help="only the trunks within --ranges-within-m are seen (false detections get a range too)",
@@ -75,6 +87,12 @@ def main() -> None:
         help="also solve with our ids minus their mistakes, and with the true ids one trunk per pass",
     )
     args = parser.parse_args()
+    settings = with_assignments(
+        localize_settings(
+            args.odometry_scale, args.max_range_m, args.scale_prior, args.robust_kernel, args.loop_closures
+        ),
+        args.set,
+    )
     bag = next(args.run.glob("*.mcap"))
     truth_dir = args.run / "truth"
     with BagReader(bag) as reader:
@@ -101,9 +119,6 @@ def main() -> None:
     true_at_frames = poses_at(truth, frame_stamps)
     observations, obs_truth = bearings_from_truth(frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs)
 
-    settings = localize_settings(
-        args.odometry_scale, args.max_range_m, args.scale_prior, args.robust_kernel, args.loop_closures
-    )
     result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(true_at_frames[0]))
     oracle = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=obs_truth)
     est_ate = ate(result.trajectory, truth, align=True)
@@ -140,6 +155,8 @@ def main() -> None:
         "robust_kernel": args.robust_kernel,
         "ranged_only": args.ranged_only,
         "loop_closures": args.loop_closures,
+        "settings_set": args.set,
+        "settings": to_mapping(settings),
         "odometry_scale_estimated": result.diagnostics["odometry_scale"],
         "known_ids_odometry_scale_estimated": oracle.diagnostics["odometry_scale"],
         "ate_rmse_m": est_ate.rmse_m,
@@ -226,4 +243,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from vitrude.errors import VitrudeError
+
+    try:
+        main()
+    except VitrudeError as err:
+        raise SystemExit(f"sim_bearing_slam.py: {err}") from None

@@ -446,19 +446,31 @@ def localize(
         ),
     ] = False,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
+    settings_set: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            metavar="KEY=VALUE",
+            help="Change a back-end setting (a dotted path into slam.localize.LocalizeSettings, "
+            "e.g. association.gate_probability=0.99; a loop_closure.* one turns loop closures on); repeatable.",
+        ),
+    ] = None,
 ) -> None:
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
     associations.csv, summary.json, map.png."""
     from slam.smoother import COVARIANCES_BATCH, COVARIANCES_ISAM2_SOME_MISSING, SlamSettings
+    from vitrude.config import with_assignments
     from vitrude.pipeline import (
         DEFAULT_ODOMETRY_COVARIANCE_SCALE,
         ODOMETRY_SCALE_PRIOR_SIGMA,
         detect_to_folder,
+        localize_settings,
         localize_to_folder,
     )
 
     if (model is None) == (detections is None):
         raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
+    with_assignments(localize_settings(), settings_set or [])  # a wrong --set fails before detecting
     if detections is None:
         assert model is not None  # exactly one of the two was given
         detect_to_folder(bag, model, out, annotate_every=0, progress=_progress)
@@ -474,6 +486,7 @@ def localize(
         estimate_scale,
         robust_kernel.value,
         loop_closures,
+        settings_set or [],
     )
     if summary["odometry_scale_rejected"] is not None:
         _echo(

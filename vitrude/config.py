@@ -12,7 +12,7 @@ import dataclasses
 import difflib
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -178,6 +178,33 @@ def merge_overrides(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> di
         else:
             merged[key] = value
     return merged
+
+
+def with_assignments(obj: T, assignments: Sequence[str]) -> T:
+    """Dataclass ``obj`` with ``KEY=VALUE`` assignments applied, KEY a dotted path into it
+    (``association.gate_probability=0.99``), VALUE read as YAML (``0.99``, ``true``, ``null``,
+    ``[1, 2]``); checked as a recipe is (unknown keys, wrong types: ConfigError naming them)."""
+    overrides: dict[str, Any] = {}
+    for text in assignments:
+        key, sep, raw = text.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            raise ConfigError(f"{text!r}: expected KEY=VALUE, e.g. association.gate_probability=0.99")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as err:
+            raise ConfigError(f"{text!r}: the value is not YAML ({err.__class__.__name__})") from None
+        node = overrides
+        for part in parts[:-1]:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"{text!r}: {part} was given a value of its own before")
+            node = child
+        node[parts[-1]] = value
+    try:
+        return from_mapping(type(obj), merge_overrides(to_mapping(obj), overrides))
+    except ValueError as err:  # a settings class's own check (its __post_init__)
+        raise ConfigError(f"{', '.join(assignments)}: {err}") from None
 
 
 def dump_yaml(obj: Any) -> str:

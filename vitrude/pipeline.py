@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import csv
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.config import to_mapping, with_assignments
 from vitrude.cvarrays import u8
 from vitrude.errors import ImageDecodeError, VitrudeError
 
@@ -312,6 +313,7 @@ def localize_to_folder(
     estimate_scale: bool | None = None,
     robust_kernel: str = "huber",
     loop_closures: bool = False,
+    settings_set: Sequence[str] = (),
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
     writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
@@ -319,7 +321,8 @@ def localize_to_folder(
     estimate and of dead reckoning and the map's scores against the true trunks.
     ``estimate_scale`` (None: when ranges are used) lets the final polish estimate one odometry
     scale factor (prior 1 +- ``ODOMETRY_SCALE_PRIOR_SIGMA``); without ranges nothing metric
-    constrains it."""
+    constrains it. ``settings_set``: ``KEY=VALUE`` changes of the back end's settings
+    (``vitrude.config.with_assignments`` on ``localize_settings``'s)."""
     import json
     import shutil
 
@@ -331,20 +334,23 @@ def localize_to_folder(
     bag, out = Path(bag), Path(out)
     if not bag.exists():
         raise VitrudeError(f"{bag}: no such bag")
+    if estimate_scale is None:
+        estimate_scale = ranges_within_m is not None
+    settings = with_assignments(
+        localize_settings(
+            odometry_covariance_scale,
+            max_range_m,
+            ODOMETRY_SCALE_PRIOR_SIGMA if estimate_scale else 0.0,
+            robust_kernel,
+            loop_closures,
+        ),
+        settings_set,
+    )
     observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m)
     with BagReader(bag) as reader:
         odometry = list(reader.odometry())
     if len(odometry) < 2:
         raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
-    if estimate_scale is None:
-        estimate_scale = ranges_within_m is not None
-    settings = localize_settings(
-        odometry_covariance_scale,
-        max_range_m,
-        ODOMETRY_SCALE_PRIOR_SIGMA if estimate_scale else 0.0,
-        robust_kernel,
-        loop_closures,
-    )
     result = localize(odometry, observations, settings)
     dead = dead_reckoning(odometry)
     trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv
@@ -359,6 +365,8 @@ def localize_to_folder(
         "max_range_m": max_range_m,
         "robust_kernel": robust_kernel,
         "loop_closures": loop_closures,
+        "settings_set": list(settings_set),
+        "settings": to_mapping(settings),  # the back end's, in full: what ran
         "odometry_scale": result.diagnostics["odometry_scale"] if estimate_scale else None,
         "odometry_scale_rejected": result.diagnostics["odometry_scale_rejected"],
         "keyframes": len(result.keyframes.stamps_ns),

@@ -157,9 +157,28 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     ranged = run(
         "--quiet", "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out",
         str(tmp_path / "loc2"), "--ranges-within-m", "8", "--robust-kernel", "cauchy", "--loop-closures",
+        "--set", "association.min_sightings=3", "--set", "slam.relinearize_skip=1",
     )  # fmt: skip
     assert ranged.returncode == 0, ranged.stderr
     summary2 = json.loads((tmp_path / "loc2" / "summary.json").read_text())
+    assert summary2["settings_set"] == ["association.min_sightings=3", "slam.relinearize_skip=1"]
+    assert summary["settings_set"] == []
+    assert (
+        summary2["settings"]["association"]["min_sightings"] == 3
+        and summary2["settings"]["slam"]["relinearize_skip"] == 1
+    )
+    assert (
+        summary["settings"]["association"]["min_sightings"] == 4
+        and summary["settings"]["slam"]["relinearize_skip"] == 5
+    )
+    assert summary["settings"]["loop_closure"] is None and summary2["settings"]["loop_closure"]["search_m"] == 2.0
+    # a setting that does not exist: one line naming it, before anything is read or written
+    bad = run(
+        "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out", str(tmp_path / "no"),
+        "--set", "association.gate=0.9",
+    )  # fmt: skip
+    assert bad.returncode == 2 and "association.gate: unknown key" in bad.stderr, bad.stderr
+    assert "Traceback" not in bad.stderr and not (tmp_path / "no").exists()
     assert summary2["robust_kernel"] == "cauchy" and summary2["ranges_within_m"] == 8.0
     assert summary2["loop_closures"] is True and summary["loop_closures"] is False
     # loops closed after the run: one round tried (3 s of driving: nothing older to register onto)

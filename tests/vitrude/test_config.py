@@ -2,7 +2,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from vitrude.config import dump_yaml, from_mapping, load_yaml_mapping
+from vitrude.config import dump_yaml, from_mapping, load_yaml_mapping, with_assignments
 from vitrude.errors import ConfigError
 from vitrude.sim.scene import SceneConfig, load_scene
 
@@ -85,3 +85,52 @@ def test_effective_scene_yaml_round_trips(tmp_path):
     again = load_scene(str(path))
     assert again == scene
     assert isinstance(again, SceneConfig)
+
+
+def test_assignments_set_nested_settings_and_leave_the_rest():
+    base = Outer(inner=Inner(name="y"), count=5)
+    cfg = with_assignments(base, ["inner.rate_hz=12.5", "pair=[0, 1]", "maybe=null", "count=7"])
+    assert cfg == Outer(inner=Inner(rate_hz=12.5, name="y"), pair=(0.0, 1.0), maybe=None, count=7)
+    assert with_assignments(base, []) == base
+
+
+def test_assignments_set_the_back_ends_settings():
+    """The vineyard defaults of the back end, one setting changed per section (and a section
+    that was None, the loop closure, made from its defaults), the rest as they were."""
+    from dataclasses import replace
+
+    from slam.loop_closure import RegistrationSettings
+    from vitrude.pipeline import localize_settings
+
+    base = localize_settings()
+    cfg = with_assignments(
+        base, ["association.gate_probability=0.99", "slam.relinearize_skip=1", "loop_closure.search_m=3"]
+    )
+    assert cfg == replace(
+        base,
+        association=replace(base.association, gate_probability=0.99),
+        slam=replace(base.slam, relinearize_skip=1),
+        loop_closure=RegistrationSettings(search_m=3.0),
+    )
+
+
+@pytest.mark.parametrize(
+    "assignment, message",
+    [
+        ("count", "expected KEY=VALUE"),
+        ("inner..rate_hz=1", "expected KEY=VALUE"),
+        ("inner.rate=1", "inner.rate: unknown key"),
+        ("count=many", "count: expected an integer"),
+        ("pair=[1, 2", "not YAML"),
+    ],
+)
+def test_bad_assignments_are_one_config_error_naming_the_key(assignment, message):
+    with pytest.raises(ConfigError, match=message):
+        with_assignments(Outer(), [assignment])
+
+
+def test_a_settings_check_that_fails_is_a_config_error_naming_the_assignment():
+    from vitrude.pipeline import localize_settings
+
+    with pytest.raises(ConfigError, match="loop_closure.step_m=0: registration search"):
+        with_assignments(localize_settings(), ["loop_closure.step_m=0"])
