@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,9 +57,10 @@ def localize_draws(
     max_range_m: float = 8.0,
     robust_kernel: str = "huber",
     loop_closures: bool = False,
+    settings_set: Sequence[str] = (),
 ) -> tuple[list[Draw], float]:
     """`vitrude localize` over ``draws`` draws of one simulated run (results in out/draw_K):
-    the draws and dead reckoning's ATE (m)."""
+    the draws and dead reckoning's ATE (m). ``settings_set``: as `vitrude localize --set`."""
     from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, localize_to_folder
 
     base = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale
@@ -77,6 +79,7 @@ def localize_draws(
             None,
             robust_kernel,
             loop_closures,
+            settings_set,
         )
         scores = summary["truth"]
         dead = scores["dead_reckoning_ate_rmse_m"]
@@ -99,6 +102,7 @@ def known_ids_draw(
     odometry_scale: float | None = None,
     max_range_m: float = 8.0,
     robust_kernel: str = "huber",
+    settings_set: Sequence[str] = (),
 ) -> Draw:
     """The back end of `vitrude localize` with the options given, each detection's true trunk
     as its id (``vitrude.evaluate.detection_truth_ids``; unmatched detections left out)."""
@@ -108,6 +112,7 @@ def known_ids_draw(
     from slam.localize import localize
     from slam.metrics import ate
     from vitrude.bags import BagReader
+    from vitrude.config import with_assignments
     from vitrude.evaluate import detection_truth_ids
     from vitrude.pipeline import (
         DEFAULT_ODOMETRY_COVARIANCE_SCALE,
@@ -127,7 +132,7 @@ def known_ids_draw(
         odometry = list(reader.odometry())
     scale = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale
     prior = ODOMETRY_SCALE_PRIOR_SIGMA if ranges_within_m is not None else 0.0
-    settings = localize_settings(scale, max_range_m, prior, robust_kernel, False)
+    settings = with_assignments(localize_settings(scale, max_range_m, prior, robust_kernel, False), settings_set)
     result = localize(odometry, observations, settings, known_ids=ids)
     truth = read_tum(Path(run) / "truth" / "trajectory.tum")
     return Draw(
@@ -153,6 +158,13 @@ def main() -> None:
         "--loop-closures", action="store_true", help="close loops after the run (slam.loop_closure; ranged trunks)"
     )
     parser.add_argument("--known-ids", action="store_true", help="also the back end given each detection's true trunk")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a back-end setting, as `vitrude localize --set`",
+    )
     args = parser.parse_args()
     draws, dead = localize_draws(
         args.run,
@@ -164,6 +176,7 @@ def main() -> None:
         args.max_range_m,
         args.robust_kernel,
         args.loop_closures,
+        args.set,
     )
     print("| draw | odometry covariance x | ATE SE(2) m | ATE Sim(2) m | associated | s |")
     print("|---:|---:|---:|---:|---:|---:|")
@@ -173,7 +186,13 @@ def main() -> None:
         )
     if args.known_ids:
         d = known_ids_draw(
-            args.run, args.detections, args.ranges_within_m, args.odometry_scale, args.max_range_m, args.robust_kernel
+            args.run,
+            args.detections,
+            args.ranges_within_m,
+            args.odometry_scale,
+            args.max_range_m,
+            args.robust_kernel,
+            args.set,
         )
         print(
             f"| known ids | {d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {d.associated} | {d.seconds:.1f} |"
@@ -187,4 +206,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from vitrude.errors import VitrudeError
+
+    try:
+        main()
+    except VitrudeError as err:
+        raise SystemExit(f"localize_draws.py: {err}") from None
