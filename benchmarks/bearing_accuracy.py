@@ -21,7 +21,7 @@ import numpy as np
 
 def main() -> None:
     from slam.io import read_tum
-    from vitrude.evaluate import detection_truth_ids
+    from vitrude.evaluate import detection_rows_truth_ids
     from vitrude.sim.simulate import read_truth_trunks, read_visible_by_stamp
     from vitrude.sim.truth_bearings import poses_at
 
@@ -36,8 +36,7 @@ def main() -> None:
     trunk_xy = {int(i): (float(x), float(y)) for i, (x, y) in zip(ids, xy, strict=True)}
     stamps = det["stamp_ns"].astype(np.int64)
     poses = poses_at(read_tum(truth_dir / "trajectory.tum"), stamps)
-    v_px = det["v_px"] if "v_px" in det.dtype.names else np.full(len(det), np.nan)
-    true_ids = detection_truth_ids(stamps, det["u_px"], v_px, visible, empty)
+    true_ids = detection_rows_truth_ids(det, visible, empty)
     b_err, b_norm, r_err, r_norm, r_true = [], [], [], [], []
     for k in range(len(det)):
         if not np.isfinite(det["bearing_rad"][k]) or true_ids[k] < 0:

@@ -105,7 +105,7 @@ def known_ids_draw(
     settings_set: Sequence[str] = (),
 ) -> Draw:
     """The back end of `vitrude localize` with the options given, each detection's true trunk
-    as its id (``vitrude.evaluate.detection_truth_ids``; unmatched detections left out)."""
+    as its id (``vitrude.evaluate.detection_rows_truth_ids``; unmatched detections left out)."""
     import numpy as np
 
     from slam.io import read_tum
@@ -113,7 +113,7 @@ def known_ids_draw(
     from slam.metrics import ate
     from vitrude.bags import BagReader
     from vitrude.config import with_assignments
-    from vitrude.evaluate import detection_truth_ids
+    from vitrude.evaluate import detection_rows_truth_ids
     from vitrude.pipeline import (
         DEFAULT_ODOMETRY_COVARIANCE_SCALE,
         ODOMETRY_SCALE_PRIOR_SIGMA,
@@ -125,9 +125,7 @@ def known_ids_draw(
     t0 = time.perf_counter()
     observations, rows, _n = read_detection_bearings(detections, ranges_within_m)
     det = np.atleast_1d(np.genfromtxt(detections, delimiter=",", names=True, dtype=None, encoding="utf-8"))[rows]
-    v_px = det["v_px"] if "v_px" in (det.dtype.names or ()) else np.full(len(det), np.nan)
-    visible, empty = read_visible_by_stamp(Path(run) / "truth")
-    ids = detection_truth_ids(det["stamp_ns"].astype(np.int64), det["u_px"], v_px, visible, empty)
+    ids = detection_rows_truth_ids(det, *read_visible_by_stamp(Path(run) / "truth"))
     with BagReader(next(Path(run).glob("*.mcap"))) as reader:
         odometry = list(reader.odometry())
     scale = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale

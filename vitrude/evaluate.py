@@ -172,6 +172,17 @@ def detection_truth_ids(
     return out
 
 
+def detection_rows_truth_ids(detections, visible_by_stamp: dict[int, NDArray], empty: NDArray) -> NDArray[np.int64]:
+    """``detection_truth_ids`` of the rows of a detections.csv read as a structured array
+    (``np.genfromtxt(..., names=True)``): its stamp_ns, u_px and v_px columns (v_px NaN where
+    the file has none)."""
+    names = detections.dtype.names or ()
+    v_px = detections["v_px"] if "v_px" in names else np.full(len(detections), np.nan)
+    return detection_truth_ids(
+        detections["stamp_ns"].astype(np.int64), detections["u_px"], v_px, visible_by_stamp, empty
+    )
+
+
 def seen_trunks(visible_rows, max_occluded: float = 0.9) -> NDArray[np.bool_]:
     """Which rows of a frame's visibility truth can explain a detection: at least
     1 - ``max_occluded`` of the trunk's pixels are in the image."""

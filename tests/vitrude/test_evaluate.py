@@ -1,6 +1,12 @@
 import numpy as np
 
-from vitrude.evaluate import InstanceScores, detection_truth_ids, seen_trunks, truth_axis_columns
+from vitrude.evaluate import (
+    InstanceScores,
+    detection_rows_truth_ids,
+    detection_truth_ids,
+    seen_trunks,
+    truth_axis_columns,
+)
 
 _COLUMNS = ("u_px", "v_base_px", "v_top_px", "width_px", "occluded_fraction", "u_base_px", "u_top_px")
 
@@ -72,3 +78,13 @@ def test_each_detection_gets_the_seen_trunk_whose_axis_is_nearest_within_half_it
     # 109: 7 (the hidden 8 is nearer but not seen); 95: 7; 140: beyond half a width; 91 at
     # the base row: 9's axis there; 110 at the base row: 20 px off its axis; stamp 30: no truth
     assert ids.tolist() == [7, 7, -1, 9, -1, -1]
+
+
+def test_a_detections_files_rows_are_paired_by_their_columns_and_without_v_px_at_mid_height():
+    rows = np.zeros(1, [(n, float) for n in ("trunk_id", *_COLUMNS)])
+    rows[0] = (9, 110, 400, 100, 10, 0.0, 90, 130)  # leaning: u 90 at the base row 400, 110 at mid-height
+    visible, empty = {20: rows}, rows[:0]
+    with_v = np.array([(20, 91.0, 400.0), (20, 110.0, 400.0)], [("stamp_ns", int), ("u_px", float), ("v_px", float)])
+    without_v = np.array([(20, 91.0), (20, 110.0)], [("stamp_ns", int), ("u_px", float)])
+    assert detection_rows_truth_ids(with_v, visible, empty).tolist() == [9, -1]
+    assert detection_rows_truth_ids(without_v, visible, empty).tolist() == [-1, 9]
