@@ -38,11 +38,13 @@ def draw_scales(n: int, step: float = 0.001) -> list[float]:
 
 @dataclass(frozen=True)
 class Draw:
-    """One draw: its odometry covariance factor, ATE (SE(2), Sim(2)) m, bearings associated, s."""
+    """One draw: its odometry covariance factor, ATE (SE(2), Sim(2)) m, the heading error over
+    5 m of path (RPE, deg), bearings associated, s."""
 
     covariance_scale: float
     ate_m: float
     ate_sim2_m: float
+    rpe_rot_deg: float
     associated: int
     seconds: float
 
@@ -58,14 +60,16 @@ def localize_draws(
     robust_kernel: str = "huber",
     loop_closures: bool = False,
     settings_set: Sequence[str] = (),
-) -> tuple[list[Draw], float]:
+) -> tuple[list[Draw], dict[str, float]]:
     """`vitrude localize` over ``draws`` draws of one simulated run (results in out/draw_K):
-    the draws and dead reckoning's ATE (m). ``settings_set``: as `vitrude localize --set`."""
+    the draws and dead reckoning's scores (``ate_m``, ``rpe_rot_deg``). ``settings_set``: as
+    `vitrude localize --set`."""
     from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, localize_to_folder
 
     base = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale
     bag = next(Path(run).glob("*.mcap"))
-    out_draws, dead = [], float("nan")
+    out_draws: list[Draw] = []
+    dead: dict[str, float] = {}
     for k, factor in enumerate(draw_scales(draws)):
         t0 = time.perf_counter()
         summary = localize_to_folder(  # exactly `vitrude localize BAG --detections CSV --truth ...`
@@ -82,12 +86,13 @@ def localize_draws(
             settings_set,
         )
         scores = summary["truth"]
-        dead = scores["dead_reckoning_ate_rmse_m"]
+        dead = {"ate_m": scores["dead_reckoning_ate_rmse_m"], "rpe_rot_deg": scores["dead_reckoning_rpe_rot_deg"]}
         out_draws.append(
             Draw(
                 base * factor,
                 scores["ate_rmse_m"],
                 scores["ate_sim2_rmse_m"],
+                scores["rpe_rot_deg"],
                 summary["bearings_associated"],
                 time.perf_counter() - t0,
             )
@@ -110,13 +115,14 @@ def known_ids_draw(
 
     from slam.io import read_tum
     from slam.localize import localize
-    from slam.metrics import ate
+    from slam.metrics import ate, rpe_per_distance
     from vitrude.bags import BagReader
     from vitrude.config import with_assignments
     from vitrude.evaluate import detection_rows_truth_ids
     from vitrude.pipeline import (
         DEFAULT_ODOMETRY_COVARIANCE_SCALE,
         ODOMETRY_SCALE_PRIOR_SIGMA,
+        RPE_DELTA_M,
         localize_settings,
         read_detection_bearings,
     )
@@ -137,6 +143,7 @@ def known_ids_draw(
         scale,
         ate(result.trajectory, truth, align=True).rmse_m,
         ate(result.trajectory, truth, align=True, with_scale=True).rmse_m,
+        rpe_per_distance(result.trajectory, truth, RPE_DELTA_M).rot_rmse_deg,
         int(np.sum(result.trunk_ids >= 0)),
         time.perf_counter() - t0,
     )
@@ -176,12 +183,12 @@ def main() -> None:
         args.loop_closures,
         args.set,
     )
-    print("| draw | odometry covariance x | ATE SE(2) m | ATE Sim(2) m | associated | s |")
-    print("|---:|---:|---:|---:|---:|---:|")
+    print(
+        "| draw | odometry covariance x | ATE SE(2) m | ATE Sim(2) m | heading error over 5 m, deg | associated | s |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for k, d in enumerate(draws):
-        print(
-            f"| {k} | {d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {d.associated} | {d.seconds:.1f} |"
-        )
+        print(f"| {k} | {_row(d)} |")
     if args.known_ids:
         d = known_ids_draw(
             args.run,
@@ -192,14 +199,22 @@ def main() -> None:
             args.robust_kernel,
             args.set,
         )
-        print(
-            f"| known ids | {d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {d.associated} | {d.seconds:.1f} |"
-        )
+        print(f"| known ids | {_row(d)} |")
+    print(f"| dead reckoning | | {dead['ate_m']:.3f} | | {dead['rpe_rot_deg']:.3f} | | |")
     errors = [d.ate_m for d in draws]
     print()
     print(
         f"{args.run}: median {statistics.median(errors):.3f} m, min {min(errors):.3f}, max {max(errors):.3f}; "
-        f"{sum(e < dead for e in errors)} of {len(errors)} draws better than dead reckoning ({dead:.3f} m)"
+        f"{sum(e < dead['ate_m'] for e in errors)} of {len(errors)} draws better than dead reckoning "
+        f"({dead['ate_m']:.3f} m)"
+    )
+
+
+def _row(d: Draw) -> str:
+    """A draw's table cells after its label."""
+    return (
+        f"{d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {d.rpe_rot_deg:.3f} | "
+        f"{d.associated} | {d.seconds:.1f}"
     )
 
 

@@ -1,7 +1,9 @@
 """The SLAM back end on the simulator's truth (issue 4): bearings of the trunks visible.csv
 says are seen, plus noise and 10 % false bearings, no detector, no ids (bearing only unless
---ranges-within-m); wheel odometry from the run's bag. Scored against truth/: ATE (SE(2)- and
-Sim(2)-aligned: bearings carry no scale, so the odometry's scale error stays) beside dead
+--ranges-within-m); wheel odometry from the run's bag, its covariance inflated as `vitrude
+localize` does. Scored against truth/: ATE (SE(2)- and Sim(2)-aligned: bearings carry no scale,
+so the odometry's scale error stays) and the heading error over 5 m of path (RPE: what the
+bearings do to the trajectory's shape locally, whichever passes it links) beside dead
 reckoning's and beside the same back end given the true ids, map recall / precision / RMSE
 (the trunks seen from >= 5 keyframes), association purity. With --decompose, two more solves
 say where the gap to the true ids is: our ids with every sighting not of its trunk's majority
@@ -35,11 +37,11 @@ def main() -> None:
     from slam.keyframes import dead_reckoning
     from slam.localize import localize, observation_keyframes
     from slam.loop_closure import RegistrationSettings
-    from slam.metrics import association_scores, ate, majority_only_ids, map_scores, per_pass_ids
+    from slam.metrics import association_scores, ate, majority_only_ids, map_scores, per_pass_ids, rpe_per_distance
     from slam.types import Trajectory2D
     from vitrude.bags import BagReader
     from vitrude.config import to_mapping, with_assignments
-    from vitrude.pipeline import localize_settings
+    from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, RPE_DELTA_M, localize_settings
     from vitrude.plot import plot_localization
     from vitrude.sim.simulate import read_truth_trunks
     from vitrude.sim.truth_bearings import (
@@ -55,7 +57,12 @@ def main() -> None:
     parser.add_argument("--false-fraction", type=float, default=0.1)
     parser.add_argument("--sigma-deg", type=float, default=0.5)
     parser.add_argument("--frames", type=int, default=None, help="only the first N frames (and their odometry)")
-    parser.add_argument("--odometry-scale", type=float, default=9.0, help="odometry covariance multiplier")
+    parser.add_argument(
+        "--odometry-scale",
+        type=float,
+        default=DEFAULT_ODOMETRY_COVARIANCE_SCALE,
+        help="odometry covariance multiplier (default: vitrude localize's)",
+    )
     parser.add_argument("--max-range-m", type=float, default=12.0, help="trunks farther are not mapped")
     parser.add_argument("--ranges-within-m", type=float, default=None, help="give the near trunks a range too")
     parser.add_argument(
@@ -130,6 +137,11 @@ def main() -> None:
     dead = dead_reckoning(odometry)
     dead_ate = ate(dead, truth, align=True)
     dead_sim = ate(dead, truth, align=True, with_scale=True)
+    # the local shape: how far the heading turns wrong over RPE_DELTA_M of path (ATE is decided
+    # by the passes the estimate links; this by what the bearings hold locally)
+    est_rpe, oracle_rpe, dead_rpe = (
+        rpe_per_distance(t, truth, RPE_DELTA_M) for t in (result.trajectory, oracle.trajectory, dead)
+    )
     # the trunks a map should have: seen from >= 5 keyframes
     kf = set(result.keyframes.stamps_ns.tolist())
     counts: dict[int, int] = {}
@@ -165,6 +177,11 @@ def main() -> None:
         "dead_reckoning_ate_rmse_m": dead_ate.rmse_m,
         "dead_reckoning_ate_max_m": dead_ate.max_m,
         "dead_reckoning_ate_sim2_rmse_m": dead_sim.rmse_m,
+        "rpe_delta_m": RPE_DELTA_M,
+        "rpe_rot_deg": est_rpe.rot_rmse_deg,
+        "rpe_trans_pct": est_rpe.trans_rmse_pct,
+        "known_ids_rpe_rot_deg": oracle_rpe.rot_rmse_deg,
+        "dead_reckoning_rpe_rot_deg": dead_rpe.rot_rmse_deg,
         "known_ids_ate_rmse_m": oracle_ate.rmse_m,
         "known_ids_ate_sim2_rmse_m": oracle_sim.rmse_m,
         "known_ids_map_recall": oracle_scores.recall,
@@ -203,7 +220,17 @@ def main() -> None:
             summary[f"{key}_ate_rmse_m"] = ref_ate.rmse_m
             summary[f"{key}_ate_sim2_rmse_m"] = ref_sim.rmse_m
             summary[f"{key}_trunks"] = len(ref.trunk_map)
-            references.append((label, ref_ate.rmse_m, ref_sim.rmse_m, len(ref.trunk_map), ref.diagnostics["total_s"]))
+            summary[f"{key}_rpe_rot_deg"] = rpe_per_distance(ref.trajectory, truth, RPE_DELTA_M).rot_rmse_deg
+            references.append(
+                (
+                    label,
+                    ref_ate.rmse_m,
+                    ref_sim.rmse_m,
+                    summary[f"{key}_rpe_rot_deg"],
+                    len(ref.trunk_map),
+                    ref.diagnostics["total_s"],
+                )
+            )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     write_tum(args.out / "trajectory.tum", result.trajectory)
@@ -224,22 +251,27 @@ def main() -> None:
     )
     print()
     print(
-        "| estimate | ATE SE(2) m | ATE Sim(2) m | map recall (0.3 m, Sim(2)) | precision | map RMSE m | purity | time s |"
+        f"| estimate | ATE SE(2) m | ATE Sim(2) m | heading error over {RPE_DELTA_M:g} m, deg | "
+        "map recall (0.3 m, Sim(2)) | precision | map RMSE m | purity | time s |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    print(f"| dead reckoning | {dead_ate.rmse_m:.3f} | {dead_sim.rmse_m:.3f} | | | | | |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| dead reckoning | {dead_ate.rmse_m:.3f} | {dead_sim.rmse_m:.3f} | {dead_rpe.rot_rmse_deg:.3f} | | | | | |")
     print(
         f"| known ids (no association) | {oracle_ate.rmse_m:.3f} | {oracle_sim.rmse_m:.3f} | "
+        f"{oracle_rpe.rot_rmse_deg:.3f} | "
         f"{100 * oracle_scores.recall:.1f} % | {100 * oracle_scores.precision:.1f} % | {oracle_scores.rmse_m:.3f} | | "
         f"{oracle.diagnostics['total_s']:.1f} |"
     )
     print(
-        f"| own association | {est_ate.rmse_m:.3f} | {est_sim.rmse_m:.3f} | {100 * scores.recall:.1f} % | "
+        f"| own association | {est_ate.rmse_m:.3f} | {est_sim.rmse_m:.3f} | {est_rpe.rot_rmse_deg:.3f} | "
+        f"{100 * scores.recall:.1f} % | "
         f"{100 * scores.precision:.1f} % | {scores.rmse_m:.3f} | {100 * purity.purity:.1f} % | "
         f"{result.diagnostics['total_s']:.1f} |"
     )
-    for label, ref_se2, ref_sim2, n_trunks, seconds in references:
-        print(f"| {label} ({n_trunks} trunks) | {ref_se2:.3f} | {ref_sim2:.3f} | | | | | {seconds:.1f} |")
+    for label, ref_se2, ref_sim2, ref_rot, n_trunks, seconds in references:
+        print(
+            f"| {label} ({n_trunks} trunks) | {ref_se2:.3f} | {ref_sim2:.3f} | {ref_rot:.3f} | | | | | {seconds:.1f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -34,6 +34,15 @@ MEASURES = (
     ("known_ids_one_trunk_per_pass_ate_rmse_m", "known ids, one trunk per pass, ATE m", False),
     ("known_ids_ate_rmse_m", "known ids, ATE m", False),
     ("dead_reckoning_ate_rmse_m", "dead reckoning, ATE m", False),
+    ("rpe_rot_deg", "own association, heading error over 5 m, deg", False),
+    (
+        "own_ids_mistakes_removed_rpe_rot_deg",
+        "own association, its mistakes removed, heading error over 5 m, deg",
+        False,
+    ),
+    ("known_ids_one_trunk_per_pass_rpe_rot_deg", "known ids, one trunk per pass, heading error over 5 m, deg", False),
+    ("known_ids_rpe_rot_deg", "known ids, heading error over 5 m, deg", False),
+    ("dead_reckoning_rpe_rot_deg", "dead reckoning, heading error over 5 m, deg", False),
 )
 
 

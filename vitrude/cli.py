@@ -525,6 +525,11 @@ def localize(
             f"{t['dead_reckoning_ate_rmse_m']:.3f} m; map recall {100 * t['map_recall']:.1f} %, "
             f"precision {100 * t['map_precision']:.1f} %, RMSE {t['map_rmse_m']:.3f} m"
         )
+        if t["rpe_rot_deg"] is not None:
+            _echo(
+                f"heading error over {t['rpe_delta_m']:g} m of path: {t['rpe_rot_deg']:.3f} deg, "
+                f"dead reckoning {t['dead_reckoning_rpe_rot_deg']:.3f} deg"
+            )
 
 
 def main() -> None:

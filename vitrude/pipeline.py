@@ -204,6 +204,7 @@ ODOMETRY_SCALE_PRIOR_SIGMA = 0.05  # the odometry scale's prior about 1, when it
 # a wheel driver's covariance is its nominal noise, not its scale error, heading drift or slips:
 # x3 localized better than x1 on all three simulated vineyards (docs/benchmarks.md)
 DEFAULT_ODOMETRY_COVARIANCE_SCALE = 3.0
+RPE_DELTA_M = 5.0  # the heading error against the truth is measured over this much path
 
 LOCALIZE_FILES = (
     "trajectory.tum",
@@ -396,9 +397,10 @@ def localize_to_folder(
 
 
 def _truth_scores(truth_dir: Path, result, dead) -> dict:
-    """ATE (SE(2) and Sim(2)) of the estimate and of dead reckoning against truth/trajectory.tum,
-    and the map (SE(2)-aligned as the trajectory, 0.3 m radius) against the true trunks within
-    6 m of the keyframes' true poses (the ones the run passed)."""
+    """ATE (SE(2) and Sim(2)) and the heading error over ``RPE_DELTA_M`` of path (RPE; None on a
+    shorter run) of the estimate and of dead reckoning against truth/trajectory.tum, and the map
+    (SE(2)-aligned as the trajectory, 0.3 m radius) against the true trunks within 6 m of the
+    keyframes' true poses (the ones the run passed)."""
     from slam.io import read_tum
     from slam.metrics import associate, ate, map_scores
     from vitrude.sim.simulate import read_truth_trunks
@@ -421,12 +423,27 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
             "ate_sim2_rmse_m": est_sim.rmse_m,
             "dead_reckoning_ate_rmse_m": dr.rmse_m,
             "dead_reckoning_ate_sim2_rmse_m": dr_sim.rmse_m,
+            "rpe_delta_m": RPE_DELTA_M,
+            "rpe_rot_deg": _heading_error_deg(result.trajectory, truth),
+            "dead_reckoning_rpe_rot_deg": _heading_error_deg(dead, truth),
             "map_trunks_near_route": int(np.sum(near)),
             "map_recall": scores.recall,
             "map_precision": scores.precision,
             "map_rmse_m": scores.rmse_m,
         },
     }
+
+
+def _heading_error_deg(trajectory, truth, delta_m: float = RPE_DELTA_M) -> float | None:
+    """The heading error over ``delta_m`` of path (RPE rotation RMSE, deg): how well the estimate
+    keeps its shape locally, whatever the passes it links; None on a shorter run."""
+    from slam.errors import RecordError
+    from slam.metrics import rpe_per_distance
+
+    try:
+        return rpe_per_distance(trajectory, truth, delta_m).rot_rmse_deg
+    except RecordError:  # the path is shorter than delta_m
+        return None
 
 
 def _plot_localization(path: Path, result, dead, truth: dict | None) -> None:

@@ -150,6 +150,7 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     summary = json.loads((loc / "summary.json").read_text())
     assert summary["keyframes"] >= 2 and summary["bearings"] == len(lines) - 1
     assert 0 <= summary["truth"]["ate_rmse_m"] < 1.0  # 3 s of driving
+    assert summary["truth"]["rpe_rot_deg"] is None  # 2.4 m of path: no 5 m segment to measure
     assoc = (loc / "associations.csv").read_text().splitlines()
     assert assoc[0] == "measurement_index,trunk_id" and len(assoc) == len(lines)
     assert (loc / "trajectory.tum").read_text().count("\n") > 10
