@@ -44,7 +44,7 @@ class Draw:
     covariance_scale: float
     ate_m: float
     ate_sim2_m: float
-    rpe_rot_deg: float
+    rpe_rot_deg: float | None  # None: a run shorter than the 5 m it is measured over
     associated: int
     seconds: float
 
@@ -69,7 +69,7 @@ def localize_draws(
     base = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale
     bag = next(Path(run).glob("*.mcap"))
     out_draws: list[Draw] = []
-    dead: dict[str, float] = {}
+    dead: dict[str, float | None] = {}
     for k, factor in enumerate(draw_scales(draws)):
         t0 = time.perf_counter()
         summary = localize_to_folder(  # exactly `vitrude localize BAG --detections CSV --truth ...`
@@ -115,14 +115,14 @@ def known_ids_draw(
 
     from slam.io import read_tum
     from slam.localize import localize
-    from slam.metrics import ate, rpe_per_distance
+    from slam.metrics import ate
     from vitrude.bags import BagReader
     from vitrude.config import with_assignments
     from vitrude.evaluate import detection_rows_truth_ids
     from vitrude.pipeline import (
         DEFAULT_ODOMETRY_COVARIANCE_SCALE,
         ODOMETRY_SCALE_PRIOR_SIGMA,
-        RPE_DELTA_M,
+        heading_error_deg,
         localize_settings,
         read_detection_bearings,
     )
@@ -143,7 +143,7 @@ def known_ids_draw(
         scale,
         ate(result.trajectory, truth, align=True).rmse_m,
         ate(result.trajectory, truth, align=True, with_scale=True).rmse_m,
-        rpe_per_distance(result.trajectory, truth, RPE_DELTA_M).rot_rmse_deg,
+        heading_error_deg(result.trajectory, truth),
         int(np.sum(result.trunk_ids >= 0)),
         time.perf_counter() - t0,
     )
@@ -200,7 +200,7 @@ def main() -> None:
             args.set,
         )
         print(f"| known ids | {_row(d)} |")
-    print(f"| dead reckoning | | {dead['ate_m']:.3f} | | {dead['rpe_rot_deg']:.3f} | | |")
+    print(f"| dead reckoning | | {dead['ate_m']:.3f} | | {_cell(dead['rpe_rot_deg'])} | | |")
     errors = [d.ate_m for d in draws]
     print()
     print(
@@ -210,10 +210,14 @@ def main() -> None:
     )
 
 
+def _cell(value: float | None) -> str:
+    return "" if value is None else f"{value:.3f}"
+
+
 def _row(d: Draw) -> str:
     """A draw's table cells after its label."""
     return (
-        f"{d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {d.rpe_rot_deg:.3f} | "
+        f"{d.covariance_scale:.4f} | {d.ate_m:.3f} | {d.ate_sim2_m:.3f} | {_cell(d.rpe_rot_deg)} | "
         f"{d.associated} | {d.seconds:.1f}"
     )
 

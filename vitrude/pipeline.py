@@ -424,8 +424,8 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
             "dead_reckoning_ate_rmse_m": dr.rmse_m,
             "dead_reckoning_ate_sim2_rmse_m": dr_sim.rmse_m,
             "rpe_delta_m": RPE_DELTA_M,
-            "rpe_rot_deg": _heading_error_deg(result.trajectory, truth),
-            "dead_reckoning_rpe_rot_deg": _heading_error_deg(dead, truth),
+            "rpe_rot_deg": heading_error_deg(result.trajectory, truth),
+            "dead_reckoning_rpe_rot_deg": heading_error_deg(dead, truth),
             "map_trunks_near_route": int(np.sum(near)),
             "map_recall": scores.recall,
             "map_precision": scores.precision,
@@ -434,7 +434,7 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
     }
 
 
-def _heading_error_deg(trajectory, truth, delta_m: float = RPE_DELTA_M) -> float | None:
+def heading_error_deg(trajectory, truth, delta_m: float = RPE_DELTA_M) -> float | None:
     """The heading error over ``delta_m`` of path (RPE rotation RMSE, deg): how well the estimate
     keeps its shape locally, whatever the passes it links; None on a shorter run."""
     from slam.errors import RecordError

@@ -60,3 +60,21 @@ def test_a_failed_localization_writes_nothing(tiny_run, tmp_path):
         localize_to_folder(outputs.bag, out, csv)
     assert not out.exists() or not any(out.iterdir())
     assert not any((out / name).exists() for name in LOCALIZE_FILES)
+
+
+def test_the_heading_error_is_the_turn_gained_per_5_m_and_none_on_a_shorter_run():
+    import numpy as np
+
+    from slam.types import Trajectory2D
+    from vitrude.pipeline import heading_error_deg
+
+    # 20 m straight along x, a pose every 0.1 m; the estimate's heading drifts 1 deg per 5 m
+    x = np.arange(201) * 0.1
+    stamps = np.arange(201, dtype=np.int64) * 100_000_000
+    truth = Trajectory2D(stamps, np.column_stack([x, np.zeros_like(x), np.zeros_like(x)]))
+    yaw = np.radians(x / 5.0)
+    estimate = Trajectory2D(stamps, np.column_stack([x, np.zeros_like(x), yaw]))
+    assert heading_error_deg(estimate, truth) == pytest.approx(1.0, abs=1e-6)
+    assert heading_error_deg(truth, truth) == pytest.approx(0.0, abs=1e-9)
+    short = Trajectory2D(stamps[:40], truth.poses_xyyaw[:40])  # 3.9 m of path
+    assert heading_error_deg(short, short) is None
