@@ -19,8 +19,9 @@ over a trunk its own trunk (what linking passes, closing loops, is worth).
 (``--set``: any back-end setting, a dotted path into slam.localize.LocalizeSettings, applied to
 the vineyard defaults; repeatable; what experiments change without editing the code.)
 
-prints a table and writes DIR/summary.json, DIR/trajectory.tum, DIR/trunks.csv and
-DIR/map.png (estimate aligned on the truth).
+prints a table and writes DIR/summary.json, DIR/trajectory.tum, DIR/trunks.csv,
+DIR/map.png (estimate aligned on the truth) and DIR/heading.png (the heading error per 5 m
+of path of dead reckoning, ours and the true ids').
 """
 
 from __future__ import annotations
@@ -37,12 +38,20 @@ def main() -> None:
     from slam.keyframes import dead_reckoning
     from slam.localize import localize, observation_keyframes
     from slam.loop_closure import RegistrationSettings
-    from slam.metrics import association_scores, ate, majority_only_ids, map_scores, per_pass_ids, rpe_per_distance
+    from slam.metrics import (
+        association_scores,
+        ate,
+        majority_only_ids,
+        map_scores,
+        per_pass_ids,
+        relative_errors,
+        rpe_per_distance,
+    )
     from slam.types import Trajectory2D
     from vitrude.bags import BagReader
     from vitrude.config import to_mapping, with_assignments
     from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, RPE_DELTA_M, localize_settings
-    from vitrude.plot import plot_localization
+    from vitrude.plot import plot_heading_errors, plot_localization
     from vitrude.sim.simulate import read_truth_trunks
     from vitrude.sim.truth_bearings import (
         TruthBearingSettings,
@@ -245,6 +254,16 @@ def main() -> None:
         trunk_xy,
         required_xy,
     )
+    curves = {}
+    for name, t in (("dead reckoning", dead), ("own association", result.trajectory), ("known ids", oracle.trajectory)):
+        segment_start_m, err = relative_errors(t, truth, RPE_DELTA_M)
+        curves[name] = (segment_start_m, np.degrees(err[:, 2]))
+    plot_heading_errors(
+        args.out / "heading.png",
+        curves,
+        f"heading error over {RPE_DELTA_M:g} m of path (bearing-only SLAM on the simulator's truth)",
+        turning_stretches_m(truth),
+    )
     print(
         f"{bag.name}: {len(frame_stamps)} frames, {len(observations)} bearings ({int(np.sum(~real))} false), "
         f"{len(required)} trunks seen from >= 5 keyframes, odometry covariance x{args.odometry_scale:g}"
@@ -272,6 +291,20 @@ def main() -> None:
         print(
             f"| {label} ({n_trunks} trunks) | {ref_se2:.3f} | {ref_sim2:.3f} | {ref_rot:.3f} | | | | | {seconds:.1f} |"
         )
+
+
+def turning_stretches_m(truth, window_m: float = 5.0, min_deg: float = 45.0) -> list[tuple[float, float]]:
+    """(start, end) along the true path, m, where its heading turns more than ``min_deg`` within
+    ``window_m`` of path (the headland turns)."""
+    xy, yaw = truth.poses_xyyaw[:, :2], np.unwrap(truth.poses_xyyaw[:, 2])
+    path_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    ahead = np.interp(path_m + window_m, path_m, yaw)
+    turning = np.abs(ahead - yaw) > np.radians(min_deg)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], turning.astype(np.int8), [0]])))
+    return [
+        (float(path_m[a]), float(path_m[min(b, len(path_m) - 1)] + window_m))
+        for a, b in zip(edges[::2], edges[1::2], strict=True)
+    ]
 
 
 if __name__ == "__main__":

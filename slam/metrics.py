@@ -149,23 +149,31 @@ class RpeResult:
     n_pairs: int
 
 
-def rpe_per_distance(
+def relative_errors(
     estimate: Trajectory2D, reference: Trajectory2D, delta_m: float = 10.0, max_dt_ns: int = 0
-) -> RpeResult:
-    """Relative pose error over segments of ``delta_m`` metres of the reference path."""
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per segment of ``delta_m`` metres of the reference path (consecutive, as
+    ``pairs_by_path``): where it starts along the path (n,) m, and the error of the estimate's
+    relative pose over it (n, 3): x m, y m (in the segment's start frame), yaw rad."""
     i, j = associate(estimate, reference, max_dt_ns)
     est, ref = estimate.poses_xyyaw[i], reference.poses_xyyaw[j]
     pairs = pairs_by_path(ref[:, :2], delta_m)
     if not pairs:
         raise RecordError(f"the reference path is shorter than delta_m = {delta_m} m")
     a, b = np.array(pairs).T
-    rel_ref = _relative(ref[a], ref[b])
-    rel_est = _relative(est[a], est[b])
-    err = _relative(rel_ref, rel_est)
+    path_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1))])
+    return path_m[a], _relative(_relative(ref[a], ref[b]), _relative(est[a], est[b]))
+
+
+def rpe_per_distance(
+    estimate: Trajectory2D, reference: Trajectory2D, delta_m: float = 10.0, max_dt_ns: int = 0
+) -> RpeResult:
+    """Relative pose error over segments of ``delta_m`` metres of the reference path."""
+    _start, err = relative_errors(estimate, reference, delta_m, max_dt_ns)
     trans = np.hypot(err[:, 0], err[:, 1])
     rmse = float(np.sqrt(np.mean(trans**2)))
     return RpeResult(
-        delta_m, rmse, 100.0 * rmse / delta_m, float(np.degrees(np.sqrt(np.mean(err[:, 2] ** 2)))), len(pairs)
+        delta_m, rmse, 100.0 * rmse / delta_m, float(np.degrees(np.sqrt(np.mean(err[:, 2] ** 2)))), len(err)
     )
 
 

@@ -7,6 +7,7 @@ atomically (temporary name, then rename).
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -230,6 +231,32 @@ def plot_localization(
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    if title:
+        ax.set_title(title)
+    save_figure(fig, path)
+
+
+def plot_heading_errors(
+    path: Path,
+    curves: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]],
+    title: str | None = None,
+    turns_m: Sequence[tuple[float, float]] = (),
+) -> None:
+    """The heading error of each estimate over consecutive segments of the true path:
+    ``curves`` maps a label to ((n,) where each segment starts along the path, m; (n,) the
+    error of its heading change over the segment, deg), drawn as steps with the RMS in the label;
+    ``turns_m``: (start, end) stretches of the path shaded (the headland turns), m."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(11, 3.6))
+    for k, (a, b) in enumerate(turns_m):
+        ax.axvspan(a, b, color="0.9", lw=0, label="turning" if k == 0 else None)
+    for label, (start_m, error_deg) in curves.items():
+        rms = float(np.sqrt(np.mean(error_deg**2))) if len(error_deg) else float("nan")
+        ax.step(start_m, error_deg, where="post", lw=0.9, label=f"{label} (RMS {rms:.3f} deg)")
+    ax.axhline(0.0, c="0.6", lw=0.6)
+    ax.set_xlabel("along the true path (m)")
+    ax.set_ylabel("heading error per segment (deg)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     if title:
         ax.set_title(title)

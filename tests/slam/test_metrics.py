@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from slam.io import write_tum
-from slam.metrics import ate, map_scores, pairs_by_path, rpe_per_distance, umeyama_se2
+from slam.metrics import ate, map_scores, pairs_by_path, relative_errors, rpe_per_distance, umeyama_se2
 from slam.types import Trajectory2D, TrunkMap
 
 
@@ -88,6 +88,22 @@ def test_rpe_matches_evo(tmp_path):
 def test_pairs_by_path_on_a_straight_line():
     xy = np.column_stack([np.arange(0, 31, 1.0), np.zeros(31)])
     assert pairs_by_path(xy, 10.0) == [(0, 10), (10, 20), (20, 30)]
+
+
+def test_relative_errors_say_where_each_segment_starts_and_what_it_got_wrong():
+    # 30 m along x; the estimate's heading turns 0.01 rad per metre too much, and its last
+    # segment (20-30 m) is 0.5 m too long
+    x = np.arange(0, 31, 1.0)
+    ref = Trajectory2D(np.arange(31, dtype=np.int64), np.column_stack([x, np.zeros(31), np.zeros(31)]))
+    est_x = np.where(x > 20, 20 + (x - 20) * 1.05, x)
+    est = Trajectory2D(ref.stamps_ns, np.column_stack([est_x, np.zeros(31), 0.01 * x]))
+    start_m, err = relative_errors(est, ref, delta_m=10.0)
+    assert start_m.tolist() == [0.0, 10.0, 20.0]
+    np.testing.assert_allclose(err[:, 2], 0.1, atol=1e-12)
+    # in each segment's start frame: the first is right; the last ends 10.5 m along x seen
+    # from a start turned 0.2 rad, against 10 m ahead
+    np.testing.assert_allclose(err[0, :2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(err[2, :2], [10.5 * math.cos(0.2) - 10.0, -10.5 * math.sin(0.2)], atol=1e-12)
 
 
 def test_map_scores_known_answer():
