@@ -229,12 +229,7 @@ def plot_localization(
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
-    if title:
-        ax.set_title(title)
-    save_figure(fig, path)
+    _finish_plot(fig, ax, path, "x (m)", "y (m)", title)
 
 
 def plot_heading_errors(
@@ -253,10 +248,18 @@ def plot_heading_errors(
         ax.axvspan(a, b, color="0.9", lw=0, label="turning" if k == 0 else None)
     for label, (start_m, error_deg) in curves.items():
         rms = float(np.sqrt(np.mean(error_deg**2))) if len(error_deg) else float("nan")
+        if len(start_m) > 1:  # the last segment drawn to its end, as long as the one before
+            start_m = np.append(start_m, 2 * start_m[-1] - start_m[-2])
+            error_deg = np.append(error_deg, error_deg[-1])
         ax.step(start_m, error_deg, where="post", lw=0.9, label=f"{label} (RMS {rms:.3f} deg)")
     ax.axhline(0.0, c="0.6", lw=0.6)
-    ax.set_xlabel("along the true path (m)")
-    ax.set_ylabel("heading error per segment (deg)")
+    _finish_plot(fig, ax, path, "along the true path (m)", "heading error per segment (deg)", title)
+
+
+def _finish_plot(fig, ax, path: Path, xlabel: str, ylabel: str, title: str | None) -> None:
+    """Axis labels, the legend beside the axes, the title when given; then saved."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     if title:
         ax.set_title(title)
