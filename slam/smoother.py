@@ -21,7 +21,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from slam.errors import OptimizerError, SlamError
+from slam.errors import OptimizerError, RecordError, SlamError
 from slam.graph import (
     ODOMETRY_SCALE_KEY,
     RobustKernel,
@@ -65,6 +65,29 @@ class SlamSettings:
     # measurement (biased ranges or wrong associations shrinking the map): the polish without
     # the scale is kept and the rejected value reported
     odometry_scale_max_sigmas: float = 4.0
+
+    def __post_init__(self) -> None:
+        """Each setting in its range (0 relinearisation skip kills GTSAM with a division by zero)."""
+        checks = (
+            (self.robust_kernel in ("none", "huber", "cauchy"), "robust_kernel must be none, huber or cauchy"),
+            (self.robust_k > 0, "robust_k must be > 0"),
+            (len(self.first_pose_sigmas) == 3 and min(self.first_pose_sigmas) > 0, "first_pose_sigmas: three, > 0"),
+            (
+                self.landmark_prior_sigma_m is None or self.landmark_prior_sigma_m > 0,
+                "landmark_prior_sigma_m: > 0 or None",
+            ),
+            (self.min_sightings >= 2, "min_sightings must be >= 2 (a bearing-only trunk needs two rays)"),
+            (0 <= self.min_parallax_deg < 180, "min_parallax_deg must be within [0, 180)"),
+            (self.relinearize_threshold > 0, "relinearize_threshold must be > 0"),
+            (self.relinearize_skip >= 1, "relinearize_skip must be >= 1"),
+            (self.isam2_optimizer in ("dogleg", "gauss-newton"), "isam2_optimizer must be dogleg or gauss-newton"),
+            (self.polish_max_iterations >= 1, "polish_max_iterations must be >= 1"),
+            (self.odometry_scale_prior_sigma >= 0, "odometry_scale_prior_sigma must be >= 0 (0: not estimated)"),
+            (self.odometry_scale_max_sigmas > 0, "odometry_scale_max_sigmas must be > 0"),
+        )
+        for ok, message in checks:
+            if not ok:
+                raise RecordError(f"slam settings: {message}")
 
 
 # where SlamDiagnostics.landmark_covariances says the trunk covariances come from

@@ -82,6 +82,27 @@ def test_landmark_covariances_fall_back_to_isam2_where_the_final_system_is_singu
     assert slam.diagnostics.landmark_covariances == "isam2, some missing"
 
 
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"relinearize_skip": 0}, "relinearize_skip must be >= 1"),  # GTSAM divides by it: SIGFPE
+        ({"robust_k": 0.0}, "robust_k must be > 0"),
+        ({"robust_kernel": "tukey"}, "robust_kernel must be"),
+        ({"min_sightings": 1}, "min_sightings must be >= 2"),
+        ({"landmark_prior_sigma_m": 0.0}, "landmark_prior_sigma_m"),
+        ({"first_pose_sigmas": (1e-6, 0.0, 1e-8)}, "first_pose_sigmas"),
+        ({"isam2_optimizer": "lm"}, "isam2_optimizer must be"),
+        ({"polish_max_iterations": 0}, "polish_max_iterations must be >= 1"),
+        ({"odometry_scale_prior_sigma": -0.1}, "odometry_scale_prior_sigma must be >= 0"),
+    ],
+)
+def test_settings_out_of_range_are_one_clear_error(change, message):
+    from slam.errors import RecordError
+
+    with pytest.raises(RecordError, match=message):
+        SlamSettings(**change)
+
+
 def test_bearing_only_landmark_waits_for_parallax():
     slam = LandmarkSlam(SlamSettings(min_parallax_deg=45.0))
     slam.add_first_pose(0)

@@ -173,13 +173,18 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
         and summary["settings"]["slam"]["relinearize_skip"] == 5
     )
     assert summary["settings"]["loop_closure"] is None and summary2["settings"]["loop_closure"]["search_m"] == 2.0
-    # a setting that does not exist: one line naming it, before anything is read or written
-    bad = run(
-        "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out", str(tmp_path / "no"),
-        "--set", "association.gate=0.9",
-    )  # fmt: skip
-    assert bad.returncode == 2 and "association.gate: unknown key" in bad.stderr, bad.stderr
-    assert "Traceback" not in bad.stderr and not (tmp_path / "no").exists()
+    # a setting that does not exist, or out of its range (a relinearisation skip of 0 would
+    # kill GTSAM with a division by zero): one line naming it, before anything is read or written
+    for setting, message in (
+        ("association.gate=0.9", "association.gate: unknown key"),
+        ("slam.relinearize_skip=0", "relinearize_skip must be >= 1"),
+    ):
+        bad = run(
+            "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out",
+            str(tmp_path / "no"), "--set", setting,
+        )  # fmt: skip
+        assert bad.returncode == 2 and message in bad.stderr, bad.stderr
+        assert "Traceback" not in bad.stderr and not (tmp_path / "no").exists()
     assert summary2["robust_kernel"] == "cauchy" and summary2["ranges_within_m"] == 8.0
     assert summary2["loop_closures"] is True and summary["loop_closures"] is False
     # loops closed after the run: one round tried (3 s of driving: nothing older to register onto)
