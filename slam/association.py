@@ -43,6 +43,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
+from slam.errors import check_settings
 from slam.graph import landmark_from_observation, landmark_key, pose_key
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 from slam.smoother import LandmarkSlam
@@ -79,6 +80,27 @@ class AssociationSettings:
     # to see its trunk again (its sightings then count together)
     dormant_tracks: bool = True
     dormant_search_m: float = 1.0  # dormant tracks farther apart (point to point) are not compared
+
+    def __post_init__(self) -> None:
+        optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
+        check_settings(
+            "association settings",
+            (
+                (0 < self.gate_probability < 1, "gate_probability must be within (0, 1)"),
+                (0 < self.reobservation_gate_probability < 1, "reobservation_gate_probability must be within (0, 1)"),
+                (self.ambiguity_margin >= 0, "ambiguity_margin must be >= 0"),
+                (self.min_sightings >= 2, "min_sightings must be >= 2"),
+                (0 <= self.min_parallax_deg < 180, "min_parallax_deg must be within [0, 180)"),
+                (min(self.active_keyframes, self.single_ray_active_keyframes) >= 1, "active keyframes must be >= 1"),
+                (self.track_timeout_keyframes >= 1, "track_timeout_keyframes must be >= 1"),
+                (self.max_range_m > 0, "max_range_m must be > 0"),
+                (all(v is None or v > 0 for v in optional_positive), "local sigmas must be > 0 (or None)"),
+                (self.local_drift_m_per_keyframe >= 0, "local_drift_m_per_keyframe must be >= 0"),
+                (self.ray_window >= 2, "ray_window must be >= 2 (a point needs two rays)"),
+                (self.reobservation_sightings >= 1, "reobservation_sightings must be >= 1"),
+                (self.dormant_search_m > 0, "dormant_search_m must be > 0"),
+            ),
+        )
 
 
 @dataclass(frozen=True)

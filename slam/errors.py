@@ -6,6 +6,8 @@ The vitrude CLI treats it exactly like ``VitrudeError``: one message, nonzero ex
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 
 class SlamError(Exception):
     """Base of all errors raised by :mod:`slam` for bad input."""
@@ -24,3 +26,10 @@ class TrajectoryFileError(SlamError):
 class OptimizerError(SlamError):
     """GTSAM could not solve the graph (an indeterminate or diverged system): most often a wrong
     association or an observation far outside its noise."""
+
+
+def check_settings(section: str, checks: Iterable[tuple[bool, str]]) -> None:
+    """Raise a :class:`RecordError` "``section``: message" for the first check that fails."""
+    for ok, message in checks:
+        if not ok:
+            raise RecordError(f"{section}: {message}")

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from slam.errors import RecordError
+from slam.errors import RecordError, check_settings
 from slam.types import Odometry, Pose2D, Trajectory2D, wrap_angle_rad
 
 # the smallest increment covariance used (1 mm, 0.03 deg): a stream whose covariance does not
@@ -33,6 +33,15 @@ class KeyframeSettings:
 
     min_distance_m: float = 0.3
     min_rotation_deg: float = 5.0
+
+    def __post_init__(self) -> None:
+        check_settings(
+            "keyframe settings",
+            (
+                (self.min_distance_m >= 0, "min_distance_m must be >= 0"),
+                (self.min_rotation_deg >= 0, "min_rotation_deg must be >= 0"),
+            ),
+        )
 
 
 def dead_reckoning(odometry: Sequence[Odometry]) -> Trajectory2D:

@@ -21,7 +21,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from slam.errors import OptimizerError, RecordError, SlamError
+from slam.errors import OptimizerError, SlamError, check_settings
 from slam.graph import (
     ODOMETRY_SCALE_KEY,
     RobustKernel,
@@ -85,9 +85,7 @@ class SlamSettings:
             (self.odometry_scale_prior_sigma >= 0, "odometry_scale_prior_sigma must be >= 0 (0: not estimated)"),
             (self.odometry_scale_max_sigmas > 0, "odometry_scale_max_sigmas must be > 0"),
         )
-        for ok, message in checks:
-            if not ok:
-                raise RecordError(f"slam settings: {message}")
+        check_settings("slam settings", checks)
 
 
 # where SlamDiagnostics.landmark_covariances says the trunk covariances come from

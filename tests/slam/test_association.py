@@ -255,3 +255,22 @@ def test_a_loop_closes_only_when_tracks_may_reobserve_mapped_trunks(track_reobse
     assert len(first) == 1 and len(second) == 1 and None not in first | second, front.associations
     assert (first == second) is track_reobservation
     assert front.diagnostics.loop_closures == int(track_reobservation)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"gate_probability": 1.5}, "gate_probability must be within"),  # every gate open: nothing mapped
+        ({"reobservation_gate_probability": 0.0}, "reobservation_gate_probability"),
+        ({"min_sightings": 1}, "min_sightings must be >= 2"),
+        ({"active_keyframes": 0}, "active keyframes must be >= 1"),
+        ({"max_range_m": -1.0}, "max_range_m must be > 0"),
+        ({"local_bearing_sigma_rad": 0.0}, "local sigmas must be > 0"),
+        ({"ray_window": 1}, "ray_window must be >= 2"),
+    ],
+)
+def test_association_settings_out_of_range_are_one_clear_error(change, message):
+    from slam.errors import RecordError
+
+    with pytest.raises(RecordError, match=message):
+        AssociationSettings(**change)

@@ -161,3 +161,12 @@ def test_geojson_local_and_geodetic():
 def test_associations_csv():
     text = format_associations_csv(np.array([4, -1, 4]), np.array([10, 10, 20]))
     assert text.splitlines() == ["measurement_index,stamp_ns,trunk_id", "0,10,4", "1,10,", "2,20,4"]
+
+
+def test_keyframe_settings_out_of_range_are_one_clear_error():
+    from slam.errors import RecordError
+
+    with pytest.raises(RecordError, match="min_distance_m must be >= 0"):
+        KeyframeSettings(min_distance_m=-0.3)
+    with pytest.raises(RecordError, match="min_rotation_deg must be >= 0"):
+        KeyframeSettings(min_rotation_deg=-5.0)
