@@ -50,7 +50,7 @@ def main() -> None:
     from slam.types import Trajectory2D
     from vitrude.bags import BagReader
     from vitrude.config import to_mapping, with_assignments
-    from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, RPE_DELTA_M, localize_settings
+    from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, RPE_DELTA_M, localize_settings, unassociated_line
     from vitrude.plot import plot_heading_errors, plot_localization
     from vitrude.sim.simulate import read_truth_trunks
     from vitrude.sim.truth_bearings import (
@@ -291,6 +291,7 @@ def main() -> None:
         print(
             f"| {label} ({n_trunks} trunks) | {ref_se2:.3f} | {ref_sim2:.3f} | {ref_rot:.3f} | | | | | {seconds:.1f} |"
         )
+    print(f"\nown association, {unassociated_line(result.diagnostics)}")
 
 
 def turning_stretches_m(truth, window_m: float = 5.0, min_deg: float = 45.0) -> list[tuple[float, float]]:

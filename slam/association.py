@@ -125,7 +125,21 @@ class AssociationDiagnostics:
     ambiguous_tracks: int = 0
     dropped_tracks: int = 0  # tracks that never became trunks
     dropped_detections: int = 0
+    # the dropped detections by why their track never became a trunk (DROP_REASONS)
+    dropped_detections_by_reason: dict[str, int] = field(default_factory=dict)
     dormant_revived: int = 0  # short tracks joined by a later pass's sightings of their trunk
+
+
+# why a track never became a trunk (AssociationDiagnostics.dropped_detections_by_reason's keys)
+DROP_REASONS = {
+    "short": "fewer sightings than min_sightings",
+    "parallax": "rays meet at less than min_parallax_deg",
+    "behind": "rays meet behind a camera",
+    "beyond_range": "rays meet beyond max_range_m",
+    "rays_disagree": "rays miss one point (several trunks or false detections in one track)",
+    "ambiguous": "several mapped trunks fit",
+    "late": "rays met only at the final estimate",
+}
 
 
 @dataclass
@@ -448,7 +462,7 @@ class AssociatingSlam:
             self.diagnostics.loop_closures += 1
         elif any(d < _NO_MATCH for d in d2):
             self.diagnostics.ambiguous_tracks += 1
-            self._drop(track, count=False)
+            self._drop(track, count=False, reason="ambiguous")
         else:
             self._promote(track, xy)
 
@@ -567,24 +581,34 @@ class AssociatingSlam:
     def _track_point(self, track: _Object) -> NDArray[np.float64] | None:
         """Where a track's trunk would start: the mean of its range + bearing points, or its
         rays' intersection (None without ``min_parallax_deg`` or not in front of every ray)."""
+        return self._track_point_or_reason(track)[0]
+
+    def _track_point_or_reason(self, track: _Object) -> tuple[NDArray[np.float64] | None, str]:
+        """``_track_point``, and when it is None the reason (a ``DROP_REASONS`` key)."""
         sightings = track.sightings
         ranged = [(p, m) for p, m in sightings if m.range_m is not None]
         if ranged:
-            return np.mean([x for x, _c in self._world_points(ranged)], axis=0)
+            return np.mean([x for x, _c in self._world_points(ranged)], axis=0), ""
         poses = np.array([self._pose(p) for p, _m in sightings])
         bearings = np.array([m.bearing_rad for _p, m in sightings])
         if parallax_rad(poses, bearings) < math.radians(self.settings.min_parallax_deg):
-            return None
+            return None, "parallax"
         point = triangulate(poses, bearings)
         if point is None or not in_front_of_all(point, poses, bearings):
-            return None
+            return None, "behind"
         if math.hypot(*(point - poses[-1, :2])) > self.settings.max_range_m:
-            return None  # rays that meet beyond the sensor's range: not one trunk
+            return None, "beyond_range"  # rays that meet beyond the sensor's range: not one trunk
         sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in sightings])
         residual = wrap_angle_rad(np.arctan2(point[1] - poses[:, 1], point[0] - poses[:, 0]) - poses[:, 2] - bearings)
         if np.any(np.abs(residual) > 3.0 * sigmas):
-            return None  # some ray misses the point: several trunks, or a false detection
-        return point
+            return None, "rays_disagree"  # some ray misses the point: several trunks, or a false detection
+        return point, ""
+
+    def _drop_reason(self, track: _Object) -> str:
+        """Why ``track`` is not a trunk (a ``DROP_REASONS`` key)."""
+        if len(track.sightings) < self.settings.min_sightings:
+            return "short"
+        return self._track_point_or_reason(track)[1] or "late"
 
     def _promote(self, track: _Object, xy: NDArray[np.float64]) -> None:
         sightings = track.sightings
@@ -596,9 +620,14 @@ class AssociatingSlam:
             self.associations[m.index] = trunk_id
         self.diagnostics.new_trunks += 1
 
-    def _drop(self, track: _Object, count: bool = True) -> None:
+    def _drop(self, track: _Object, count: bool = True, reason: str | None = None) -> None:
+        """Forget a track that is not a trunk: its detections rejected, counted by ``reason``
+        (a ``DROP_REASONS`` key; by default ``_drop_reason``'s)."""
         for _p, m in track.sightings:
             self.associations.setdefault(m.index, None)
+        by_reason = self.diagnostics.dropped_detections_by_reason
+        key = self._drop_reason(track) if reason is None else reason
+        by_reason[key] = by_reason.get(key, 0) + len(track.sightings)
         self.diagnostics.dropped_detections += len(track.sightings)
         if count:
             self.diagnostics.dropped_tracks += 1

@@ -466,6 +466,7 @@ def localize(
         detect_to_folder,
         localize_settings,
         localize_to_folder,
+        unassociated_line,
     )
 
     if (model is None) == (detections is None):
@@ -518,6 +519,7 @@ def localize(
         f"localized: {out / 'trajectory.tum'}  ({summary['keyframes']} keyframes, {summary['trunks']} trunks, "
         f"{summary['bearings_associated']}/{summary['bearings']} bearings associated)"
     )
+    _echo(unassociated_line(summary["diagnostics"]))
     if "truth" in summary:
         t = summary["truth"]
         _echo(

@@ -434,6 +434,22 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
     }
 
 
+def unassociated_line(diagnostics: dict) -> str:
+    """Where the bearings that are not in the map went: between keyframes, or in tracks that
+    never became trunks (by reason, most first; ``slam.association.DROP_REASONS``)."""
+    from slam.association import DROP_REASONS
+
+    by_reason = diagnostics["association"]["dropped_detections_by_reason"]
+    reasons = ", ".join(
+        f"{n} {DROP_REASONS.get(k, k)}" for k, n in sorted(by_reason.items(), key=lambda kv: -kv[1]) if n
+    )
+    return (
+        f"not associated: {diagnostics['observations_skipped_between_keyframes']} bearings between keyframes, "
+        f"{diagnostics['association']['dropped_detections']} in tracks that never became trunks"
+        + (f" ({reasons})" if reasons else "")
+    )
+
+
 def heading_error_deg(trajectory, truth, delta_m: float = RPE_DELTA_M) -> float | None:
     """The heading error over ``delta_m`` of path (RPE rotation RMSE, deg): how well the estimate
     keeps its shape locally, whatever the passes it links; None on a shorter run."""

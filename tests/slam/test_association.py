@@ -4,7 +4,15 @@ import gtsam
 import numpy as np
 import pytest
 
-from slam.association import AssociatingSlam, AssociationSettings, Measurement, assign, gate_chi2, predict
+from slam.association import (
+    DROP_REASONS,
+    AssociatingSlam,
+    AssociationSettings,
+    Measurement,
+    assign,
+    gate_chi2,
+    predict,
+)
 from slam.metrics import association_scores
 from slam.smoother import LandmarkSlam, SlamSettings
 
@@ -255,6 +263,26 @@ def test_a_loop_closes_only_when_tracks_may_reobserve_mapped_trunks(track_reobse
     assert len(first) == 1 and len(second) == 1 and None not in first | second, front.associations
     assert (first == second) is track_reobservation
     assert front.diagnostics.loop_closures == int(track_reobservation)
+
+
+def test_dropped_detections_are_counted_by_why_their_track_never_became_a_trunk():
+    # bearing only, with clutter: each dropped detection counted once, under a known reason
+    front, _truth, _poses = _drive(_rows_world(), with_range=False, false_rate=0.1)
+    d = front.diagnostics
+    assert sum(d.dropped_detections_by_reason.values()) == d.dropped_detections > 0
+    assert set(d.dropped_detections_by_reason) <= set(DROP_REASONS)
+    assert d.dropped_detections_by_reason["short"] > 0  # clutter: lone false detections
+    # a trunk 20 m dead ahead, seen 8 times over 1.75 m: its rays part by 0.1 deg, never 5
+    front = AssociatingSlam(LandmarkSlam(SlamSettings(robust_kernel="huber")), AssociationSettings(min_sightings=3))
+    front.add_first_pose(0, (0.0, 0.0, 0.0))
+    for i in range(8):
+        if i:
+            front.add_odometry(i, (0.25, 0.0, 0.0), np.diag([0.01, 0.01, 0.002]) ** 2)
+        front.observe([Measurement(i, math.atan2(0.5, 20.0 - 0.25 * i), 0.01)])
+        front.update()
+    front.finish()
+    assert front.diagnostics.dropped_detections_by_reason == {"parallax": 8}
+    assert all(front.associations[i] is None for i in range(8))
 
 
 @pytest.mark.parametrize(

@@ -149,6 +149,20 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert sorted(p.name for p in loc.iterdir()) == sorted(LOCALIZE_FILES)
     summary = json.loads((loc / "summary.json").read_text())
     assert summary["keyframes"] >= 2 and summary["bearings"] == len(lines) - 1
+    # every bearing is in the map, between keyframes, outside the odometry or in a track that
+    # never became a trunk (counted by why); the CLI says where they went
+    d = summary["diagnostics"]
+    dropped = d["association"]["dropped_detections"]
+    assert summary["bearings"] == (
+        summary["bearings_associated"]
+        + d["observations_skipped_between_keyframes"]
+        + d["observations_outside_odometry"]
+        + dropped
+    )
+    assert sum(d["association"]["dropped_detections_by_reason"].values()) == dropped
+    assert f"{d['observations_skipped_between_keyframes']} bearings between keyframes, {dropped} in tracks" in (
+        result.stdout
+    )
     assert 0 <= summary["truth"]["ate_rmse_m"] < 1.0  # 3 s of driving
     assert summary["truth"]["rpe_rot_deg"] is None  # 2.4 m of path: no 5 m segment to measure
     assoc = (loc / "associations.csv").read_text().splitlines()
