@@ -24,7 +24,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from vitrude.pipeline import RPE_DELTA_M
+
 CHECK = Path(__file__).with_name("sim_bearing_slam.py")
+HEADING = f"heading error over {RPE_DELTA_M:g} m, deg"
 
 # (summary key, row label, percent): the rows printed when the draws have them
 MEASURES = (
@@ -34,15 +37,11 @@ MEASURES = (
     ("known_ids_one_trunk_per_pass_ate_rmse_m", "known ids, one trunk per pass, ATE m", False),
     ("known_ids_ate_rmse_m", "known ids, ATE m", False),
     ("dead_reckoning_ate_rmse_m", "dead reckoning, ATE m", False),
-    ("rpe_rot_deg", "own association, heading error over 5 m, deg", False),
-    (
-        "own_ids_mistakes_removed_rpe_rot_deg",
-        "own association, its mistakes removed, heading error over 5 m, deg",
-        False,
-    ),
-    ("known_ids_one_trunk_per_pass_rpe_rot_deg", "known ids, one trunk per pass, heading error over 5 m, deg", False),
-    ("known_ids_rpe_rot_deg", "known ids, heading error over 5 m, deg", False),
-    ("dead_reckoning_rpe_rot_deg", "dead reckoning, heading error over 5 m, deg", False),
+    ("rpe_rot_deg", f"own association, {HEADING}", False),
+    ("own_ids_mistakes_removed_rpe_rot_deg", f"own association, its mistakes removed, {HEADING}", False),
+    ("known_ids_one_trunk_per_pass_rpe_rot_deg", f"known ids, one trunk per pass, {HEADING}", False),
+    ("known_ids_rpe_rot_deg", f"known ids, {HEADING}", False),
+    ("dead_reckoning_rpe_rot_deg", f"dead reckoning, {HEADING}", False),
 )
 
 
