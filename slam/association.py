@@ -138,7 +138,7 @@ DROP_REASONS = {
     "beyond_range": "rays meet beyond max_range_m",
     "rays_disagree": "rays miss one point (several trunks or false detections in one track)",
     "ambiguous": "several mapped trunks fit",
-    "late": "rays met only at the final estimate",
+    "late": "rays meet only at a later estimate than its last try",
 }
 
 
@@ -580,7 +580,7 @@ class AssociatingSlam:
 
     def _track_point(self, track: _Object) -> NDArray[np.float64] | None:
         """Where a track's trunk would start: the mean of its range + bearing points, or its
-        rays' intersection (None without ``min_parallax_deg`` or not in front of every ray)."""
+        rays' intersection (None when they do not make one trunk: ``_track_point_or_reason``)."""
         return self._track_point_or_reason(track)[0]
 
     def _track_point_or_reason(self, track: _Object) -> tuple[NDArray[np.float64] | None, str]:

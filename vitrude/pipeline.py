@@ -435,17 +435,20 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
 
 
 def unassociated_line(diagnostics: dict) -> str:
-    """Where the bearings that are not in the map went: between keyframes, or in tracks that
-    never became trunks (by reason, most first; ``slam.association.DROP_REASONS``)."""
+    """Where the bearings that are not in the map went (``slam.localize.SlamResult.diagnostics``):
+    between keyframes, outside the odometry, or in tracks that never became trunks (by reason,
+    most first; ``slam.association.DROP_REASONS``)."""
     from slam.association import DROP_REASONS
 
     by_reason = diagnostics["association"]["dropped_detections_by_reason"]
     reasons = ", ".join(
         f"{n} {DROP_REASONS.get(k, k)}" for k, n in sorted(by_reason.items(), key=lambda kv: -kv[1]) if n
     )
+    outside = diagnostics["observations_outside_odometry"]
     return (
         f"not associated: {diagnostics['observations_skipped_between_keyframes']} bearings between keyframes, "
-        f"{diagnostics['association']['dropped_detections']} in tracks that never became trunks"
+        + (f"{outside} outside the odometry's time span, " if outside else "")
+        + f"{diagnostics['association']['dropped_detections']} in tracks that never became trunks"
         + (f" ({reasons})" if reasons else "")
     )
 

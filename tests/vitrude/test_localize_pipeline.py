@@ -78,3 +78,19 @@ def test_the_heading_error_is_the_turn_gained_per_5_m_and_none_on_a_shorter_run(
     assert heading_error_deg(truth, truth) == pytest.approx(0.0, abs=1e-9)
     short = Trajectory2D(stamps[:40], truth.poses_xyyaw[:40])  # 3.9 m of path
     assert heading_error_deg(short, short) is None
+
+
+def test_the_unassociated_line_says_where_each_bearing_went_most_common_reason_first():
+    from vitrude.pipeline import unassociated_line
+
+    diagnostics = {
+        "observations_skipped_between_keyframes": 120,
+        "observations_outside_odometry": 0,
+        "association": {"dropped_detections": 40, "dropped_detections_by_reason": {"short": 9, "rays_disagree": 31}},
+    }
+    line = unassociated_line(diagnostics)
+    assert line.startswith("not associated: 120 bearings between keyframes, 40 in tracks that never became trunks (")
+    assert line.index("31 rays miss one point") < line.index("9 fewer sightings")
+    assert "outside the odometry" not in line
+    diagnostics["observations_outside_odometry"] = 7
+    assert "between keyframes, 7 outside the odometry's time span, 40 in tracks" in unassociated_line(diagnostics)
