@@ -45,6 +45,7 @@ def main() -> None:
         map_scores,
         per_pass_ids,
         relative_errors,
+        rpe_from_errors,
         rpe_per_distance,
     )
     from slam.types import Trajectory2D
@@ -148,9 +149,16 @@ def main() -> None:
     dead_sim = ate(dead, truth, align=True, with_scale=True)
     # the local shape: how far the heading turns wrong over RPE_DELTA_M of path (ATE is decided
     # by the passes the estimate links; this by what the bearings hold locally)
-    est_rpe, oracle_rpe, dead_rpe = (
-        rpe_per_distance(t, truth, RPE_DELTA_M) for t in (result.trajectory, oracle.trajectory, dead)
-    )
+    # (segment starts m, per-segment errors) once per trajectory: the table's RMSE and heading.png
+    segments = {
+        name: relative_errors(t, truth, RPE_DELTA_M)
+        for name, t in (
+            ("dead reckoning", dead),
+            ("own association", result.trajectory),
+            ("known ids", oracle.trajectory),
+        )
+    }
+    dead_rpe, est_rpe, oracle_rpe = (rpe_from_errors(err, RPE_DELTA_M) for _start, err in segments.values())
     # the trunks a map should have: seen from >= 5 keyframes
     kf = set(result.keyframes.stamps_ns.tolist())
     counts: dict[int, int] = {}
@@ -254,10 +262,7 @@ def main() -> None:
         trunk_xy,
         required_xy,
     )
-    curves = {}
-    for name, t in (("dead reckoning", dead), ("own association", result.trajectory), ("known ids", oracle.trajectory)):
-        segment_start_m, err = relative_errors(t, truth, RPE_DELTA_M)
-        curves[name] = (segment_start_m, np.degrees(err[:, 2]))
+    curves = {name: (start_m, np.degrees(err[:, 2])) for name, (start_m, err) in segments.items()}
     plot_heading_errors(
         args.out / "heading.png",
         curves,

@@ -170,6 +170,11 @@ def rpe_per_distance(
 ) -> RpeResult:
     """Relative pose error over segments of ``delta_m`` metres of the reference path."""
     _start, err = relative_errors(estimate, reference, delta_m, max_dt_ns)
+    return rpe_from_errors(err, delta_m)
+
+
+def rpe_from_errors(err: NDArray[np.float64], delta_m: float) -> RpeResult:
+    """The RMSEs of ``relative_errors``' (n, 3) per-segment errors over ``delta_m`` m segments."""
     trans = np.hypot(err[:, 0], err[:, 1])
     rmse = float(np.sqrt(np.mean(trans**2)))
     return RpeResult(

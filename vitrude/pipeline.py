@@ -441,9 +441,7 @@ def unassociated_line(diagnostics: dict) -> str:
     from slam.association import DROP_REASONS
 
     by_reason = diagnostics["association"]["dropped_detections_by_reason"]
-    reasons = ", ".join(
-        f"{n} {DROP_REASONS.get(k, k)}" for k, n in sorted(by_reason.items(), key=lambda kv: -kv[1]) if n
-    )
+    reasons = ", ".join(f"{n} {DROP_REASONS[k]}" for k, n in sorted(by_reason.items(), key=lambda kv: -kv[1]) if n)
     outside = diagnostics["observations_outside_odometry"]
     return (
         f"not associated: {diagnostics['observations_skipped_between_keyframes']} bearings between keyframes, "
