@@ -1,6 +1,7 @@
 """The SLAM back end on the simulator's truth (issue 4): bearings of the trunks visible.csv
 says are seen, plus noise and 10 % false bearings, no detector, no ids (bearing only unless
---ranges-within-m); wheel odometry from the run's bag, its covariance inflated as `vitrude
+--ranges-within-m), each with the trunk's apparent width given the detector's error (used when
+association.width_log_sigma is set); wheel odometry from the run's bag, its covariance inflated as `vitrude
 localize` does. Scored against truth/: ATE (SE(2)- and Sim(2)-aligned: bearings carry no scale,
 so the odometry's scale error stays) and the heading error over 5 m of path (RPE: what the
 bearings do to the trajectory's shape locally, whichever passes it links) beside dead
@@ -53,7 +54,7 @@ def main() -> None:
     from vitrude.config import to_mapping, with_assignments
     from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, RPE_DELTA_M, localize_settings, unassociated_line
     from vitrude.plot import plot_heading_errors, plot_localization
-    from vitrude.sim.simulate import read_truth_trunks
+    from vitrude.sim.simulate import read_truth_diameters_m, read_truth_trunks
     from vitrude.sim.truth_bearings import (
         TruthBearingSettings,
         bearings_from_truth,
@@ -134,7 +135,9 @@ def main() -> None:
     )
     seen = seen_in_visible_csv(truth_dir, frame_stamps, bs)
     true_at_frames = poses_at(truth, frame_stamps)
-    observations, obs_truth = bearings_from_truth(frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs)
+    observations, obs_truth = bearings_from_truth(
+        frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs, read_truth_diameters_m(truth_dir)
+    )
 
     result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(true_at_frames[0]))
     oracle = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=obs_truth)

@@ -9,7 +9,11 @@ Two questions, answered with different evidence:
    keyframes the odometry is accurate, so the gate is the sensor's own noise
    (``local_bearing_sigma_rad``, ``local_range_sigma_m``) plus a little drift per keyframe.
    Detections and objects are assigned globally per keyframe with the Hungarian method
-   (one detection to at most one object).
+   (one detection to at most one object). Where detections carry the trunk's apparent width
+   and ``width_log_sigma`` is set, the width is a second cue: the log ratio of a detection's
+   width to the one an object predicts (its latest widths, scaled by how much nearer its
+   point now is), in sigmas squared and capped, adds to the cost (two trunks a bearing cannot
+   tell apart often differ in width).
 2. **Re-observation** (is this a trunk mapped long ago, a loop closure?). A detection that
    continues nothing starts a tentative track. When the track has ``min_sightings``
    sightings it is tested against every mapped trunk not seen in the current keyframe: the
@@ -80,6 +84,14 @@ class AssociationSettings:
     # to see its trunk again (its sightings then count together)
     dormant_tracks: bool = True
     dormant_search_m: float = 1.0  # dormant tracks farther apart (point to point) are not compared
+    # the trunk's apparent width as a second continuity cue, where detections have one (None:
+    # not used): the spread of a detection's log width about its trunk's (the detector's is
+    # about 0.17, docs/benchmarks.md) ...
+    width_log_sigma: float | None = None
+    # ... the most a width mismatch adds to a continuity cost (d2; below the gates, so that a
+    # width alone never rejects: occlusion and merged detections make widths wrong at times) ...
+    width_cost_cap: float = 9.0
+    width_window: int = 3  # ... and how many of an object's latest sightings predict its width
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -99,6 +111,9 @@ class AssociationSettings:
                 (self.ray_window >= 2, "ray_window must be >= 2 (a point needs two rays)"),
                 (self.reobservation_sightings >= 1, "reobservation_sightings must be >= 1"),
                 (self.dormant_search_m > 0, "dormant_search_m must be > 0"),
+                (self.width_log_sigma is None or self.width_log_sigma > 0, "width_log_sigma must be > 0 (or None)"),
+                (self.width_cost_cap >= 0, "width_cost_cap must be >= 0"),
+                (self.width_window >= 1, "width_window must be >= 1"),
             ),
         )
 
@@ -106,13 +121,15 @@ class AssociationSettings:
 @dataclass(frozen=True)
 class Measurement:
     """One detection from the current keyframe: bearing (rad, robot frame, CCW+) and an
-    optional range (m), with sigmas; ``index`` identifies it for the caller."""
+    optional range (m), with sigmas, and the trunk's optional apparent width (rad);
+    ``index`` identifies it for the caller."""
 
     index: int
     bearing_rad: float
     sigma_rad: float
     range_m: float | None = None
     range_sigma_m: float | None = None
+    width_rad: float | None = None
 
 
 @dataclass
@@ -295,6 +312,7 @@ class AssociatingSlam:
         pose = self.slam.latest_pose_xyyaw
         recent = [o for o in self._objects if self._keyframe - o.last_keyframe <= self._active_for(o)]
         predictors = [self._predictor(o) for o in recent]
+        widths = [self._width_prediction(o, p, pose) for o, p in zip(recent, predictors, strict=True)]
         continued: set[int] = set()
         touched: list[_Object] = []
         # objects that predict a point first (mapped trunks, tracks that triangulate or have a
@@ -309,7 +327,7 @@ class AssociatingSlam:
             cost = np.full((len(rows), len(tier)), _NO_MATCH)
             for c, j in enumerate(tier):
                 for r, i in enumerate(rows):
-                    cost[r, c] = self._continuity_cost(recent[j], predictors[j], pose, measurements[i])
+                    cost[r, c] = self._continuity_cost(recent[j], predictors[j], pose, measurements[i], widths[j])
             gated = self._gated(cost, [measurements[i] for i in rows], self.settings.gate_probability)
             for r, c in assign(gated, _NO_MATCH):
                 i, obj = rows[r], recent[tier[c]]
@@ -375,16 +393,49 @@ class AssociatingSlam:
             [(x, c + drift**2 * (latest - p) * np.eye(2)) for (p, _m), (x, c) in zip(ranged, points, strict=True)]
         )
 
-    def _continuity_cost(self, obj: _Object, predictor, pose: NDArray[np.float64], m: Measurement) -> float:
-        """Squared Mahalanobis distance of ``m`` to what ``obj`` predicts (``_predictor``)."""
+    def _continuity_cost(
+        self,
+        obj: _Object,
+        predictor,
+        pose: NDArray[np.float64],
+        m: Measurement,
+        width: tuple[float, float] | None = None,
+    ) -> float:
+        """Squared Mahalanobis distance of ``m`` to what ``obj`` predicts (``_predictor``), plus
+        the width cue's capped term when ``width`` (``_width_prediction``) and ``m`` have one."""
         r_loc = self._local_cov(m)
         gap = self._keyframe - obj.last_keyframe + 1
         drift = (self.settings.local_drift_m_per_keyframe * gap) ** 2 * np.eye(2)
         if predictor is None:
-            return self._ray_cost(obj, pose, m)
-        point, cov = predictor
-        z, _h_pose, h_lm = predict(pose, point)
-        return mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
+            d2 = self._ray_cost(obj, pose, m)
+        else:
+            point, cov = predictor
+            z, _h_pose, h_lm = predict(pose, point)
+            d2 = mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
+        if width is None or m.width_rad is None or d2 >= _NO_MATCH:
+            return d2
+        log_width, variance = width
+        return d2 + min((math.log(m.width_rad) - log_width) ** 2 / variance, self.settings.width_cost_cap)
+
+    def _width_prediction(self, obj: _Object, predictor, pose: NDArray[np.float64]) -> tuple[float, float] | None:
+        """The log apparent width (rad) ``obj`` predicts at ``pose`` and its variance, from the
+        widths of its latest ``width_window`` sightings, each scaled by its distance to the
+        object's point over the current distance (no point: the distance taken as unchanged);
+        None when the cue is off or no such sighting has a width. Distances under 0.3 m count
+        as 0.3 m (a trunk that near fills the view)."""
+        sigma = self.settings.width_log_sigma
+        if sigma is None:
+            return None
+        latest = [(p, s.width_rad) for p, s in obj.sightings[-self.settings.width_window :] if s.width_rad]
+        if not latest:
+            return None
+        logs = np.log([w for _p, w in latest])
+        if predictor is not None:
+            point = predictor[0]
+            then = np.array([math.hypot(*(point - self._pose(p)[:2])) for p, _w in latest])
+            now = math.hypot(*(point - pose[:2]))
+            logs = logs + np.log(np.maximum(then, 0.3) / max(now, 0.3))
+        return float(np.mean(logs)), sigma**2 * (1.0 + 1.0 / len(latest))
 
     def _pose(self, pose_id: int) -> NDArray[np.float64]:
         """A pose's current estimate, cached until the next update."""

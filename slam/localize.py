@@ -192,4 +192,4 @@ def _solve(
 
 
 def _measurement(index: int, ob: BearingObservation) -> Measurement:
-    return Measurement(index, ob.bearing_rad, ob.sigma_rad, ob.range_m, ob.range_sigma_m)
+    return Measurement(index, ob.bearing_rad, ob.sigma_rad, ob.range_m, ob.range_sigma_m, ob.width_rad)

@@ -101,7 +101,9 @@ class Odometry:
 
 @dataclass(frozen=True)
 class BearingObservation:
-    """One trunk seen from the base frame: bearing (CCW+, wrapped) and optional range."""
+    """One trunk seen from the base frame: bearing (CCW+, wrapped), an optional range and
+    the trunk's optional apparent width ``width_rad`` (the angle it spans: about its diameter
+    over its distance), a second cue for which trunk it is."""
 
     stamp_ns: int
     bearing_rad: float
@@ -109,6 +111,7 @@ class BearingObservation:
     range_m: float | None = None
     range_sigma_m: float | None = None
     score: float = 1.0
+    width_rad: float | None = None
 
     def __post_init__(self) -> None:
         _check_finite("bearing_rad", self.bearing_rad)
@@ -119,6 +122,8 @@ class BearingObservation:
             raise RecordError("range_m and range_sigma_m must be given together")
         if self.range_m is not None and not self.range_m > 0:
             raise RecordError(f"range_m must be > 0, got {self.range_m!r}")
+        if self.width_rad is not None and not 0 < self.width_rad < math.pi:
+            raise RecordError(f"width_rad must be within (0, pi), got {self.width_rad!r}")
 
 
 @dataclass(frozen=True)

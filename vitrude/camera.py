@@ -216,6 +216,7 @@ def bearing_observation(
     # the column was measured at row v_px when known: with a pitched camera the row matters
     v_column = detection.v_px
     sigma_rad = sigma_u_px / k.fx_px
+    width_rad = detection.width_px / k.fx_px if detection.width_px else None  # small angles
     # the ground point under a leaning trunk: its axis's column at the base row, when known
     u_ground = detection.u_px if detection.u_base_px is None else detection.u_base_px
     ground = ground_point_from_pixel(u_ground, v_ref, camera) if detection.v_base_px is not None else None
@@ -226,7 +227,7 @@ def bearing_observation(
             camera_xy = camera.mount.translation_base_m[:2]
             point = camera_xy + distance * np.array([np.cos(bearing), np.sin(bearing)])
             bearing = float(np.arctan2(point[1], point[0]))
-        return BearingObservation(detection.stamp_ns, bearing, sigma_rad, None, None, float(detection.score))
+        return BearingObservation(detection.stamp_ns, bearing, sigma_rad, None, None, float(detection.score), width_rad)
     range_m = float(np.hypot(*ground))
     bearing = float(np.arctan2(ground[1], ground[0]))
     # range sensitivity to the base row, by central difference
@@ -242,5 +243,5 @@ def bearing_observation(
     slope_term = range_m * range_m * np.tan(ground_slope_rad) / height
     range_sigma = float(np.hypot(dr_dv * sigma_v_px, slope_term))
     return BearingObservation(
-        detection.stamp_ns, bearing, sigma_rad, range_m, max(range_sigma, 1e-3), float(detection.score)
+        detection.stamp_ns, bearing, sigma_rad, range_m, max(range_sigma, 1e-3), float(detection.score), width_rad
     )

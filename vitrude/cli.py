@@ -497,6 +497,11 @@ def localize(
         )
     elif summary["odometry_scale"] is not None:
         _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
+    if summary["with_width"] == 0 and summary["settings"]["association"]["width_log_sigma"] is not None:
+        _echo(
+            f"widths: none in {detections} (written before the width_rad column): the width cue is off; "
+            "`vitrude detect` writes them"
+        )
     covariances = summary["diagnostics"]["landmark_covariances"]
     if covariances != COVARIANCES_BATCH:
         _echo(

@@ -78,10 +78,10 @@ def _iter_source(source: Path, image_topic: str | None) -> Iterator[tuple[str, i
 
 
 def _bearing_columns(detection, camera, ground_slope_deg: float = 3.0) -> list[str]:
-    """bearing_rad, sigma_rad, range_m, range_sigma_m of a detection ('' when unknown); the
-    range sigma allows for a local ground slope of ``ground_slope_deg``."""
+    """bearing_rad, sigma_rad, range_m, range_sigma_m, width_rad of a detection ('' when
+    unknown); the range sigma allows for a local ground slope of ``ground_slope_deg``."""
     if camera is None:
-        return ["", "", "", ""]
+        return ["", "", "", "", ""]
     import math
 
     from vitrude.camera import bearing_observation
@@ -94,7 +94,8 @@ def _bearing_columns(detection, camera, ground_slope_deg: float = 3.0) -> list[s
         ground_slope_rad=math.radians(ground_slope_deg),
     )
     rng = ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
-    return [f"{obs.bearing_rad:.5f}", f"{obs.sigma_rad:.5f}", *rng]
+    width = "" if obs.width_rad is None else f"{obs.width_rad:.6f}"
+    return [f"{obs.bearing_rad:.5f}", f"{obs.sigma_rad:.5f}", *rng, width]
 
 
 def detect_to_folder(
@@ -147,6 +148,7 @@ def detect_to_folder(
                     "sigma_rad",
                     "range_m",
                     "range_sigma_m",
+                    "width_rad",
                     "v_px",
                     "width_px",
                     "u_base_px",
@@ -221,7 +223,9 @@ def read_detection_bearings(path: Path, ranges_within_m: float | None = None) ->
     """The bearing observations of a ``detections.csv`` (rows without a bearing are left out),
     the 0-based detection row of each and the number of rows. A range is kept when it is at most
     ``ranges_within_m`` (None: bearings only): the detector's flat-ground ranges are honest
-    within about 4-8 m (docs/detection.md)."""
+    within about 4-8 m (docs/detection.md). The apparent width is read where there is one
+    (the ``width_rad`` column; files written before it have none)."""
+    from slam.errors import RecordError
     from slam.types import BearingObservation
 
     path = Path(path)
@@ -242,11 +246,12 @@ def read_detection_bearings(path: Path, ranges_within_m: float | None = None) ->
                 stamp, bearing, sigma = int(row["stamp_ns"]), float(row["bearing_rad"]), float(row["sigma_rad"])
                 rng = float(row["range_m"]) if row["range_m"] else None
                 rng_sigma = float(row["range_sigma_m"]) if row["range_sigma_m"] else None
-            except ValueError as err:
+                width = float(row["width_rad"]) if row.get("width_rad") else None
+                if rng is None or ranges_within_m is None or rng > ranges_within_m:
+                    rng = rng_sigma = None
+                observations.append(BearingObservation(stamp, bearing, sigma, rng, rng_sigma, width_rad=width))
+            except (ValueError, RecordError) as err:
                 raise VitrudeError(f"{path}, line {k + 2}: {err}") from None
-            if rng is None or ranges_within_m is None or rng > ranges_within_m:
-                rng = rng_sigma = None
-            observations.append(BearingObservation(stamp, bearing, sigma, rng, rng_sigma))
             rows.append(k)
     if not observations:
         raise VitrudeError(
@@ -264,7 +269,8 @@ def localize_settings(
 ):
     """The back end's settings for a vineyard run: ``robust_kernel``, weak landmark priors, 5 deg
     of parallax before a bearing-only trunk is mapped, continuity over 8 keyframes, 4 sightings
-    before a track is a trunk, trunks beyond ``max_range_m`` not mapped,
+    before a track is a trunk, trunks beyond ``max_range_m`` not mapped, the trunks' apparent
+    widths a second continuity cue where the detections have them,
     the odometry covariance times ``odometry_covariance_scale`` (default
     ``DEFAULT_ODOMETRY_COVARIANCE_SCALE``), the odometry's scale estimated
     with a prior of ``odometry_scale_prior_sigma`` (0: not estimated). No detection re-observes
@@ -289,7 +295,10 @@ def localize_settings(
         # sightings (3 let more mixed tracks in). Both measured on two vineyards (docs/benchmarks.md).
         # No online re-observation: on the simulator's truth bearings 9 in 10 of the
         # re-observations and merges were of the wrong trunk (rows of look-alike trunks), and
-        # without them all three runs localize better (docs/benchmarks.md)
+        # without them all three runs localize better (docs/benchmarks.md). The trunks' widths
+        # are a second continuity cue (0.17: the detector's spread; capped at 4: a width
+        # mismatch alone never rejects): on the detector's bearings all three runs localize
+        # better, ATE and heading, and on the truth draws the heading (docs/benchmarks.md)
         association=AssociationSettings(
             max_range_m=max_range_m,
             min_parallax_deg=5.0,
@@ -297,6 +306,8 @@ def localize_settings(
             min_sightings=4,
             single_reobservation=False,
             track_reobservation=False,
+            width_log_sigma=0.17,
+            width_cost_cap=4.0,
         ),
         odometry_covariance_scale=odometry_covariance_scale,
         loop_closure=RegistrationSettings() if loop_closures else None,
@@ -361,6 +372,7 @@ def localize_to_folder(
         "detections": str(detections),
         "bearings": len(observations),
         "with_range": int(sum(o.range_m is not None for o in observations)),
+        "with_width": int(sum(o.width_rad is not None for o in observations)),
         "ranges_within_m": ranges_within_m,
         "odometry_covariance_scale": odometry_covariance_scale,
         "max_range_m": max_range_m,

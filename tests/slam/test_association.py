@@ -1,4 +1,5 @@
 import math
+from functools import partial
 
 import gtsam
 import numpy as np
@@ -54,12 +55,25 @@ def _rows_world(spacing_m=1.0, length_m=30.0, half_width_m=1.4):
     return np.vstack([left, right])
 
 
-def _drive(trunks, with_range, false_rate=0.1, seed=0, step_m=0.25, n_steps=100, range_sigma_fraction=None, **assoc):
+def _drive(
+    trunks,
+    with_range,
+    false_rate=0.1,
+    seed=0,
+    step_m=0.25,
+    n_steps=100,
+    range_sigma_fraction=None,
+    sigma_b=0.01,
+    diameters_m=None,
+    **assoc,
+):
     """Drive down the alley; returns (AssociatingSlam, true ids per detection index, truth
-    poses). Ranges have a 5 cm sigma, or ``range_sigma_fraction`` of the range;  ``assoc``
-    overrides association settings."""
+    poses). Bearings have a ``sigma_b`` (rad) sigma; ranges 5 cm, or ``range_sigma_fraction``
+    of the range; with ``diameters_m`` (one per trunk) each detection has an apparent width
+    (diameter over distance, 0.17 log-sigma; clutter 0.01-0.1 rad); ``assoc`` overrides
+    association settings."""
     rng = np.random.default_rng(seed)
-    sigma_b = 0.01
+    width_rng = np.random.default_rng([seed, 1])  # the same bearings with widths or without
     settings = SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0)
     front = AssociatingSlam(
         LandmarkSlam(settings),
@@ -88,6 +102,7 @@ def _drive(trunks, with_range, false_rate=0.1, seed=0, step_m=0.25, n_steps=100,
             if 0.8 < r < 6.0 and abs(b) < math.radians(60):
                 sigma_r = 0.05 if range_sigma_fraction is None else range_sigma_fraction * r
                 truth_ids.append(j)
+                width = None if diameters_m is None else diameters_m[j] / r * math.exp(width_rng.normal(0, 0.17))
                 measurements.append(
                     Measurement(
                         len(truth_ids) - 1,
@@ -95,6 +110,7 @@ def _drive(trunks, with_range, false_rate=0.1, seed=0, step_m=0.25, n_steps=100,
                         sigma_b,
                         r + rng.normal(0, sigma_r) if with_range else None,
                         sigma_r if with_range else None,
+                        width,
                     )
                 )
         n_false = rng.binomial(len(measurements), false_rate)
@@ -103,7 +119,8 @@ def _drive(trunks, with_range, false_rate=0.1, seed=0, step_m=0.25, n_steps=100,
             bearing = rng.uniform(-1.0, 1.0)
             r = rng.uniform(1.0, 6.0) if with_range else None
             sigma = None if r is None else 0.05 if range_sigma_fraction is None else range_sigma_fraction * r
-            measurements.append(Measurement(len(truth_ids) - 1, bearing, sigma_b, r, sigma))
+            width = None if diameters_m is None else math.exp(width_rng.uniform(math.log(0.01), math.log(0.1)))
+            measurements.append(Measurement(len(truth_ids) - 1, bearing, sigma_b, r, sigma, width))
         front.observe(measurements)
         front.update()
     front.finish()
@@ -265,6 +282,27 @@ def test_a_loop_closes_only_when_tracks_may_reobserve_mapped_trunks(track_reobse
     assert front.diagnostics.loop_closures == int(track_reobservation)
 
 
+def _purity(front, truth) -> float:
+    est_ids = np.array([-1 if front.associations.get(k) is None else front.associations[k] for k in range(len(truth))])
+    return association_scores(est_ids[truth >= 0], truth[truth >= 0]).purity
+
+
+def test_the_trunks_width_tells_neighbours_apart_where_their_bearings_cannot():
+    """Bearing only, 1.5 deg of noise (neighbours in a row 1 m apart are a few degrees apart),
+    10 % clutter, trunk diameters 5-20 cm: the width cue raises the purity (measured, seeds
+    0 / 1 / 2: 78.1 / 82.2 / 74.7 % without it, 91.6 / 89.6 / 87.5 % with it); with no widths
+    in the detections the cue changes nothing."""
+    trunks = _rows_world()
+    diameters = np.exp(np.random.default_rng(7).uniform(math.log(0.05), math.log(0.2), len(trunks)))
+    drive = partial(_drive, trunks, False, sigma_b=0.026)
+    without = _purity(*drive(diameters_m=diameters)[:2])
+    with_cue = _purity(*drive(diameters_m=diameters, width_log_sigma=0.17)[:2])
+    assert with_cue >= without + 0.08, (with_cue, without)
+    front, truth, _ = drive(width_log_sigma=0.17)  # no widths: as without the cue
+    plain, _truth, _ = drive()
+    assert front.associations == plain.associations
+
+
 def test_dropped_detections_are_counted_by_why_their_track_never_became_a_trunk():
     # bearing only, with clutter: each dropped detection counted once, under a known reason
     front, _truth, _poses = _drive(_rows_world(), with_range=False, false_rate=0.1)
@@ -295,6 +333,9 @@ def test_dropped_detections_are_counted_by_why_their_track_never_became_a_trunk(
         ({"max_range_m": -1.0}, "max_range_m must be > 0"),
         ({"local_bearing_sigma_rad": 0.0}, "local sigmas must be > 0"),
         ({"ray_window": 1}, "ray_window must be >= 2"),
+        ({"width_log_sigma": 0.0}, "width_log_sigma must be > 0"),
+        ({"width_cost_cap": -1.0}, "width_cost_cap must be >= 0"),
+        ({"width_window": 0}, "width_window must be >= 1"),
     ],
 )
 def test_association_settings_out_of_range_are_one_clear_error(change, message):

@@ -59,6 +59,10 @@ def test_bearing_observation_validation():
         BearingObservation(5, 0.0, 0.0)
     with pytest.raises(RecordError, match="given together"):
         BearingObservation(5, 0.0, 0.1, range_m=2.0)
+    assert BearingObservation(5, 0.0, 0.1, width_rad=0.02).width_rad == 0.02
+    for width in (0.0, -0.01, 4.0):
+        with pytest.raises(RecordError, match="width_rad must be within"):
+            BearingObservation(5, 0.0, 0.1, width_rad=width)
 
 
 def test_trunk_map_defaults_and_unique_ids():

@@ -40,6 +40,16 @@ def test_without_base_row_only_a_bearing():
     assert abs(obs.bearing_rad - math.atan2(1.0, 3.0)) < 0.08
 
 
+def test_the_apparent_width_is_the_angle_its_pixels_span():
+    """width_rad = width_px / fx (the simulator's 500 px focal), with or without a range; none
+    without a measured width."""
+    for with_base in (True, False):
+        det = _detection_of((3.0, 1.0), with_base=with_base)
+        wide = TrunkDetection(det.stamp_ns, det.u_px, det.v_base_px, det.score, width_px=20.0)
+        assert bearing_observation(wide, CAMERA).width_rad == pytest.approx(20.0 / 500.0)
+        assert bearing_observation(det, CAMERA).width_rad is None
+
+
 def test_base_row_above_the_horizon_gives_no_range():
     det = TrunkDetection(stamp_ns=1, u_px=320.0, v_base_px=10.0, score=1.0)
     assert bearing_observation(det, CAMERA).range_m is None

@@ -130,8 +130,8 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert "precision" in result.stdout and "recall" in result.stdout
     lines = (out / "detections.csv").read_text().splitlines()
     assert (
-        lines[0]
-        == "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,v_px,width_px,u_base_px"
+        lines[0] == "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,width_rad,v_px,"
+        "width_px,u_base_px"
     )
     if len(lines) > 1:  # the bag has CameraInfo and /tf_static: every detection has a bearing
         assert all(row.split(",")[5] != "" for row in lines[1:])
@@ -169,6 +169,16 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert assoc[0] == "measurement_index,trunk_id" and len(assoc) == len(lines)
     assert (loc / "trajectory.tum").read_text().count("\n") > 10
     assert summary["odometry_scale"] is None  # bearings only: nothing metric to estimate it from
+    # the trunks' widths, the association's second cue, on by default
+    assert summary["settings"]["association"]["width_log_sigma"] == pytest.approx(0.17)
+    assert summary["with_width"] == sum(row.split(",")[9] != "" for row in lines[1:])
+    assert "width cue is off" not in result.stdout
+    if summary["with_width"]:  # a detections.csv written before the width column: said, and localized
+        old = tmp_path / "old.csv"
+        old.write_text("".join(",".join(r.split(",")[:9] + r.split(",")[10:]) + "\n" for r in lines))
+        plain = run("--quiet", "localize", str(outputs.bag), "--detections", str(old), "--out", str(tmp_path / "loc0"))
+        assert plain.returncode == 0 and "width cue is off" in plain.stdout, plain.stderr
+        assert json.loads((tmp_path / "loc0" / "summary.json").read_text())["with_width"] == 0
     ranged = run(
         "--quiet", "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out",
         str(tmp_path / "loc2"), "--ranges-within-m", "8", "--robust-kernel", "cauchy", "--loop-closures",

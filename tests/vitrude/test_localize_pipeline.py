@@ -34,6 +34,20 @@ def test_bearings_ranges_and_rows_are_read_as_written(tmp_path):
     assert all(o.range_m is None for o in bearing_only)
 
 
+def test_widths_are_read_where_the_file_has_them(tmp_path):
+    """detections.csv's width_rad column (files written before it have none: no widths)."""
+    header = HEADER.replace("range_sigma_m,", "range_sigma_m,width_rad,")
+    path = tmp_path / "d.csv"
+    path.write_text(header + "/cam,100,10.0,,1.2,0.5,0.01,,,0.031250,290.0,12.0\n/cam,100,50.0,,1.2,0.2,0.01,,,,,\n")
+    obs, _rows, _n = read_detection_bearings(path)
+    assert [o.width_rad for o in obs] == [pytest.approx(0.03125), None]
+    path.write_text(header + "/cam,100,10.0,,1.2,0.5,0.01,,,-0.1,290.0,12.0\n")
+    with pytest.raises(VitrudeError, match="line 2: width_rad must be within"):
+        read_detection_bearings(path)
+    old = _write(tmp_path / "old.csv", ["/cam,100,10.0,,1.2,0.5,0.01,,,290.0,12.0\n"])
+    assert read_detection_bearings(old)[0][0].width_rad is None
+
+
 @pytest.mark.parametrize(
     "text, message",
     [

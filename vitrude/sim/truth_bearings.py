@@ -34,10 +34,21 @@ class TruthBearingSettings:
     # only the trunks within range_within_m are seen, and the false detections have a range too
     # (uniform from 1 m to range_within_m): a sensor that ranges everything it reports
     ranged_only: bool = False
+    # apparent widths like the detector's (when the trunks' diameters are given): the true one
+    # (diameter over distance) times exp(N(width_log_bias, width_log_sigma)), the detector's
+    # against the truth's (docs/benchmarks.md, "A second cue"); a false bearing's width uniform
+    # in log within false_width_rad (3 to 15 px at the simulator's 500 px focal: the detector's
+    # false detections are narrow, 90 % of them within that, median 4 px)
+    width_log_bias: float = -0.10
+    width_log_sigma: float = 0.17
+    false_width_rad: tuple[float, float] = (0.006, 0.03)
 
     def __post_init__(self) -> None:
         if self.ranged_only and self.range_within_m is None:
             raise ConfigError("truth bearings: ranged_only needs range_within_m (the range a sensor ranges within)")
+        low, high = self.false_width_rad
+        if self.width_log_sigma < 0 or not 0 < low <= high:
+            raise ConfigError("truth bearings: width_log_sigma must be >= 0 and false_width_rad 0 < low <= high")
 
 
 def bearings_from_truth(
@@ -47,9 +58,13 @@ def bearings_from_truth(
     trunk_ids: NDArray[np.int64],
     trunk_xy_m: NDArray[np.float64],
     settings: TruthBearingSettings = TruthBearingSettings(),
+    trunk_diameter_m: NDArray[np.float64] | None = None,
 ) -> tuple[list[BearingObservation], NDArray[np.int64]]:
-    """Observations (sigma = the added noise) and (n,) the true trunk id of each (-1: false)."""
+    """Observations (sigma = the added noise) and (n,) the true trunk id of each (-1: false).
+    With ``trunk_diameter_m`` ((N,), in ``trunk_ids``' order) each has an apparent width too,
+    drawn from its own random stream (the bearings are the same with widths or without)."""
     rng = np.random.default_rng(settings.seed)
+    width_rng = np.random.default_rng([settings.seed, 1])
     sigma = math.radians(settings.sigma_deg)
     index = {int(t): k for k, t in enumerate(trunk_ids)}
     obs: list[BearingObservation] = []
@@ -67,18 +82,28 @@ def bearings_from_truth(
             if settings.range_within_m is not None and r <= settings.range_within_m:
                 range_sigma = settings.range_sigma_fraction * r
                 range_m = max(r + rng.normal(0, range_sigma), 0.1)
-            obs.append(
-                BearingObservation(int(stamp), float(math.remainder(b, 2 * math.pi)), sigma, range_m, range_sigma)
-            )
+            width = None
+            if trunk_diameter_m is not None:
+                noise = width_rng.normal(settings.width_log_bias, settings.width_log_sigma)
+                width = min(float(trunk_diameter_m[index[int(t)]]) / max(r, 0.05) * math.exp(noise), 3.0)
+            bearing = float(math.remainder(b, 2 * math.pi))
+            obs.append(BearingObservation(int(stamp), bearing, sigma, range_m, range_sigma, width_rad=width))
             truth.append(int(t))
         n_seen = len(truth) - n_before  # the trunks of this frame seen (no false ones yet)
         for _ in range(rng.binomial(n_seen, settings.false_fraction) if n_seen else 0):
             bearing = float(rng.uniform(-1, 1) * settings.half_fov_rad)
+            width = None
+            if trunk_diameter_m is not None:
+                width = float(np.exp(width_rng.uniform(*np.log(settings.false_width_rad))))
             if settings.ranged_only:
                 r = float(rng.uniform(1.0, settings.range_within_m))  # type: ignore[arg-type]
-                obs.append(BearingObservation(int(stamp), bearing, sigma, r, settings.range_sigma_fraction * r))
+                obs.append(
+                    BearingObservation(
+                        int(stamp), bearing, sigma, r, settings.range_sigma_fraction * r, width_rad=width
+                    )
+                )
             else:
-                obs.append(BearingObservation(int(stamp), bearing, sigma))
+                obs.append(BearingObservation(int(stamp), bearing, sigma, width_rad=width))
             truth.append(-1)
     return obs, np.array(truth, np.int64)
 

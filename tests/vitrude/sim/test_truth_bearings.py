@@ -43,3 +43,22 @@ def test_ranged_only_sees_the_near_trunks_and_ranges_its_false_detections():
     assert all(1.0 <= o.range_m <= 5.0 for o in false)
     with pytest.raises(ConfigError):
         TruthBearingSettings(ranged_only=True)
+
+
+def test_widths_are_the_diameter_over_the_distance_with_the_detectors_error():
+    stamps, poses, seen, ids, xy = _scene()
+    diameters = np.array([0.1, 0.2, 0.15])
+    exact = TruthBearingSettings(false_fraction=0.0, width_log_bias=0.0, width_log_sigma=0.0, seed=4)
+    obs, _truth = bearings_from_truth(stamps, poses, seen, ids, xy, exact, diameters)
+    np.testing.assert_allclose([o.width_rad for o in obs], np.tile(diameters / np.hypot(*xy.T), 2))
+    # the detector's error (about 10 % too narrow, 0.17 log-sigma) and false ones within their
+    # bounds; the bearings are the same with widths or without
+    noisy = TruthBearingSettings(false_fraction=1.0, seed=4)
+    obs, truth = bearings_from_truth(stamps, poses, seen, ids, xy, noisy, diameters)
+    plain, _ = bearings_from_truth(stamps, poses, seen, ids, xy, noisy)
+    assert [o.bearing_rad for o in obs] == [o.bearing_rad for o in plain]
+    assert all(o.width_rad is None for o in plain)
+    false = [o.width_rad for o, t in zip(obs, truth, strict=True) if t < 0]
+    assert len(false) == 6 and all(0.006 <= w <= 0.03 for w in false)
+    ratio = [o.width_rad / (diameters[t - 7] / np.hypot(*xy[t - 7])) for o, t in zip(obs, truth, strict=True) if t >= 0]
+    assert not np.allclose(ratio, 1.0)
