@@ -92,15 +92,22 @@ def _seconds_to_ns(text: str, path: Path, lineno: int) -> int:
 
 
 def format_trunk_map_csv(trunk_map: TrunkMap, kinds: list[str] | None = None) -> str:
-    """CSV text: id, x_m, y_m, (kind), cov_xx, cov_xy, cov_yy, n_observations."""
-    header = "id,x_m,y_m" + (",kind" if kinds is not None else "") + ",cov_xx_m2,cov_xy_m2,cov_yy_m2,n_observations"
+    """CSV text: id, x_m, y_m, (kind), cov_xx, cov_xy, cov_yy, n_observations, diameter_m
+    (empty where unknown)."""
+    header = (
+        "id,x_m,y_m"
+        + (",kind" if kinds is not None else "")
+        + ",cov_xx_m2,cov_xy_m2,cov_yy_m2,n_observations,diameter_m"
+    )
     lines = [header]
     for i in range(len(trunk_map)):
         x, y = trunk_map.positions_xy_m[i]
         c = trunk_map.covariances[i]
         kind = f",{kinds[i]}" if kinds is not None else ""
+        diameter = "" if np.isnan(trunk_map.diameters_m[i]) else f"{trunk_map.diameters_m[i]:.4f}"
         lines.append(
-            f"{trunk_map.ids[i]},{x:.4f},{y:.4f}{kind},{c[0, 0]:.6g},{c[0, 1]:.6g},{c[1, 1]:.6g},{trunk_map.n_observations[i]}"
+            f"{trunk_map.ids[i]},{x:.4f},{y:.4f}{kind},{c[0, 0]:.6g},{c[0, 1]:.6g},{c[1, 1]:.6g},"
+            f"{trunk_map.n_observations[i]},{diameter}"
         )
     return "\n".join(lines) + "\n"
 
@@ -109,9 +116,10 @@ def format_trunk_map_geojson(
     trunk_map: TrunkMap, origin_lat_lon_deg: tuple[float, float] | None = None, kinds: list[str] | None = None
 ) -> str:
     """GeoJSON FeatureCollection, one Point per trunk. Without an origin the coordinates are
-    local metres (x east, y north; said in the collection's properties); with a geodetic origin
-    (the map frame's (0, 0)), longitude / latitude in degrees (``local_to_geodetic``, the
-    simulator's GNSS uses the same). Each feature carries id, covariance and sightings."""
+        local metres (x east, y north; said in the collection's properties); with a geodetic origin
+        (the map frame's (0, 0)), longitude / latitude in degrees (``local_to_geodetic``, the
+        simulator's GNSS uses the same). Each feature carries id, covariance, sightings and, where
+    known, the diameter."""
     import json
 
     features = []
@@ -132,6 +140,8 @@ def format_trunk_map_geojson(
             "cov_yy_m2": float(c[1, 1]),
             "n_observations": int(trunk_map.n_observations[i]),
         }
+        if not np.isnan(trunk_map.diameters_m[i]):
+            props["diameter_m"] = float(trunk_map.diameters_m[i])
         if kinds is not None:
             props["kind"] = kinds[i]
         features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": coords}, "properties": props})

@@ -1,5 +1,5 @@
 """Delayed landmark initialisation for bearing-only observations: triangulation with a parallax
-gate and an in-front check. Plain numpy."""
+gate and an in-front check; a mapped trunk's diameter from its apparent widths. Plain numpy."""
 
 from __future__ import annotations
 
@@ -43,3 +43,28 @@ def in_front_of_all(
     to_point = np.arctan2(d[:, 1], d[:, 0])
     err = np.abs(np.angle(np.exp(1j * (to_point - poses[:, 2] - np.asarray(bearings_rad)))))
     return bool(np.all(err < max_angle_rad) and np.all(np.hypot(d[:, 0], d[:, 1]) > 1e-3))
+
+
+def trunk_diameters_m(
+    trunk_ids: NDArray[np.int64],
+    trunk_xy_m: NDArray[np.float64],
+    sighting_trunk_ids: NDArray[np.int64],
+    sighting_xy_m: NDArray[np.float64],
+    sighting_widths_rad: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """(M,) each trunk's diameter (m): the median over its sightings of the apparent width
+    (rad) times the distance from where it was seen ((S, 2) m) to the trunk ((M, 2) m); NaN
+    for a trunk without a sighting. Small angles (a trunk is far wider than it is near)."""
+    trunk_xy_m = np.asarray(trunk_xy_m, np.float64).reshape(-1, 2)
+    out = np.full(len(trunk_ids), np.nan)
+    index = {int(t): k for k, t in enumerate(trunk_ids)}
+    rows = np.array([index.get(int(t), -1) for t in sighting_trunk_ids], np.int64)
+    seen = rows >= 0
+    if not np.any(seen):
+        return out
+    rows = rows[seen]
+    distance = np.hypot(*(trunk_xy_m[rows] - np.asarray(sighting_xy_m, np.float64)[seen]).T)
+    estimates = np.asarray(sighting_widths_rad, np.float64)[seen] * distance
+    for k in np.unique(rows):
+        out[k] = float(np.median(estimates[rows == k]))
+    return out

@@ -161,12 +161,14 @@ class Trajectory2D:
 
 @dataclass(frozen=True)
 class TrunkMap:
-    """M trunks: ids (M,), positions (M, 2) metres, covariances (M, 2, 2) m^2, sightings (M,)."""
+    """M trunks: ids (M,), positions (M, 2) metres, covariances (M, 2, 2) m^2, sightings (M,),
+    diameters (M,) metres (NaN where unknown: no sighting had a width)."""
 
     ids: NDArray[np.int64]
     positions_xy_m: NDArray[np.float64]
     covariances: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2, 2)))
     n_observations: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    diameters_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
         ids = _as_array("TrunkMap.ids", self.ids, np.int64, (None,))
@@ -180,6 +182,10 @@ class TrunkMap:
         if nobs.size == 0 and m > 0:
             nobs = np.zeros(m, np.int64)
         nobs = _as_array("TrunkMap.n_observations", nobs, np.int64, (m,))
+        diameters = np.asarray(self.diameters_m, dtype=np.float64)
+        if diameters.size == 0 and m > 0:
+            diameters = np.full(m, np.nan)
+        diameters = _as_array("TrunkMap.diameters_m", diameters, np.float64, (m,))
         if len(set(ids.tolist())) != m:
             raise RecordError("TrunkMap.ids must be unique")
         for name, value in (
@@ -187,6 +193,7 @@ class TrunkMap:
             ("positions_xy_m", pos),
             ("covariances", cov),
             ("n_observations", nobs),
+            ("diameters_m", diameters),
         ):
             object.__setattr__(self, name, value)
 

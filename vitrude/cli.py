@@ -532,6 +532,11 @@ def localize(
             f"{t['dead_reckoning_ate_rmse_m']:.3f} m; map recall {100 * t['map_recall']:.1f} %, "
             f"precision {100 * t['map_precision']:.1f} %, RMSE {t['map_rmse_m']:.3f} m"
         )
+        if t["map_diameter_ratio_median"] is not None:
+            _echo(
+                f"trunk diameters: {100 * t['map_diameter_error_median']:.0f} % off (median; estimated / true "
+                f"{t['map_diameter_ratio_median']:.2f}, the detector's widths included)"
+            )
         if t["rpe_rot_deg"] is not None:
             _echo(
                 f"heading error over {t['rpe_delta_m']:g} m of path: {t['rpe_rot_deg']:.3f} deg, "

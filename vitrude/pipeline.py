@@ -412,10 +412,11 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
     """ATE (SE(2) and Sim(2)) and the heading error over ``RPE_DELTA_M`` of path (RPE; None on a
     shorter run) of the estimate and of dead reckoning against truth/trajectory.tum, and the map
     (SE(2)-aligned as the trajectory, 0.3 m radius) against the true trunks within 6 m of the
-    keyframes' true poses (the ones the run passed)."""
+    keyframes' true poses (the ones the run passed), with the matched trunks' diameters: the
+    median of estimated / true and the median relative error (None without diameters)."""
     from slam.io import read_tum
     from slam.metrics import associate, ate, map_scores
-    from vitrude.sim.simulate import read_truth_trunks
+    from vitrude.sim.simulate import read_truth_diameters_m, read_truth_trunks
 
     truth_dir = Path(truth_dir)
     _ids, trunk_xy = read_truth_trunks(truth_dir)
@@ -425,6 +426,9 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
     _i, j = associate(result.keyframes, truth, max_dt_ns=50_000_000)
     near = np.min(np.linalg.norm(trunk_xy[:, None] - truth.poses_xyyaw[j][None, :, :2], axis=2), axis=1) <= 6.0
     scores = map_scores(result.trunk_map, trunk_xy[near], radius_m=0.3, alignment=est.alignment)
+    est_d, true_d = result.trunk_map.diameters_m[scores.matches[:, 0]], read_truth_diameters_m(truth_dir)[near]
+    ratio = est_d / true_d[scores.matches[:, 1]]
+    ratio = ratio[np.isfinite(ratio)]
     return {
         "truth": truth,
         "trunk_xy": trunk_xy,
@@ -442,6 +446,8 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
             "map_recall": scores.recall,
             "map_precision": scores.precision,
             "map_rmse_m": scores.rmse_m,
+            "map_diameter_ratio_median": float(np.median(ratio)) if len(ratio) else None,
+            "map_diameter_error_median": float(np.median(np.abs(ratio - 1.0))) if len(ratio) else None,
         },
     }
 

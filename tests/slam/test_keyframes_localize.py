@@ -6,7 +6,7 @@ import pytest
 
 from slam.association import AssociationSettings
 from slam.errors import RecordError
-from slam.io import format_associations_csv, format_trunk_map_geojson, local_to_geodetic
+from slam.io import format_associations_csv, format_trunk_map_csv, format_trunk_map_geojson, local_to_geodetic
 from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
 from slam.localize import LocalizeSettings, localize
 from slam.metrics import association_scores, ate, map_scores
@@ -76,12 +76,14 @@ def test_trajectory_at_every_odometry_stamp_follows_the_corrected_keyframes():
 
 def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
     """Two rows of trunks 1 m apart, bearings only (0.5 deg noise, 10 % false), odometry with
-    a yaw bias: localize() beats dead reckoning and maps the trunks."""
+    a yaw bias: localize() beats dead reckoning and maps the trunks, with their diameters from
+    the detections' widths (exact here; the cue itself off, as AssociationSettings' default)."""
     rng = np.random.default_rng(3)
     xs = np.arange(0.0, 30.0, 1.0)
     trunks = np.vstack(
         [np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs + 0.5, np.full(len(xs), -1.4)])]
     )
+    diameters = 0.06 + 0.02 * (np.arange(len(trunks)) % 5)
     n = 401
     stamps = (np.arange(n) * 50_000_000).astype(np.int64)  # 20 Hz
     truth = np.column_stack([np.linspace(-2.0, 26.0, n), 0.1 * np.sin(np.linspace(0, 6, n)), np.zeros(n)])
@@ -106,7 +108,10 @@ def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
             r = math.hypot(tx - x, ty - y)
             b = math.remainder(math.atan2(ty - y, tx - x) - yaw, 2 * math.pi)
             if 0.8 < r < 8.0 and abs(b) < 0.6:
-                observations.append(BearingObservation(int(stamps[k]), b + rng.normal(0, sigma), sigma))
+                width = diameters[j] / r
+                observations.append(
+                    BearingObservation(int(stamps[k]), b + rng.normal(0, sigma), sigma, width_rad=width)
+                )
                 obs_truth.append(j)
                 if rng.random() < 0.1:
                     observations.append(BearingObservation(int(stamps[k]), rng.uniform(-0.6, 0.6), sigma))
@@ -137,6 +142,11 @@ def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
     # 0.5 m, precision 70 %, RMSE 0.26 m
     assert scores.recall >= 0.65, scores
     assert scores.rmse_m < 0.35, scores
+    # the matched trunks' diameters: the widths times the distances in the estimate (measured:
+    # median 3.1 % off over the 46 matched, every mapped trunk has one)
+    ratio = result.trunk_map.diameters_m[scores.matches[:, 0]] / diameters[seen][scores.matches[:, 1]]
+    assert np.all(np.isfinite(result.trunk_map.diameters_m))
+    assert np.median(np.abs(ratio - 1.0)) < 0.1, np.round(np.sort(ratio), 2)
     assert result.diagnostics["keyframes"] == len(result.keyframes) <= len({o.stamp_ns for o in observations})
     assert len(result.trunk_ids) == len(observations)
 
@@ -156,6 +166,25 @@ def test_geojson_local_and_geodetic():
     # 50 m north is 50 m north: about 0.00045 degrees of latitude
     assert (lat - 41.0) * math.pi / 180 * 6_378_137.0 == pytest.approx(50.0, rel=1e-9)
     assert geo["features"][0]["geometry"]["coordinates"] == pytest.approx([-7.5, 41.0])
+
+
+def test_trunk_diameters_are_the_median_width_times_the_distance():
+    from slam.landmarks import trunk_diameters_m
+
+    trunks = np.array([[4.0, 0.0], [0.0, 3.0], [9.0, 9.0]])
+    seen_from = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+    ids = np.array([10, 10, 11, 11, 99])  # 99: not a mapped trunk
+    widths = np.array([0.1 / 4, 0.1 / 2, 0.2 / 3, 0.5 / 2, 0.01])  # 11: 0.2 m seen once, 0.5 m once
+    out = trunk_diameters_m(np.array([10, 11, 12]), trunks, ids, seen_from, widths)
+    np.testing.assert_allclose(out[:2], [0.1, 0.5 * (0.2 + 0.5)])  # the median of two: their mean
+    assert np.isnan(out[2])  # never seen
+    m = TrunkMap(np.array([10, 11, 12]), trunks, diameters_m=out)
+    rows = format_trunk_map_csv(m).splitlines()
+    assert rows[0].endswith(",n_observations,diameter_m") and rows[1].endswith(",0.1000") and rows[3].endswith(",")
+    features = json.loads(format_trunk_map_geojson(m))["features"]
+    assert (
+        features[0]["properties"]["diameter_m"] == pytest.approx(0.1) and "diameter_m" not in features[2]["properties"]
+    )
 
 
 def test_associations_csv():

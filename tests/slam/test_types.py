@@ -65,6 +65,14 @@ def test_bearing_observation_validation():
             BearingObservation(5, 0.0, 0.1, width_rad=width)
 
 
+def test_trunk_map_diameters_default_to_unknown_and_must_match_the_trunks():
+    tm = TrunkMap(np.array([3, 4]), np.zeros((2, 2)))
+    assert np.all(np.isnan(tm.diameters_m)) and tm.diameters_m.shape == (2,)
+    assert TrunkMap(np.array([3]), np.zeros((1, 2)), diameters_m=np.array([0.1])).diameters_m[0] == 0.1
+    with pytest.raises(RecordError, match="TrunkMap.diameters_m"):
+        TrunkMap(np.array([3, 4]), np.zeros((2, 2)), diameters_m=np.array([0.1]))
+
+
 def test_trunk_map_defaults_and_unique_ids():
     tm = TrunkMap(np.array([3, 4]), np.zeros((2, 2)))
     assert tm.covariances.shape == (2, 2, 2) and tm.n_observations.tolist() == [0, 0]

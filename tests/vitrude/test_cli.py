@@ -173,6 +173,10 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert summary["settings"]["association"]["width_log_sigma"] == pytest.approx(0.17)
     assert summary["with_width"] == sum(row.split(",")[9] != "" for row in lines[1:])
     assert "width cue is off" not in result.stdout
+    # and the map's trunks their diameters from the widths, scored against the truth's
+    assert (loc / "trunks.csv").read_text().splitlines()[0].endswith(",n_observations,diameter_m")
+    ratio = summary["truth"]["map_diameter_ratio_median"]
+    assert ratio is None or (0.5 < ratio < 2.0 and "trunk diameters:" in result.stdout)
     if summary["with_width"]:  # a detections.csv written before the width column: said, and localized
         old = tmp_path / "old.csv"
         old.write_text("".join(",".join(r.split(",")[:9] + r.split(",")[10:]) + "\n" for r in lines))
