@@ -1,11 +1,11 @@
 """The SLAM back end on the simulator's truth (issue 4): bearings of the trunks visible.csv
 says are seen, plus noise and 10 % false bearings, no detector, no ids (bearing only unless
---ranges-within-m), each with the trunk's apparent width given the detector's error (used when
-association.width_log_sigma is set); wheel odometry from the run's bag, its covariance inflated as `vitrude
-localize` does. Scored against truth/: ATE (SE(2)- and Sim(2)-aligned: bearings carry no scale,
-so the odometry's scale error stays) and the heading error over 5 m of path (RPE: what the
-bearings do to the trajectory's shape locally, whichever passes it links) beside dead
-reckoning's and beside the same back end given the true ids, map recall / precision / RMSE
+--ranges-within-m), each with the trunk's apparent width given the detector's error (the
+association's second cue; `--set association.width_log_sigma=null` turns it off); wheel
+odometry from the run's bag, its covariance inflated as `vitrude localize` does. Scored
+against truth/: ATE (SE(2)- and Sim(2)-aligned: bearings carry no scale, so the odometry's
+scale error stays) and the heading error over 5 m of path (RPE: what the bearings do to the
+trajectory's shape locally, whichever passes it links) beside dead reckoning's and beside the same back end given the true ids, map recall / precision / RMSE
 (the trunks seen from >= 5 keyframes), association purity. With --decompose, two more solves
 say where the gap to the true ids is: our ids with every sighting not of its trunk's majority
 tree (and every false one) taken out (what the mistakes cost), and the true ids with each pass

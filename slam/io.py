@@ -116,9 +116,9 @@ def format_trunk_map_geojson(
     trunk_map: TrunkMap, origin_lat_lon_deg: tuple[float, float] | None = None, kinds: list[str] | None = None
 ) -> str:
     """GeoJSON FeatureCollection, one Point per trunk. Without an origin the coordinates are
-        local metres (x east, y north; said in the collection's properties); with a geodetic origin
-        (the map frame's (0, 0)), longitude / latitude in degrees (``local_to_geodetic``, the
-        simulator's GNSS uses the same). Each feature carries id, covariance, sightings and, where
+    local metres (x east, y north; said in the collection's properties); with a geodetic origin
+    (the map frame's (0, 0)), longitude / latitude in degrees (``local_to_geodetic``, the
+    simulator's GNSS uses the same). Each feature carries id, covariance, sightings and, where
     known, the diameter."""
     import json
 

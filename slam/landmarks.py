@@ -53,8 +53,9 @@ def trunk_diameters_m(
     sighting_widths_rad: NDArray[np.float64],
 ) -> NDArray[np.float64]:
     """(M,) each trunk's diameter (m): the median over its sightings of the apparent width
-    (rad) times the distance from where it was seen ((S, 2) m) to the trunk ((M, 2) m); NaN
-    for a trunk without a sighting. Small angles (a trunk is far wider than it is near)."""
+    (rad) times the distance from where it was seen ((S, 2) m) to the trunk ((M, 2) m), the
+    width taken as diameter over distance (small angles); NaN for a trunk without a sighting.
+    Sightings of ids not in ``trunk_ids`` are ignored."""
     trunk_xy_m = np.asarray(trunk_xy_m, np.float64).reshape(-1, 2)
     out = np.full(len(trunk_ids), np.nan)
     index = {int(t): k for k, t in enumerate(trunk_ids)}

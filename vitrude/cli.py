@@ -499,8 +499,8 @@ def localize(
         _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
     if summary["with_width"] == 0 and summary["settings"]["association"]["width_log_sigma"] is not None:
         _echo(
-            f"widths: none in {detections} (written before the width_rad column): the width cue is off; "
-            "`vitrude detect` writes them"
+            f"widths: none in {detections} (a file written before vitrude detect wrote width_rad has none): "
+            "the width cue is off"
         )
     covariances = summary["diagnostics"]["landmark_covariances"]
     if covariances != COVARIANCES_BATCH:
