@@ -5,8 +5,9 @@ association's second cue; `--set association.width_log_sigma=null` turns it off)
 odometry from the run's bag, its covariance inflated as `vitrude localize` does. Scored
 against truth/: ATE (SE(2)- and Sim(2)-aligned: bearings carry no scale, so the odometry's
 scale error stays) and the heading error over 5 m of path (RPE: what the bearings do to the
-trajectory's shape locally, whichever passes it links) beside dead reckoning's and beside the same back end given the true ids, map recall / precision / RMSE
-(the trunks seen from >= 5 keyframes), association purity. With --decompose, two more solves
+trajectory's shape locally, whichever passes it links) beside dead reckoning's and beside the
+same back end given the true ids, map recall / precision / RMSE (the trunks seen from >= 5
+keyframes), association purity. With --decompose, two more solves
 say where the gap to the true ids is: our ids with every sighting not of its trunk's majority
 tree (and every false one) taken out (what the mistakes cost), and the true ids with each pass
 over a trunk its own trunk (what linking passes, closing loops, is worth).
@@ -54,7 +55,7 @@ def main() -> None:
     from vitrude.config import to_mapping, with_assignments
     from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, RPE_DELTA_M, localize_settings, unassociated_line
     from vitrude.plot import plot_heading_errors, plot_localization
-    from vitrude.sim.simulate import read_truth_diameters_m, read_truth_trunks
+    from vitrude.sim.simulate import read_truth_trunks_with_diameters
     from vitrude.sim.truth_bearings import (
         TruthBearingSettings,
         bearings_from_truth,
@@ -116,7 +117,7 @@ def main() -> None:
     with BagReader(bag) as reader:
         odometry = list(reader.odometry())
     truth = read_tum(truth_dir / "trajectory.tum")
-    trunk_ids, trunk_xy = read_truth_trunks(truth_dir)
+    trunk_ids, trunk_xy, trunk_diameters = read_truth_trunks_with_diameters(truth_dir)
     visible = np.genfromtxt(truth_dir / "visible.csv", delimiter=",", names=True, usecols=(0,))
     frame_stamps = np.unique(np.atleast_1d(visible["stamp_ns"]).astype(np.int64))
     if args.frames is not None:
@@ -136,7 +137,7 @@ def main() -> None:
     seen = seen_in_visible_csv(truth_dir, frame_stamps, bs)
     true_at_frames = poses_at(truth, frame_stamps)
     observations, obs_truth = bearings_from_truth(
-        frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs, read_truth_diameters_m(truth_dir)
+        frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs, trunk_diameters
     )
 
     result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(true_at_frames[0]))

@@ -312,7 +312,9 @@ class AssociatingSlam:
         pose = self.slam.latest_pose_xyyaw
         recent = [o for o in self._objects if self._keyframe - o.last_keyframe <= self._active_for(o)]
         predictors = [self._predictor(o) for o in recent]
-        widths = [self._width_prediction(o, p, pose) for o, p in zip(recent, predictors, strict=True)]
+        widths: list[tuple[float, float] | None] = [None] * len(recent)  # no width among the detections: no cue
+        if any(m.width_rad is not None for m in measurements):
+            widths = [self._width_prediction(o, p, pose) for o, p in zip(recent, predictors, strict=True)]
         continued: set[int] = set()
         touched: list[_Object] = []
         # objects that predict a point first (mapped trunks, tracks that triangulate or have a

@@ -416,18 +416,17 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
     median of estimated / true and the median relative error (None without diameters)."""
     from slam.io import read_tum
     from slam.metrics import associate, ate, map_scores
-    from vitrude.sim.simulate import read_truth_diameters_m, read_truth_trunks
+    from vitrude.sim.simulate import read_truth_trunks_with_diameters
 
     truth_dir = Path(truth_dir)
-    _ids, trunk_xy = read_truth_trunks(truth_dir)
+    _ids, trunk_xy, trunk_diameters = read_truth_trunks_with_diameters(truth_dir)
     truth = read_tum(truth_dir / "trajectory.tum")  # a missing or damaged file: one SlamError line
     est, est_sim = ate(result.trajectory, truth, align=True), ate(result.trajectory, truth, align=True, with_scale=True)
     dr, dr_sim = ate(dead, truth, align=True), ate(dead, truth, align=True, with_scale=True)
     _i, j = associate(result.keyframes, truth, max_dt_ns=50_000_000)
     near = np.min(np.linalg.norm(trunk_xy[:, None] - truth.poses_xyyaw[j][None, :, :2], axis=2), axis=1) <= 6.0
     scores = map_scores(result.trunk_map, trunk_xy[near], radius_m=0.3, alignment=est.alignment)
-    est_d, true_d = result.trunk_map.diameters_m[scores.matches[:, 0]], read_truth_diameters_m(truth_dir)[near]
-    ratio = est_d / true_d[scores.matches[:, 1]]
+    ratio = result.trunk_map.diameters_m[scores.matches[:, 0]] / trunk_diameters[near][scores.matches[:, 1]]
     ratio = ratio[np.isfinite(ratio)]
     return {
         "truth": truth,

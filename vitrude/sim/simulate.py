@@ -358,22 +358,22 @@ def read_visible_by_stamp(truth_dir: Path) -> tuple[dict[int, NDArray], NDArray]
     return {int(s): g for s, g in zip(stamps, groups, strict=True)}, visible[:0]
 
 
-def _read_trunks_csv(truth_dir: Path) -> NDArray:
+def read_truth_trunks(truth_dir: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """``truth/trunks.csv``: (N,) trunk ids and (N, 2) their x, y in metres (map frame)."""
+    ids, xy, _diameters = read_truth_trunks_with_diameters(truth_dir)
+    return ids, xy
+
+
+def read_truth_trunks_with_diameters(
+    truth_dir: Path,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """``truth/trunks.csv``, read once: (N,) trunk ids, (N, 2) x, y and (N,) diameters, metres."""
     path = Path(truth_dir) / "trunks.csv"
     if not path.is_file():
         raise VitrudeError(f"{path}: no trunk truth (give the truth/ folder of a simulated run)")
-    return np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8"))
-
-
-def read_truth_trunks(truth_dir: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """``truth/trunks.csv``: (N,) trunk ids and (N, 2) their x, y in metres (map frame)."""
-    trunks = _read_trunks_csv(truth_dir)
-    return trunks["id"].astype(np.int64), np.column_stack([trunks["x_m"], trunks["y_m"]]).astype(np.float64)
-
-
-def read_truth_diameters_m(truth_dir: Path) -> NDArray[np.float64]:
-    """``truth/trunks.csv``: (N,) the trunks' diameters in metres, in :func:`read_truth_trunks`' order."""
-    return _read_trunks_csv(truth_dir)["diameter_m"].astype(np.float64)
+    trunks = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8"))
+    xy = np.column_stack([trunks["x_m"], trunks["y_m"]]).astype(np.float64)
+    return trunks["id"].astype(np.int64), xy, trunks["diameter_m"].astype(np.float64)
 
 
 def _write_truth_files(sim: Simulation, truth_dir: Path) -> None:
