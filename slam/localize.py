@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from slam.association import AssociatingSlam, AssociationSettings, Measurement
 from slam.errors import RecordError
 from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
-from slam.landmarks import trunk_diameters_m
+from slam.landmarks import DiameterSettings, trunk_diameters_m
 from slam.loop_closure import RegistrationSettings, TrunkSightings, closure_pairs, find_closures, merge_ids
 from slam.smoother import LandmarkSlam, SlamSettings
 from slam.types import BearingObservation, Odometry, Trajectory2D, TrunkMap
@@ -36,6 +36,7 @@ class LocalizeSettings:
     # (slam.loop_closure; None: not tried); each round re-solves the run with the merged ids
     loop_closure: RegistrationSettings | None = None
     loop_closure_rounds: int = 3
+    diameters: DiameterSettings = field(default_factory=DiameterSettings)  # the map's, from the widths
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,7 @@ def _solve(
         if t is not None:
             trunk_ids[k] = t
     counts = np.array([int(np.sum(trunk_ids == t)) for t in est.landmark_ids], np.int64)
-    diameters = _trunk_diameters(observations, trunk_ids, kf, est.landmark_ids, est.landmarks_xy_m)
+    diameters = _trunk_diameters(observations, trunk_ids, kf, est.landmark_ids, est.landmarks_xy_m, settings.diameters)
     trunk_map = TrunkMap(est.landmark_ids, est.landmarks_xy_m, est.landmark_covariances, counts, diameters)
     d = est.diagnostics
     diagnostics = {
@@ -199,15 +200,18 @@ def _trunk_diameters(
     keyframes: Trajectory2D,
     map_ids: NDArray[np.int64],
     map_xy_m: NDArray[np.float64],
+    settings: DiameterSettings,
 ) -> NDArray[np.float64]:
     """(M,) the mapped trunks' diameters (m) from the widths of their sightings, each seen from
-    its keyframe's estimate (``slam.landmarks.trunk_diameters_m``; the distance from the base
-    frame, not the camera: near trunks a little off)."""
+    ``settings.viewpoint_xy_m`` at its keyframe's estimate (``slam.landmarks.trunk_diameters_m``)."""
     keyframe_of = {int(s): k for k, s in enumerate(keyframes.stamps_ns)}
     used = [k for k, ob in enumerate(observations) if trunk_ids[k] >= 0 and ob.width_rad is not None]
-    where = np.array([keyframes.poses_xyyaw[keyframe_of[observations[k].stamp_ns], :2] for k in used]).reshape(-1, 2)
+    poses = np.array([keyframes.poses_xyyaw[keyframe_of[observations[k].stamp_ns]] for k in used]).reshape(-1, 3)
+    vx, vy = settings.viewpoint_xy_m
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    where = poses[:, :2] + np.column_stack([c * vx - s * vy, s * vx + c * vy])
     widths = np.array([observations[k].width_rad for k in used], np.float64)
-    return trunk_diameters_m(map_ids, map_xy_m, trunk_ids[used], where, widths)
+    return trunk_diameters_m(map_ids, map_xy_m, trunk_ids[used], where, widths, settings.min_width_rad)
 
 
 def _measurement(index: int, ob: BearingObservation) -> Measurement:

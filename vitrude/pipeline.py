@@ -45,11 +45,12 @@ def _is_bag(source: Path) -> bool:
     return bag_storage_kind(source) == "ros2-folder" and (source / "metadata.yaml").exists()
 
 
-def camera_of_bag(source: Path, image_topic: str | None):
+def camera_of_bag(source: Path | str, image_topic: str | None):
     """The camera (intrinsics from CameraInfo, mount from /tf_static) of a bag, or None."""
     from vitrude.bags import BagReader, TopicChoice
     from vitrude.camera import Camera
 
+    source = Path(source)
     if not _is_bag(source):
         return None
     with BagReader(source, TopicChoice(image=image_topic)) as reader:
@@ -207,6 +208,9 @@ ODOMETRY_SCALE_PRIOR_SIGMA = 0.05  # the odometry scale's prior about 1, when it
 # x3 localized better than x1 on all three simulated vineyards (docs/benchmarks.md)
 DEFAULT_ODOMETRY_COVARIANCE_SCALE = 3.0
 RPE_DELTA_M = 5.0  # the heading error against the truth is measured over this much path
+# a trunk's diameter in the map from its sightings at least this wide: narrower ones are a few
+# quantised pixels (docs/benchmarks.md, session 13)
+MIN_DIAMETER_WIDTH_PX = 8.0
 
 LOCALIZE_FILES = (
     "trajectory.tum",
@@ -266,6 +270,7 @@ def localize_settings(
     odometry_scale_prior_sigma: float = 0.0,
     robust_kernel: str = "huber",
     loop_closures: bool = False,
+    camera=None,
 ):
     """The back end's settings for a vineyard run: ``robust_kernel``, weak landmark priors, 5 deg
     of parallax before a bearing-only trunk is mapped, continuity over 8 keyframes, 4 sightings
@@ -277,12 +282,18 @@ def localize_settings(
     a trunk mapped long ago (online, in rows of look-alike trunks, most such decisions were
     wrong); with ``loop_closures`` the loops are closed after the run instead, by registering
     stretches of the map onto the older map (``slam.loop_closure``: trunks with ranges only).
-    The defaults are the best of those measured on the simulated vineyards (docs/benchmarks.md)."""
+    With ``camera`` (a :class:`vitrude.camera.Camera`) the map's diameters are read off the
+    sightings at least ``MIN_DIAMETER_WIDTH_PX`` wide, seen from its mount. The defaults are the best of those measured on the simulated vineyards (docs/benchmarks.md)."""
     from slam.association import AssociationSettings
+    from slam.landmarks import DiameterSettings
     from slam.localize import LocalizeSettings
     from slam.loop_closure import RegistrationSettings
     from slam.smoother import SlamSettings
 
+    diameters = DiameterSettings()
+    if camera is not None:
+        x_m, y_m = (float(v) for v in camera.mount.translation_base_m[:2])
+        diameters = DiameterSettings(MIN_DIAMETER_WIDTH_PX / camera.intrinsics.fx_px, (x_m, y_m))
     return LocalizeSettings(
         slam=SlamSettings(
             robust_kernel=robust_kernel,  # type: ignore[arg-type]
@@ -311,6 +322,7 @@ def localize_settings(
         ),
         odometry_covariance_scale=odometry_covariance_scale,
         loop_closure=RegistrationSettings() if loop_closures else None,
+        diameters=diameters,
     )
 
 
@@ -355,6 +367,7 @@ def localize_to_folder(
             ODOMETRY_SCALE_PRIOR_SIGMA if estimate_scale else 0.0,
             robust_kernel,
             loop_closures,
+            camera_of_bag(bag, None),
         ),
         settings_set,
     )

@@ -8,6 +8,7 @@ from slam.association import AssociationSettings
 from slam.errors import RecordError
 from slam.io import format_associations_csv, format_trunk_map_csv, format_trunk_map_geojson, local_to_geodetic
 from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
+from slam.landmarks import DiameterSettings
 from slam.localize import LocalizeSettings, localize
 from slam.metrics import association_scores, ate, map_scores
 from slam.smoother import SlamSettings
@@ -77,7 +78,8 @@ def test_trajectory_at_every_odometry_stamp_follows_the_corrected_keyframes():
 def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
     """Two rows of trunks 1 m apart, bearings only (0.5 deg noise, 10 % false), odometry with
     a yaw bias: localize() beats dead reckoning and maps the trunks, with their diameters from
-    the detections' widths (exact here; the cue itself off, as AssociationSettings' default)."""
+    the detections' widths (exact here, seen from a camera 0.6 m ahead of base_link; the cue
+    itself off, as AssociationSettings' default)."""
     rng = np.random.default_rng(3)
     xs = np.arange(0.0, 30.0, 1.0)
     trunks = np.vstack(
@@ -108,7 +110,7 @@ def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
             r = math.hypot(tx - x, ty - y)
             b = math.remainder(math.atan2(ty - y, tx - x) - yaw, 2 * math.pi)
             if 0.8 < r < 8.0 and abs(b) < 0.6:
-                width = diameters[j] / r
+                width = diameters[j] / math.hypot(tx - x - 0.6 * math.cos(yaw), ty - y - 0.6 * math.sin(yaw))
                 observations.append(
                     BearingObservation(int(stamps[k]), b + rng.normal(0, sigma), sigma, width_rad=width)
                 )
@@ -121,6 +123,7 @@ def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
         slam=SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0),
         association=AssociationSettings(max_range_m=10.0, min_parallax_deg=5.0),
         odometry_covariance_scale=4.0,  # the yaw bias is not in the reported covariance
+        diameters=DiameterSettings(viewpoint_xy_m=(0.6, 0.0)),
     )
     result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(truth[0]))
     reference = Trajectory2D(stamps, truth)
@@ -143,7 +146,8 @@ def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
     assert scores.recall >= 0.65, scores
     assert scores.rmse_m < 0.35, scores
     # the matched trunks' diameters: the widths times the distances in the estimate (measured:
-    # median 3.1 % off over the 46 matched, every mapped trunk has one)
+    # median 3.5 % off over the 46 matched, every mapped trunk has one; seen from base_link, not
+    # the camera, 13.5 %)
     ratio = result.trunk_map.diameters_m[scores.matches[:, 0]] / diameters[seen][scores.matches[:, 1]]
     assert np.all(np.isfinite(result.trunk_map.diameters_m))
     assert np.median(np.abs(ratio - 1.0)) < 0.1, np.round(np.sort(ratio), 2)
@@ -185,6 +189,16 @@ def test_trunk_diameters_are_the_median_width_times_the_distance():
     assert (
         features[0]["properties"]["diameter_m"] == pytest.approx(0.1) and "diameter_m" not in features[2]["properties"]
     )
+    # sightings narrower than min_width_rad take no part: 10's both are, 11 keeps its 0.25 rad one
+    wide = trunk_diameters_m(np.array([10, 11, 12]), trunks, ids, seen_from, widths, min_width_rad=0.1)
+    assert np.isnan(wide[0]) and wide[1] == pytest.approx(0.5) and np.isnan(wide[2])
+
+
+def test_diameter_settings_out_of_range_are_one_clear_error():
+    with pytest.raises(RecordError, match="diameter settings: min_width_rad must be >= 0"):
+        DiameterSettings(min_width_rad=-0.01)
+    with pytest.raises(RecordError, match="viewpoint_xy_m must be two finite numbers"):
+        DiameterSettings(viewpoint_xy_m=(0.2, math.nan))
 
 
 def test_associations_csv():

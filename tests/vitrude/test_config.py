@@ -134,3 +134,20 @@ def test_a_settings_check_that_fails_is_a_config_error_naming_the_assignment():
 
     with pytest.raises(ConfigError, match="loop_closure.step_m=0: registration search"):
         with_assignments(localize_settings(), ["loop_closure.step_m=0"])
+
+
+def test_a_camera_gives_the_diameters_their_least_width_and_viewpoint():
+    """``localize_settings(camera=...)``: the map's diameters from sightings at least
+    MIN_DIAMETER_WIDTH_PX wide, seen from the camera's mount; without one, every width, from
+    base_link; ``--set`` reaches them."""
+    from vitrude.camera import Camera, CameraIntrinsics, CameraMount
+    from vitrude.pipeline import MIN_DIAMETER_WIDTH_PX, localize_settings
+
+    camera = Camera(CameraIntrinsics(fx_px=400.0, fy_px=400.0), CameraMount(x_m=0.35, y_m=-0.05))
+    diameters = localize_settings(camera=camera).diameters
+    assert diameters.min_width_rad == pytest.approx(MIN_DIAMETER_WIDTH_PX / 400.0)
+    assert diameters.viewpoint_xy_m == pytest.approx((0.35, -0.05))
+    assert localize_settings().diameters.min_width_rad == 0.0
+    assert localize_settings().diameters.viewpoint_xy_m == (0.0, 0.0)
+    changed = with_assignments(localize_settings(camera=camera), ["diameters.viewpoint_xy_m=[0.1, 0]"]).diameters
+    assert changed.viewpoint_xy_m == (0.1, 0.0) and changed.min_width_rad == diameters.min_width_rad
