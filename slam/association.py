@@ -92,6 +92,13 @@ class AssociationSettings:
     # width alone never rejects: occlusion and merged detections make widths wrong at times) ...
     width_cost_cap: float = 9.0
     width_window: int = 3  # ... and how many of an object's latest sightings predict its width
+    # a bearing-only track whose rays give no point yet continues with a depth along its last
+    # ray: the distance a trunk of ray_depth_diameter_m would be at its apparent width, with a
+    # log spread of ray_depth_log_sigma (trunks' diameters vary, and the width's error); None,
+    # or a sighting without a width: the smallest change of the ray's direction continues it
+    # (as for a trunk far away)
+    ray_depth_diameter_m: float | None = None
+    ray_depth_log_sigma: float = 0.3
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -114,6 +121,11 @@ class AssociationSettings:
                 (self.width_log_sigma is None or self.width_log_sigma > 0, "width_log_sigma must be > 0 (or None)"),
                 (self.width_cost_cap >= 0, "width_cost_cap must be >= 0"),
                 (self.width_window >= 1, "width_window must be >= 1"),
+                (
+                    self.ray_depth_diameter_m is None or self.ray_depth_diameter_m > 0,
+                    "ray_depth_diameter_m must be > 0 (or None)",
+                ),
+                (self.ray_depth_log_sigma > 0, "ray_depth_log_sigma must be > 0"),
             ),
         )
 
@@ -484,6 +496,11 @@ class AssociatingSlam:
         origin = self._pose(last_pose_id)
         change = float(wrap_angle_rad(origin[2] + last.bearing_rad - pose[2] - m.bearing_rad))
         sigma = math.sqrt(self._local_cov(m)[0, 0] + self._local_cov(last)[0, 0])
+        depth = self._ray_depth(origin, last, pose)
+        if depth is not None:
+            change, spread = depth
+            change = float(wrap_angle_rad(change - m.bearing_rad))
+            sigma = math.hypot(sigma, spread)
         if abs(change) > 3.0 * sigma:
             poses = np.array([origin, pose])
             bearings = np.array([last.bearing_rad, m.bearing_rad])
@@ -493,6 +510,27 @@ class AssociatingSlam:
             if math.hypot(point[0] - pose[0], point[1] - pose[1]) > self.settings.max_range_m:
                 return _NO_MATCH
         return (change / sigma) ** 2
+
+    def _ray_depth(
+        self, origin: NDArray[np.float64], last: Measurement, pose: NDArray[np.float64]
+    ) -> tuple[float, float] | None:
+        """The bearing (rad) at ``pose`` of the point on ``last``'s ray (seen from ``origin``) at
+        the depth its width gives (``ray_depth_diameter_m``), and that bearing's spread (rad)
+        over the depth's log sigma; None without a width or the setting."""
+        diameter = self.settings.ray_depth_diameter_m
+        if diameter is None or not last.width_rad:
+            return None
+        direction = origin[2] + last.bearing_rad
+        unit = np.array([math.cos(direction), math.sin(direction)])
+
+        def bearing_at(depth_m: float) -> float:
+            d = origin[:2] + depth_m * unit - pose[:2]
+            return math.atan2(d[1], d[0]) - pose[2]
+
+        depth = diameter / last.width_rad
+        spread = self.settings.ray_depth_log_sigma
+        near, far = bearing_at(depth * math.exp(-spread)), bearing_at(depth * math.exp(spread))
+        return bearing_at(depth), 0.5 * abs(float(wrap_angle_rad(near - far)))
 
     def _gated(self, cost: NDArray[np.float64], measurements: list[Measurement], probability: float) -> NDArray:
         """``cost`` with the entries outside their detection's gate set to no-match."""

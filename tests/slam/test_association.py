@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 from functools import partial
 
 import gtsam
@@ -323,6 +324,32 @@ def test_dropped_detections_are_counted_by_why_their_track_never_became_a_trunk(
     assert all(front.associations[i] is None for i in range(8))
 
 
+def _near_trunk_track(settings: AssociationSettings) -> list[int | None]:
+    """One trunk 2.5 m ahead and 1.6 m to the left, 0.12 m wide, seen from 6 keyframes 0.3 m
+    apart (no noise): each detection's trunk id."""
+    front = AssociatingSlam(LandmarkSlam(SlamSettings(robust_kernel="huber")), settings)
+    front.add_first_pose(0, (0.0, 0.0, 0.0))
+    for i in range(6):
+        if i:
+            front.add_odometry(i, (0.3, 0.0, 0.0), np.diag([0.01, 0.01, 0.002]) ** 2)
+        dx, dy = 2.5 - 0.3 * i, 1.6
+        front.observe([Measurement(i, math.atan2(dy, dx), 0.01, width_rad=0.12 / math.hypot(dx, dy))])
+        front.update()
+    front.finish()
+    return [front.associations[i] for i in range(6)]
+
+
+def test_a_near_trunks_young_track_continues_at_the_depth_its_width_gives():
+    """A bearing-only track of one ray continues with the detection whose ray turned least (as
+    for a far trunk): a near trunk's ray turns by 3-6 sigmas per keyframe, so its track never
+    grows and the trunk is never mapped. With ``ray_depth_diameter_m`` the ray's point at the
+    depth the width gives predicts the next bearing, and the trunk is mapped from all six."""
+    base = AssociationSettings(min_sightings=3, min_parallax_deg=5.0)
+    assert _near_trunk_track(base) == [None] * 6
+    with_depth = _near_trunk_track(replace(base, ray_depth_diameter_m=0.1))
+    assert with_depth[0] is not None and with_depth == [with_depth[0]] * 6
+
+
 @pytest.mark.parametrize(
     ("change", "message"),
     [
@@ -336,6 +363,8 @@ def test_dropped_detections_are_counted_by_why_their_track_never_became_a_trunk(
         ({"width_log_sigma": 0.0}, "width_log_sigma must be > 0"),
         ({"width_cost_cap": -1.0}, "width_cost_cap must be >= 0"),
         ({"width_window": 0}, "width_window must be >= 1"),
+        ({"ray_depth_diameter_m": 0.0}, "ray_depth_diameter_m must be > 0"),
+        ({"ray_depth_log_sigma": -0.1}, "ray_depth_log_sigma must be > 0"),
     ],
 )
 def test_association_settings_out_of_range_are_one_clear_error(change, message):
