@@ -521,7 +521,8 @@ def localize(
             f"{r['merged_trunks']} trunks merged"
         )
     _echo(
-        f"localized: {out / 'trajectory.tum'}  ({summary['keyframes']} keyframes, {summary['trunks']} trunks, "
+        f"localized: {out / 'trajectory.tum'}  ({summary['keyframes']} keyframes, {summary['trunks']} trunks "
+        f"({summary['trunks_with_diameter']} with a diameter), "
         f"{summary['bearings_associated']}/{summary['bearings']} bearings associated)"
     )
     _echo(unassociated_line(summary["diagnostics"]))
@@ -534,7 +535,8 @@ def localize(
         )
         if t["map_diameter_ratio_median"] is not None:
             _echo(
-                f"trunk diameters: {100 * t['map_diameter_error_median']:.0f} % off (median; estimated / true "
+                f"trunk diameters: {100 * t['map_diameter_error_median']:.0f} % off (median over the "
+                f"{t['map_diameter_trunks']} matched trunks with one; estimated / true "
                 f"{t['map_diameter_ratio_median']:.2f}, the detector's widths included)"
             )
         if t["rpe_rot_deg"] is not None:

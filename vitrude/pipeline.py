@@ -397,6 +397,7 @@ def localize_to_folder(
         "odometry_scale_rejected": result.diagnostics["odometry_scale_rejected"],
         "keyframes": len(result.keyframes.stamps_ns),
         "trunks": len(result.trunk_map),
+        "trunks_with_diameter": int(np.sum(np.isfinite(result.trunk_map.diameters_m))),
         "bearings_associated": int(np.sum(result.trunk_ids >= 0)),
         "diagnostics": result.diagnostics,
     }
@@ -458,6 +459,7 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
             "map_recall": scores.recall,
             "map_precision": scores.precision,
             "map_rmse_m": scores.rmse_m,
+            "map_diameter_trunks": len(ratio),  # matched trunks with a diameter
             "map_diameter_ratio_median": float(np.median(ratio)) if len(ratio) else None,
             "map_diameter_error_median": float(np.median(np.abs(ratio - 1.0))) if len(ratio) else None,
         },

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from vitrude.pipeline import MIN_DIAMETER_WIDTH_PX, camera_of_bag
+
 VITRUDE = str(Path(sys.executable).with_name("vitrude"))
 
 
@@ -177,6 +179,14 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert (loc / "trunks.csv").read_text().splitlines()[0].endswith(",n_observations,diameter_m")
     ratio = summary["truth"]["map_diameter_ratio_median"]
     assert ratio is None or (0.5 < ratio < 2.0 and "trunk diameters:" in result.stdout)
+    trunk_rows = (loc / "trunks.csv").read_text().splitlines()[1:]
+    assert summary["trunks_with_diameter"] == sum(not r.endswith(",") for r in trunk_rows)
+    assert f"({summary['trunks_with_diameter']} with a diameter)" in result.stdout
+    # ... read off the sightings at least 8 px wide, seen from the bag's camera mount
+    camera = camera_of_bag(str(outputs.bag), None)  # a str names a bag too
+    diameters = summary["settings"]["diameters"]
+    assert diameters["min_width_rad"] == pytest.approx(MIN_DIAMETER_WIDTH_PX / camera.intrinsics.fx_px)
+    assert diameters["viewpoint_xy_m"] == pytest.approx(list(camera.mount.translation_base_m[:2]))
     if summary["with_width"]:  # a detections.csv written before the width column: said, and localized
         old = tmp_path / "old.csv"
         old.write_text("".join(",".join(r.split(",")[:9] + r.split(",")[10:]) + "\n" for r in lines))
