@@ -116,6 +116,7 @@ def trunk_sightings(result: SlamResult, columns) -> TrunkSightings:
         bearings,
         result.trunk_map.ids,
         result.trunk_map.positions_xy_m,
+        result.trunk_map.diameters_m,
     )
 
 

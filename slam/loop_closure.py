@@ -64,10 +64,15 @@ class RegistrationSettings:
     min_score_ratio: float = 1.25  # best placement / best placement rival_distance_m away
     rival_distance_m: float = 0.4
     min_ranged_sightings: int = 2  # trunks with fewer range + bearing sightings take no part
+    min_sightings: int = 1  # ... nor trunks with fewer sightings in all (ranged or not)
     min_shared_pairs: int = 3  # two overlapping stretches confirm each other on this many
     # inliers on each side of the robot (trunks seen left, trunks seen right): revisiting an
     # alley matches both of its rows, a placement one row off only one (0: not required)
     min_inliers_per_side: int = 3
+    # the trunks' diameters in the score, where the map has them: a trunk landing on an older
+    # one counts exp(-(log ratio of their diameters)^2 / 2 sigma^2) of its kernel (the rows'
+    # pattern of thick and thin vines, which the lattice does not repeat; None: not used)
+    diameter_log_sigma: float | None = None
 
     def __post_init__(self) -> None:
         if not (self.window_keyframes >= 2 and self.min_gap_keyframes >= 0 and self.pass_gap_keyframes >= 1):
@@ -76,6 +81,10 @@ class RegistrationSettings:
             raise RecordError("registration search: steps must be > 0 and ranges >= 0")
         if not (self.point_sigma_m > 0 and self.min_score_ratio >= 1.0 and self.min_inliers >= 1):
             raise RecordError("registration test: point_sigma_m > 0, min_score_ratio >= 1, min_inliers >= 1")
+        if self.diameter_log_sigma is not None and not self.diameter_log_sigma > 0:
+            raise RecordError("registration: diameter_log_sigma must be > 0 (or None)")
+        if self.min_sightings < 1:
+            raise RecordError("registration: min_sightings must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -130,11 +139,39 @@ def _kernel_image(
     return image
 
 
+# the diameters' classes of the score: log-diameter bin centres this far apart (sigma / 2:
+# a class's error is small against the diameters' own)
+_DIAMETER_BIN_OF_SIGMA = 0.5
+
+
+def _diameter_weights(
+    stretch_log_d: NDArray[np.float64], older_log_d: NDArray[np.float64], sigma: float
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The older trunks' diameter class (m,) and each stretch trunk's weight on each class
+    (n, k): exp(-(log d - class centre)^2 / 2 sigma^2); a trunk without a diameter (NaN) is
+    class 0 / weighs 1 on every class (no evidence either way)."""
+    known = np.isfinite(older_log_d)
+    step = sigma * _DIAMETER_BIN_OF_SIGMA
+    low = float(np.min(older_log_d[known])) if np.any(known) else 0.0
+    classes = np.where(known, np.round((np.nan_to_num(older_log_d, nan=low) - low) / step).astype(int) + 1, 0)
+    centres = low + (np.arange(int(classes.max()) + 1) - 1) * step
+    weights = np.exp(-0.5 * ((stretch_log_d[:, None] - centres[None, :]) / sigma) ** 2)
+    weights[:, 0] = 1.0  # older trunks without a diameter
+    weights[~np.isfinite(stretch_log_d)] = 1.0
+    return classes, weights
+
+
 def score_placements(
-    stretch_xy_m: NDArray[np.float64], older_xy_m: NDArray[np.float64], settings: RegistrationSettings
+    stretch_xy_m: NDArray[np.float64],
+    older_xy_m: NDArray[np.float64],
+    settings: RegistrationSettings,
+    stretch_diameters_m: NDArray[np.float64] | None = None,
+    older_diameters_m: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Scores (n_rotations, n_t, n_t) of every placement of the stretch (n, 2) on the older
-    trunks (m, 2), with the rotations (rad) and the translations (m, per axis) tried."""
+    trunks (m, 2), with the rotations (rad) and the translations (m, per axis) tried. With
+    both trunks' diameters (m; NaN: unknown) and ``settings.diameter_log_sigma``, each trunk's
+    kernel is weighted by how alike its diameter and the older trunk's are."""
     step = settings.step_m
     n_t = int(round(settings.search_m / step))
     translations = np.arange(-n_t, n_t + 1, dtype=np.float64) * step
@@ -145,13 +182,25 @@ def score_placements(
     origin = np.minimum(older_xy_m.min(axis=0), centre - reach) - step
     far = np.maximum(older_xy_m.max(axis=0), centre + reach) + step
     shape = (int(math.ceil((far[1] - origin[1]) / step)) + 1, int(math.ceil((far[0] - origin[0]) / step)) + 1)
-    image = _kernel_image(older_xy_m, origin, shape, step, settings.point_sigma_m)
+    sigma_d = settings.diameter_log_sigma
+    if sigma_d is None or stretch_diameters_m is None or older_diameters_m is None:
+        images = _kernel_image(older_xy_m, origin, shape, step, settings.point_sigma_m)[None]
+        weights = np.ones((len(stretch_xy_m), 1))
+    else:
+        classes, weights = _diameter_weights(np.log(stretch_diameters_m), np.log(older_diameters_m), sigma_d)
+        images = np.array(
+            [
+                _kernel_image(older_xy_m[classes == c], origin, shape, step, settings.point_sigma_m)
+                for c in range(weights.shape[1])
+            ]
+        )
     scores = np.zeros((len(rotations), 2 * n_t + 1, 2 * n_t + 1))
     for k, angle in enumerate(rotations):
         moved = (stretch_xy_m - centre) @ _rotation(float(angle)).T + centre
         cols, rows = np.round((moved - origin) / step).astype(int).T
-        for col, row in zip(cols, rows, strict=True):
-            scores[k] += image[row - n_t : row + n_t + 1, col - n_t : col + n_t + 1]
+        for col, row, w in zip(cols, rows, weights, strict=True):
+            window = images[:, row - n_t : row + n_t + 1, col - n_t : col + n_t + 1]
+            scores[k] += np.max(w[:, None, None] * window, axis=0)
     return scores, rotations, translations
 
 
@@ -194,11 +243,17 @@ def inlier_pairs(
 
 
 def register_stretch(
-    stretch_xy_m: NDArray[np.float64], older_xy_m: NDArray[np.float64], settings: RegistrationSettings
+    stretch_xy_m: NDArray[np.float64],
+    older_xy_m: NDArray[np.float64],
+    settings: RegistrationSettings,
+    stretch_diameters_m: NDArray[np.float64] | None = None,
+    older_diameters_m: NDArray[np.float64] | None = None,
 ) -> tuple[Placement, Placement | None, list[tuple[int, int]], bool]:
-    """Register a stretch (n, 2) onto older trunks (m, 2): (best, rival, inlier index pairs,
-    whether the loop closes)."""
-    scores, rotations, translations = score_placements(stretch_xy_m, older_xy_m, settings)
+    """Register a stretch (n, 2) onto older trunks (m, 2), with their diameters when given
+    (``score_placements``): (best, rival, inlier index pairs, whether the loop closes)."""
+    scores, rotations, translations = score_placements(
+        stretch_xy_m, older_xy_m, settings, stretch_diameters_m, older_diameters_m
+    )
     best, rival = best_and_rival(scores, rotations, translations, settings.rival_distance_m)
     pairs = inlier_pairs(place(stretch_xy_m, best), older_xy_m, settings.inlier_distance_m)
     unique = rival is None or best.score >= settings.min_score_ratio * rival.score
@@ -217,6 +272,7 @@ class TrunkSightings:
     observation_bearings_rad: NDArray[np.float64]
     trunk_ids: NDArray[np.int64]
     trunk_xy_m: NDArray[np.float64]
+    trunk_diameters_m: NDArray[np.float64] | None = None  # (m,), NaN where unknown
 
 
 def find_closures(
@@ -230,6 +286,8 @@ def find_closures(
     if not first:
         return []
     position = {int(t): p for t, p in zip(sightings.trunk_ids, sightings.trunk_xy_m, strict=True)}
+    diameters = sightings.trunk_diameters_m
+    diameter = {} if diameters is None else dict(zip(sightings.trunk_ids.tolist(), diameters.tolist(), strict=True))
     tried = []
     last = max(int(e[-1]) for e in pass_ends.values())
     for k0 in range(0, last + 1, max(settings.window_keyframes // 2, 1)):
@@ -245,7 +303,11 @@ def find_closures(
         if int(np.sum(keep)) < settings.min_trunks:
             continue
         older = [t for t, k in zip(older, keep, strict=True) if k]
-        best, rival, pairs, passed = register_stretch(s_xy, o_xy[keep], settings)
+        s_d = o_d = None
+        if diameter:
+            s_d = np.array([diameter[t] for t in stretch])
+            o_d = np.array([diameter[t] for t in older])
+        best, rival, pairs, passed = register_stretch(s_xy, o_xy[keep], settings, s_d, o_d)
         n_left = sum(left[stretch[a]] for a, _b in pairs)
         passed = passed and min(n_left, len(pairs) - n_left) >= settings.min_inliers_per_side
         tried.append(
@@ -287,7 +349,7 @@ def _agree(a: StretchRegistration, b: StretchRegistration, settings: Registratio
 
 
 def _ranged_trunks(sightings: TrunkSightings, settings: RegistrationSettings):
-    """Per trunk with ``min_ranged_sightings``: its first keyframe, the last keyframe of each
+    """Per trunk with ``min_ranged_sightings`` and ``min_sightings``: its first keyframe, the last keyframe of each
     of its passes, and whether it was seen on the left (the median bearing of its sightings)."""
     order = np.argsort(sightings.observation_trunk_ids, kind="stable")
     ids, starts = np.unique(sightings.observation_trunk_ids[order], return_index=True)
@@ -296,6 +358,8 @@ def _ranged_trunks(sightings: TrunkSightings, settings: RegistrationSettings):
     for t in (int(t) for t in sightings.trunk_ids):
         sel = rows.get(t, order[:0])
         if int(np.sum(sightings.observation_ranged[sel])) < settings.min_ranged_sightings:
+            continue
+        if len(sel) < settings.min_sightings:
             continue
         kfs = np.sort(sightings.observation_keyframes[sel])
         first[t] = int(kfs[0])

@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -81,11 +82,33 @@ def test_a_plain_lattice_of_trunks_is_refused_as_ambiguous():
     assert not accepted
 
 
-def _two_passes(rng, drift_deg=3.0, drift_m=(0.7, 0.4), ranged=True):
+def test_the_trunks_diameters_tell_a_plain_lattice_apart():
+    """The lattice above, each tree 6-14 cm thick, both maps' diameters 15 % off (log): the
+    diameters' pattern places the stretch, which the geometry alone could not."""
+    rng = np.random.default_rng(0)
+    trunks = _vineyard_rows(rng, patterned=False)
+    older = trunks + rng.normal(0.0, 0.03, trunks.shape)
+    sel, stretch = _drifted_stretch(trunks, rng)
+    diameters = rng.uniform(0.06, 0.14, len(trunks))
+    older_d = diameters * np.exp(rng.normal(0.0, 0.15, len(trunks)))
+    stretch_d = diameters[sel] * np.exp(rng.normal(0.0, 0.15, len(sel)))
+    settings = RegistrationSettings(diameter_log_sigma=0.25)
+    best, rival, pairs, accepted = register_stretch(stretch, older, settings, stretch_d, older_d)
+    assert accepted and rival is not None and best.score >= 1.25 * rival.score
+    assert best.translation_m == pytest.approx((-0.9, 0.6), abs=0.1)
+    assert len(pairs) >= 0.9 * len(sel) and all(sel[a] == b for a, b in pairs)
+    # unknown diameters (NaN) weigh as the geometry alone: ambiguous again
+    unknown = np.full(len(sel), np.nan)
+    assert not register_stretch(stretch, older, settings, unknown, older_d)[3]
+    assert not register_stretch(stretch, older, RegistrationSettings(), stretch_d, older_d)[3]  # the term off
+
+
+def _two_passes(rng, drift_deg=3.0, drift_m=(0.7, 0.4), ranged=True, patterned=True, diameters=False):
     """Sightings of two passes along the alley between rows -1.1 and 1.1: the first (keyframes
     0-99, ids 0..n-1) maps the trees where they are, the second (keyframes 200-299, ids
-    n..2n-1) maps them drifted. Each trunk is seen 3 times as the robot passes its x."""
-    trunks = _vineyard_rows(rng, rows_y=(-1.1, 1.1))
+    n..2n-1) maps them drifted. Each trunk is seen 3 times as the robot passes its x. With
+    ``diameters`` the trees are 6-14 cm thick, each pass's map 15 % off (log)."""
+    trunks = _vineyard_rows(rng, rows_y=(-1.1, 1.1), patterned=patterned)
     n = len(trunks)
     first = trunks + rng.normal(0.0, 0.03, trunks.shape)
     second = _rotate(trunks + rng.normal(0.0, 0.03, trunks.shape), math.radians(drift_deg), trunks.mean(axis=0))
@@ -107,6 +130,10 @@ def _two_passes(rng, drift_deg=3.0, drift_m=(0.7, 0.4), ranged=True):
         np.arange(2 * n, dtype=np.int64),
         np.vstack([first, second]),
     )
+    if diameters:
+        true_d = rng.uniform(0.06, 0.14, n)
+        mapped = np.concatenate([true_d, true_d]) * np.exp(rng.normal(0.0, 0.15, 2 * n))
+        sightings = replace(sightings, trunk_diameters_m=mapped)
     return sightings, n
 
 
@@ -128,6 +155,21 @@ def test_bearing_only_maps_and_drift_beyond_the_search_close_no_loop():
     assert find_closures(sightings, RegistrationSettings()) == []
     far, _n = _two_passes(np.random.default_rng(1), drift_m=(0.7, 4.4))  # one terrace further
     assert closure_pairs(find_closures(far, RegistrationSettings())) == []
+
+
+def test_bearing_only_sightings_take_part_when_asked_and_diameters_close_a_plain_lattice():
+    """``min_ranged_sightings=0``: every trunk with ``min_sightings`` takes part. On a plain
+    lattice driven twice the geometry alone closes no loop; the trunks' diameters close it,
+    every merged pair the same tree (measured, seeds 0-5: 52 / 52 / 22 / 40 / 40 / 52 of the
+    52 trees merged, none wrongly; without the diameters none)."""
+    bearing_only = RegistrationSettings(min_ranged_sightings=0, diameter_log_sigma=0.25)
+    plain, n = _two_passes(np.random.default_rng(1), ranged=False, patterned=False)
+    assert closure_pairs(find_closures(plain, bearing_only)) == []
+    thick_thin, n = _two_passes(np.random.default_rng(1), ranged=False, patterned=False, diameters=True)
+    pairs = closure_pairs(find_closures(thick_thin, bearing_only))
+    assert len(pairs) >= 0.8 * n and all(a == b + n for a, b in pairs), (len(pairs), n)
+    # each trunk is seen 3 times: with min_sightings 4 none takes part
+    assert find_closures(thick_thin, replace(bearing_only, min_sightings=4)) == []
 
 
 def test_overlapping_stretches_confirm_each_other_only_on_the_same_pairs():
@@ -159,6 +201,10 @@ def test_registration_settings_are_checked():
         RegistrationSettings(step_m=0.0)
     with pytest.raises(RecordError):
         RegistrationSettings(min_score_ratio=0.9)
+    with pytest.raises(RecordError, match="diameter_log_sigma must be > 0"):
+        RegistrationSettings(diameter_log_sigma=0.0)
+    with pytest.raises(RecordError, match="min_sightings must be >= 1"):
+        RegistrationSettings(min_sightings=0)
 
 
 # ---- end to end: a robot drives an alley twice, the loop closed after the run ---------------------
