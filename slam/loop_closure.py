@@ -26,10 +26,13 @@ those trunks are then the older ones (their ids are merged). What no test here c
 is a whole alley one terrace away when the drift brings it within the search: the rows are laid
 out alike (``search_m`` bounds the drift believed possible).
 
-Only trunks mapped from range + bearing sightings take part (``min_ranged_sightings``): a
-bearing-only map of a stretch is too loose to show the pattern (measured: its best placements
-score a third of a ranged stretch's and are never the right ones; keeping only the trunks whose
-rays span 15 deg, none passed).
+By default only trunks mapped from range + bearing sightings take part (``min_ranged_sightings``):
+our association's bearing-only maps are too mixed to show the pattern (measured: their best
+placements are mostly wrong and none passes). A bearing-only map whose passes are mapped right
+does register (``min_ranged_sightings=0``, ``min_sightings``), and the trunks' diameters, where
+the map has them, make the placement much clearer (``diameter_log_sigma``: each trunk's kernel
+weighted by how alike its diameter and the older trunk's are; the thick and thin vines are a
+pattern the lattice does not repeat; docs/benchmarks.md, session 13).
 
 Plain numpy and scipy: trunk positions and ids in, pairs of ids out; ``slam.localize`` re-solves
 the run with the merged ids.
