@@ -203,7 +203,7 @@ def score_placements(
         cols, rows = np.round((moved - origin) / step).astype(int).T
         for col, row, w in zip(cols, rows, weights, strict=True):
             window = images[:, row - n_t : row + n_t + 1, col - n_t : col + n_t + 1]
-            scores[k] += np.max(w[:, None, None] * window, axis=0)
+            scores[k] += window[0] if len(w) == 1 else np.max(w[:, None, None] * window, axis=0)
     return scores, rotations, translations
 
 
@@ -352,8 +352,9 @@ def _agree(a: StretchRegistration, b: StretchRegistration, settings: Registratio
 
 
 def _ranged_trunks(sightings: TrunkSightings, settings: RegistrationSettings):
-    """Per trunk with ``min_ranged_sightings`` and ``min_sightings``: its first keyframe, the last keyframe of each
-    of its passes, and whether it was seen on the left (the median bearing of its sightings)."""
+    """Per trunk with ``min_ranged_sightings`` and ``min_sightings``: its first keyframe, the
+    last keyframe of each of its passes, and whether it was seen on the left (the median bearing
+    of its sightings)."""
     order = np.argsort(sightings.observation_trunk_ids, kind="stable")
     ids, starts = np.unique(sightings.observation_trunk_ids[order], return_index=True)
     rows = dict(zip(ids.tolist(), np.split(order, starts[1:]), strict=True))  # observations per trunk

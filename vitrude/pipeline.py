@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from vitrude.config import to_mapping, with_assignments
 from vitrude.cvarrays import u8
-from vitrude.errors import ImageDecodeError, VitrudeError
+from vitrude.errors import BagError, ImageDecodeError, VitrudeError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 # spread of the base row (where the trunk's edges end) against the truth on the simulated
@@ -283,7 +283,8 @@ def localize_settings(
     wrong); with ``loop_closures`` the loops are closed after the run instead, by registering
     stretches of the map onto the older map (``slam.loop_closure``: trunks with ranges only).
     With ``camera`` (a :class:`vitrude.camera.Camera`) the map's diameters are read off the
-    sightings at least ``MIN_DIAMETER_WIDTH_PX`` wide, seen from its mount. The defaults are the best of those measured on the simulated vineyards (docs/benchmarks.md)."""
+    sightings at least ``MIN_DIAMETER_WIDTH_PX`` wide, seen from its mount. The defaults are
+    the best of those measured on the simulated vineyards (docs/benchmarks.md)."""
     from slam.association import AssociationSettings
     from slam.landmarks import DiameterSettings
     from slam.localize import LocalizeSettings
@@ -367,7 +368,7 @@ def localize_to_folder(
             ODOMETRY_SCALE_PRIOR_SIGMA if estimate_scale else 0.0,
             robust_kernel,
             loop_closures,
-            camera_of_bag(bag, None),
+            _diameters_camera(bag),
         ),
         settings_set,
     )
@@ -420,6 +421,16 @@ def localize_to_folder(
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return summary
+
+
+def _diameters_camera(bag: Path):
+    """The bag's camera, for the map's diameters (``localize_settings``), or None: localizing
+    from a detections.csv needs no camera, so a bag whose camera cannot be read (several image
+    topics, a damaged CameraInfo) localizes all the same, its diameters from every width."""
+    try:
+        return camera_of_bag(bag, None)
+    except BagError:
+        return None
 
 
 def _truth_scores(truth_dir: Path, result, dead) -> dict:

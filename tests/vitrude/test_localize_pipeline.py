@@ -108,3 +108,20 @@ def test_the_unassociated_line_says_where_each_bearing_went_most_common_reason_f
     assert "outside the odometry" not in line
     diagnostics["observations_outside_odometry"] = 7
     assert "between keyframes, 7 outside the odometry's time span, 40 in tracks" in unassociated_line(diagnostics)
+
+
+def test_a_bag_whose_camera_cannot_be_read_localizes_with_the_diameters_from_every_width(tmp_path):
+    """Localizing from a detections.csv needs no camera: a bag with two image topics (which
+    camera?) gives no camera for the diameters instead of an error."""
+    from vitrude.bags import BagWriter
+    from vitrude.pipeline import _diameters_camera, camera_of_bag, localize_settings
+
+    path = tmp_path / "two.mcap"
+    jpeg = b"\xff\xd8\xff\xd9"  # never decoded here
+    with BagWriter(path, "mcap") as writer:
+        writer.write_compressed_image(5, jpeg, "cam", topic="/left/image/compressed")
+        writer.write_compressed_image(6, jpeg, "cam", topic="/right/image/compressed")
+    with pytest.raises(VitrudeError, match="several image topics fit"):
+        camera_of_bag(path, None)
+    assert _diameters_camera(path) is None
+    assert localize_settings(camera=_diameters_camera(path)).diameters.min_width_rad == 0.0
