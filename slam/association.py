@@ -494,13 +494,10 @@ class AssociatingSlam:
         do not match."""
         last_pose_id, last = obj.sightings[-1]
         origin = self._pose(last_pose_id)
-        change = float(wrap_angle_rad(origin[2] + last.bearing_rad - pose[2] - m.bearing_rad))
-        sigma = math.sqrt(self._local_cov(m)[0, 0] + self._local_cov(last)[0, 0])
         depth = self._ray_depth(origin, last, pose)
-        if depth is not None:
-            change, spread = depth
-            change = float(wrap_angle_rad(change - m.bearing_rad))
-            sigma = math.hypot(sigma, spread)
+        predicted, spread = (origin[2] + last.bearing_rad - pose[2], 0.0) if depth is None else depth
+        change = float(wrap_angle_rad(predicted - m.bearing_rad))
+        sigma = math.hypot(math.sqrt(self._local_cov(m)[0, 0] + self._local_cov(last)[0, 0]), spread)
         if abs(change) > 3.0 * sigma:
             poses = np.array([origin, pose])
             bearings = np.array([last.bearing_rad, m.bearing_rad])

@@ -48,14 +48,21 @@ def _is_bag(source: Path) -> bool:
 def camera_of_bag(source: Path | str, image_topic: str | None):
     """The camera (intrinsics from CameraInfo, mount from /tf_static) of a bag, or None."""
     from vitrude.bags import BagReader, TopicChoice
-    from vitrude.camera import Camera
 
     source = Path(source)
     if not _is_bag(source):
         return None
     with BagReader(source, TopicChoice(image=image_topic)) as reader:
-        intrinsics = reader.camera_intrinsics()
-        mount = reader.camera_mount()
+        return _camera_of_reader(reader)
+
+
+def _camera_of_reader(reader):
+    """The camera of an open :class:`vitrude.bags.BagReader`, or None without CameraInfo or
+    a camera mount."""
+    from vitrude.camera import Camera
+
+    intrinsics = reader.camera_intrinsics()
+    mount = reader.camera_mount()
     if intrinsics is None or mount is None:
         return None
     return Camera(intrinsics, mount)
@@ -361,22 +368,23 @@ def localize_to_folder(
         raise VitrudeError(f"{bag}: no such bag")
     if estimate_scale is None:
         estimate_scale = ranges_within_m is not None
-    settings = with_assignments(
+    observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m)
+    with BagReader(bag) as reader:
+        odometry = list(reader.odometry())
+        camera = _diameters_camera(reader)
+    if len(odometry) < 2:
+        raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
+    settings = with_assignments(  # a wrong --set: `vitrude localize` has said so before reading
         localize_settings(
             odometry_covariance_scale,
             max_range_m,
             ODOMETRY_SCALE_PRIOR_SIGMA if estimate_scale else 0.0,
             robust_kernel,
             loop_closures,
-            _diameters_camera(bag),
+            camera,
         ),
         settings_set,
     )
-    observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m)
-    with BagReader(bag) as reader:
-        odometry = list(reader.odometry())
-    if len(odometry) < 2:
-        raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
     result = localize(odometry, observations, settings)
     dead = dead_reckoning(odometry)
     trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv
@@ -423,12 +431,13 @@ def localize_to_folder(
     return summary
 
 
-def _diameters_camera(bag: Path):
-    """The bag's camera, for the map's diameters (``localize_settings``), or None: localizing
-    from a detections.csv needs no camera, so a bag whose camera cannot be read (several image
-    topics, a damaged CameraInfo) localizes all the same, its diameters from every width."""
+def _diameters_camera(reader):
+    """The camera of an open bag, for the map's diameters (``localize_settings``), or None:
+    localizing from a detections.csv needs no camera, so a bag whose camera cannot be read
+    (several image topics, a damaged CameraInfo) localizes all the same, its diameters from
+    every width."""
     try:
-        return camera_of_bag(bag, None)
+        return _camera_of_reader(reader)
     except BagError:
         return None
 

@@ -113,7 +113,7 @@ def test_the_unassociated_line_says_where_each_bearing_went_most_common_reason_f
 def test_a_bag_whose_camera_cannot_be_read_localizes_with_the_diameters_from_every_width(tmp_path):
     """Localizing from a detections.csv needs no camera: a bag with two image topics (which
     camera?) gives no camera for the diameters instead of an error."""
-    from vitrude.bags import BagWriter
+    from vitrude.bags import BagReader, BagWriter
     from vitrude.pipeline import _diameters_camera, camera_of_bag, localize_settings
 
     path = tmp_path / "two.mcap"
@@ -123,5 +123,7 @@ def test_a_bag_whose_camera_cannot_be_read_localizes_with_the_diameters_from_eve
         writer.write_compressed_image(6, jpeg, "cam", topic="/right/image/compressed")
     with pytest.raises(VitrudeError, match="several image topics fit"):
         camera_of_bag(path, None)
-    assert _diameters_camera(path) is None
-    assert localize_settings(camera=_diameters_camera(path)).diameters.min_width_rad == 0.0
+    with BagReader(path) as reader:
+        camera = _diameters_camera(reader)
+    assert camera is None
+    assert localize_settings(camera=camera).diameters.min_width_rad == 0.0
