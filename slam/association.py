@@ -159,12 +159,13 @@ class AssociationDiagnostics:
     dormant_revived: int = 0  # short tracks joined by a later pass's sightings of their trunk
 
 
-# why a track never became a trunk (AssociationDiagnostics.dropped_detections_by_reason's keys)
+# why a track never became a trunk (AssociationDiagnostics.dropped_detections_by_reason's keys),
+# naming the setting (LocalizeSettings' path: `vitrude localize --set association.<name>=...`)
 DROP_REASONS = {
-    "short": "fewer sightings than min_sightings",
-    "parallax": "rays meet at less than min_parallax_deg",
+    "short": "fewer sightings than association.min_sightings",
+    "parallax": "rays meet at less than association.min_parallax_deg",
     "behind": "rays meet behind a camera",
-    "beyond_range": "rays meet beyond max_range_m",
+    "beyond_range": "rays meet beyond association.max_range_m",
     "rays_disagree": "rays miss one point (several trunks or false detections in one track)",
     "ambiguous": "several mapped trunks fit",
     "late": "rays meet only at a later estimate than its last try",

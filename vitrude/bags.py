@@ -450,6 +450,8 @@ class BagReader:
     # ---- streams -----------------------------------------------------------------------------
     def _messages(self, topics: list[str]) -> Iterator[tuple[str, str, int, Any]]:
         conns = [c for c in self._reader.connections if c.topic in topics]
+        if not conns:  # rosbags reads every connection when given none
+            return
         try:
             for conn, bag_ns, raw in self._reader.messages(connections=conns):
                 try:

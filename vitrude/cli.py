@@ -446,6 +446,11 @@ def localize(
         ),
     ] = False,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
+    image_topic: Annotated[
+        str | None,
+        typer.Option(help="Image topic of the bag: its frames (--model) and camera (default: found by type)."),
+    ] = None,
+    odom_topic: Annotated[str | None, typer.Option(help="Odometry topic of the bag (default: found by type).")] = None,
     settings_set: Annotated[
         list[str] | None,
         typer.Option(
@@ -459,6 +464,7 @@ def localize(
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
     associations.csv, summary.json, map.png."""
     from slam.smoother import COVARIANCES_BATCH, COVARIANCES_ISAM2_SOME_MISSING, SlamSettings
+    from vitrude.bags import BagReader, TopicChoice
     from vitrude.config import with_assignments
     from vitrude.pipeline import (
         DEFAULT_ODOMETRY_COVARIANCE_SCALE,
@@ -472,9 +478,12 @@ def localize(
     if (model is None) == (detections is None):
         raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
     with_assignments(localize_settings(), settings_set or [])  # a wrong --set fails before detecting
+    topics = TopicChoice(image=image_topic, odometry=odom_topic)
     if detections is None:
         assert model is not None  # exactly one of the two was given
-        detect_to_folder(bag, model, out, annotate_every=0, progress=_progress)
+        with BagReader(bag, topics) as reader:
+            reader.odometry_topic()  # a bag without one (or with several) fails before detecting
+        detect_to_folder(bag, model, out, image_topic, annotate_every=0, progress=_progress)
         detections = out / "detections.csv"
     summary = localize_to_folder(
         bag,
@@ -488,6 +497,7 @@ def localize(
         robust_kernel.value,
         loop_closures,
         settings_set or [],
+        topics,
     )
     if summary["odometry_scale_rejected"] is not None:
         _echo(
@@ -526,6 +536,11 @@ def localize(
         f"{summary['bearings_associated']}/{summary['bearings']} bearings associated)"
     )
     _echo(unassociated_line(summary["diagnostics"]))
+    if summary["diameters_camera_unread"]:
+        _echo(
+            f"trunk diameters from every width, seen from base_link: the bag's camera could not be read "
+            f"({summary['diameters_camera_unread']})"
+        )
     if "truth" in summary:
         t = summary["truth"]
         _echo(

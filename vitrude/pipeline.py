@@ -13,7 +13,7 @@ import csv
 import os
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -22,6 +22,10 @@ from numpy.typing import NDArray
 from vitrude.config import to_mapping, with_assignments
 from vitrude.cvarrays import u8
 from vitrude.errors import BagError, ImageDecodeError, VitrudeError
+
+if TYPE_CHECKING:
+    from vitrude.bags import TopicChoice
+    from vitrude.camera import Camera
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 # spread of the base row (where the trunk's edges end) against the truth on the simulated
@@ -346,6 +350,7 @@ def localize_to_folder(
     robust_kernel: str = "huber",
     loop_closures: bool = False,
     settings_set: Sequence[str] = (),
+    topics: TopicChoice | None = None,
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
     writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
@@ -354,7 +359,8 @@ def localize_to_folder(
     ``estimate_scale`` (None: when ranges are used) lets the final polish estimate one odometry
     scale factor (prior 1 +- ``ODOMETRY_SCALE_PRIOR_SIGMA``); without ranges nothing metric
     constrains it. ``settings_set``: ``KEY=VALUE`` changes of the back end's settings
-    (``vitrude.config.with_assignments`` on ``localize_settings``'s)."""
+    (``vitrude.config.with_assignments`` on ``localize_settings``'s). ``topics``: the bag's
+    odometry and image topics by name (None: found by type)."""
     import json
     import shutil
 
@@ -369,9 +375,10 @@ def localize_to_folder(
     if estimate_scale is None:
         estimate_scale = ranges_within_m is not None
     observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m)
-    with BagReader(bag) as reader:
+    with BagReader(bag, topics) as reader:
+        odometry_topic = reader.odometry_topic()
         odometry = list(reader.odometry())
-        camera = _diameters_camera(reader)
+        camera, camera_unread = _diameters_camera(reader)
     if len(odometry) < 2:
         raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
     settings = with_assignments(  # a wrong --set: `vitrude localize` has said so before reading
@@ -392,6 +399,7 @@ def localize_to_folder(
     summary: dict[str, Any] = {
         "bag": str(bag),
         "detections": str(detections),
+        "odometry_topic": odometry_topic,
         "bearings": len(observations),
         "with_range": int(sum(o.range_m is not None for o in observations)),
         "with_width": int(sum(o.width_rad is not None for o in observations)),
@@ -407,6 +415,8 @@ def localize_to_folder(
         "keyframes": len(result.keyframes.stamps_ns),
         "trunks": len(result.trunk_map),
         "trunks_with_diameter": int(np.sum(np.isfinite(result.trunk_map.diameters_m))),
+        # why the diameters took every width, from base_link (None: the bag's camera was read)
+        "diameters_camera_unread": camera_unread,
         "bearings_associated": int(np.sum(result.trunk_ids >= 0)),
         "diagnostics": result.diagnostics,
     }
@@ -431,15 +441,18 @@ def localize_to_folder(
     return summary
 
 
-def _diameters_camera(reader):
-    """The camera of an open bag, for the map's diameters (``localize_settings``), or None:
-    localizing from a detections.csv needs no camera, so a bag whose camera cannot be read
-    (several image topics, a damaged CameraInfo) localizes all the same, its diameters from
-    every width."""
+def _diameters_camera(reader) -> tuple[Camera | None, str | None]:
+    """The camera of an open bag, for the map's diameters (``localize_settings``), and None; or
+    None and why there is none: localizing from a detections.csv needs no camera, so a bag
+    whose camera cannot be read (several image topics, a damaged CameraInfo, none recorded)
+    localizes all the same, its diameters from every width (and the summary says why)."""
     try:
-        return _camera_of_reader(reader)
-    except BagError:
-        return None
+        camera = _camera_of_reader(reader)
+    except BagError as err:
+        return None, str(err).splitlines()[0]
+    if camera is None:
+        return None, f"{reader.path}: no CameraInfo, or no camera mount in /tf_static"
+    return camera, None
 
 
 def _truth_scores(truth_dir: Path, result, dead) -> dict:

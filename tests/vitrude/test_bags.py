@@ -293,6 +293,19 @@ def test_intrinsics_and_mount_from_bag_written_by_hand(tmp_path):
     assert (got.yaw_deg, got.pitch_deg) == pytest.approx((30.0, 6.0))
 
 
+def test_a_camera_without_tf_static_has_no_mount(tmp_path):
+    """Images and odometry, no /tf_static: no mount (rosbags reads every topic when asked for
+    none: the odometry was read as transforms, a traceback in `vitrude detect` and `localize`)."""
+    path = tmp_path / "no_tf.mcap"
+    with BagWriter(path, "mcap") as writer:
+        writer.write_odometry(TOPIC_ODOM, 1, np.zeros(3), np.eye(3), (0.0, 0.0), "odom")
+        writer.write_compressed_image(2, _jpeg(_images(1)[0]), "camera_optical")
+    with BagReader(path) as reader:
+        assert reader.static_transforms() == {}
+        assert reader.camera_mount() is None
+        assert len(list(reader.odometry())) == 1
+
+
 def _bag_images(path):
     with BagReader(path) as reader:
         return [f.image for f in reader.frames()]

@@ -182,6 +182,7 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     trunk_rows = (loc / "trunks.csv").read_text().splitlines()[1:]
     assert summary["trunks_with_diameter"] == sum(not r.endswith(",") for r in trunk_rows)
     assert f"({summary['trunks_with_diameter']} with a diameter)" in result.stdout
+    assert summary["diameters_camera_unread"] is None and "could not be read" not in result.stdout
     # ... read off the sightings at least 8 px wide, seen from the bag's camera mount
     camera = camera_of_bag(str(outputs.bag), None)  # a str names a bag too
     diameters = summary["settings"]["diameters"]
@@ -237,6 +238,59 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     )
     assert both.returncode != 0 and "either --model" in both.stderr and "Traceback" not in both.stderr
     assert not (tmp_path / "no").exists()
+
+
+def test_localize_takes_the_bags_topics_by_name_and_says_where_the_diameters_come_from(tmp_path):
+    """A bag as robots record them: two odometry topics (wheels, and a filter's), two cameras.
+    `vitrude localize --detections` asks which odometry (one line, nothing written), takes it
+    by name, and, needing no camera, localizes with the diameters from every width seen from
+    base_link, saying why in one line."""
+    import math
+
+    import numpy as np
+
+    from vitrude.bags import BagWriter
+    from vitrude.pipeline import LOCALIZE_FILES
+
+    bag = tmp_path / "robot.mcap"
+    trunks = [(3.0, 1.0), (4.0, -1.0), (5.0, 1.0), (6.0, -1.0)]
+    rows = []
+    with BagWriter(bag, "mcap") as writer:
+        for k in range(40):  # 4 s along x at 0.5 m/s; the filter's odometry is 10 % short
+            stamp, x = k * 100_000_000, 0.05 * k
+            writer.write_odometry("/odom", stamp, np.array([x, 0.0, 0.0]), np.eye(3) * 1e-4, (0.5, 0.0), "odom")
+            writer.write_odometry(
+                "/odometry/filtered", stamp, np.array([0.9 * x, 0.0, 0.0]), np.eye(3) * 1e-4, (0.45, 0.0), "odom"
+            )
+            rows += [
+                f"/cam,{stamp},0.0,,1.0,{math.atan2(ty, tx - x):.6f},0.008,,,0.03,,,\n" for tx, ty in trunks if tx > x
+            ]
+        writer.write_compressed_image(5, b"\xff\xd8\xff\xd9", "cam", topic="/left/image/compressed")
+        writer.write_compressed_image(6, b"\xff\xd8\xff\xd9", "cam", topic="/right/image/compressed")
+    csv = tmp_path / "detections.csv"
+    header = "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,width_rad,v_px,width_px,"
+    csv.write_text(header + "u_base_px\n" + "".join(rows))
+    command = ("--quiet", "localize", str(bag), "--detections", str(csv), "--out")
+    which = run(*command, str(tmp_path / "no"))
+    assert which.returncode != 0 and "Traceback" not in which.stderr and not (tmp_path / "no").exists()
+    assert "several odometry topics fit: /odom" in which.stderr and "choose one with --odom-topic" in which.stderr
+    result = run(*command, str(tmp_path / "loc"), "--odom-topic", "/odom")
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in (tmp_path / "loc").iterdir()) == sorted(LOCALIZE_FILES)
+    summary = json.loads((tmp_path / "loc" / "summary.json").read_text())
+    assert summary["odometry_topic"] == "/odom"
+    last = (tmp_path / "loc" / "trajectory.tum").read_text().splitlines()[-1].split()
+    assert float(last[1]) == pytest.approx(0.05 * 39, abs=0.05)  # the wheels' 1.95 m, not the filter's
+    assert "several image topics fit" in summary["diameters_camera_unread"]
+    assert summary["settings"]["diameters"] == {"min_width_rad": 0.0, "viewpoint_xy_m": [0.0, 0.0]}
+    said = [line for line in result.stdout.splitlines() if "trunk diameters from every width" in line]
+    assert len(said) == 1 and "several image topics fit" in said[0], result.stdout
+    # the camera named: it has no CameraInfo (nor a mount), said so
+    named = run(*command, str(tmp_path / "loc2"), "--odom-topic", "/odom", "--image-topic", "/left/image/compressed")
+    assert named.returncode == 0, named.stderr
+    assert "no CameraInfo, or no camera mount in /tf_static" in named.stdout
+    wrong = run(*command, str(tmp_path / "no"), "--odom-topic", "/tf")
+    assert wrong.returncode != 0 and "no topic '/tf' (odometry)" in wrong.stderr and not (tmp_path / "no").exists()
 
 
 def test_model_and_dataset_errors_are_one_line(tmp_path):

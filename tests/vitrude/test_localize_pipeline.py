@@ -108,6 +108,23 @@ def test_the_unassociated_line_says_where_each_bearing_went_most_common_reason_f
     assert "outside the odometry" not in line
     diagnostics["observations_outside_odometry"] = 7
     assert "between keyframes, 7 outside the odometry's time span, 40 in tracks" in unassociated_line(diagnostics)
+    assert "9 fewer sightings than association.min_sightings" in line
+
+
+def test_the_settings_the_drop_reasons_name_are_the_ones_set_changes():
+    """A reason names its setting as `vitrude localize --set` takes it: each such path exists."""
+    import re
+
+    from slam.association import DROP_REASONS
+    from vitrude.config import with_assignments
+    from vitrude.pipeline import localize_settings
+
+    named = [m for text in DROP_REASONS.values() for m in re.findall(r"\b(association\.\w+)", text)]
+    assert len(named) == 3
+    settings = localize_settings()
+    for path in named:
+        value = getattr(settings.association, path.split(".")[1])
+        assert with_assignments(settings, [f"{path}={value}"]) == settings
 
 
 def test_a_bag_whose_camera_cannot_be_read_localizes_with_the_diameters_from_every_width(tmp_path):
@@ -124,6 +141,7 @@ def test_a_bag_whose_camera_cannot_be_read_localizes_with_the_diameters_from_eve
     with pytest.raises(VitrudeError, match="several image topics fit"):
         camera_of_bag(path, None)
     with BagReader(path) as reader:
-        camera = _diameters_camera(reader)
-    assert camera is None
+        camera, unread = _diameters_camera(reader)
+    assert camera is None and unread is not None and "several image topics fit" in unread
+    assert "\n" not in unread  # one line, for `vitrude localize` to print
     assert localize_settings(camera=camera).diameters.min_width_rad == 0.0
