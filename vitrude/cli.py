@@ -538,8 +538,8 @@ def localize(
     _echo(unassociated_line(summary["diagnostics"]))
     if summary["diameters_camera_unread"]:
         _echo(
-            f"trunk diameters from every width, seen from base_link: the bag's camera could not be read "
-            f"({summary['diameters_camera_unread']})"
+            f"trunk diameters from every width, seen from base_link (no camera from the bag: "
+            f"{summary['diameters_camera_unread']})"
         )
     if "truth" in summary:
         t = summary["truth"]

@@ -182,7 +182,7 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     trunk_rows = (loc / "trunks.csv").read_text().splitlines()[1:]
     assert summary["trunks_with_diameter"] == sum(not r.endswith(",") for r in trunk_rows)
     assert f"({summary['trunks_with_diameter']} with a diameter)" in result.stdout
-    assert summary["diameters_camera_unread"] is None and "could not be read" not in result.stdout
+    assert summary["diameters_camera_unread"] is None and "trunk diameters from every width" not in result.stdout
     # ... read off the sightings at least 8 px wide, seen from the bag's camera mount
     camera = camera_of_bag(str(outputs.bag), None)  # a str names a bag too
     diameters = summary["settings"]["diameters"]
