@@ -10,13 +10,18 @@ same back end given the true ids, map recall / precision / RMSE (the trunks seen
 keyframes), association purity. With --decompose, two more solves
 say where the gap to the true ids is: our ids with every sighting not of its trunk's majority
 tree (and every false one) taken out (what the mistakes cost), and the true ids with each pass
-over a trunk its own trunk (what linking passes, closing loops, is worth).
+over a trunk its own trunk (what linking passes, closing loops, is worth). With a prior map
+(--survey-sigma-m: the true trunks, each moved by that much noise, as a survey would have them;
+or --prior-map: a trunks.csv, e.g. an earlier run's, in the frame of the truth's start pose)
+the run is localized against it (the known ids too, given the survey) and the unaligned ATE
+is the one that counts: the map fixes the frame and the scale.
 
     vitrude simulate --scene default --out RUN      # once
     python benchmarks/sim_bearing_slam.py --run RUN --out DIR
     python benchmarks/sim_bearing_slam.py --run RUN --out DIR --ranges-within-m 5 --ranged-only \
         --scale-prior 0.05 --loop-closures               # near trunks ranged, loops closed after the run
     python benchmarks/sim_bearing_slam.py --run RUN --out DIR --set association.gate_probability=0.99
+    python benchmarks/sim_bearing_slam.py --run RUN --out DIR --survey-sigma-m 0.05   # against a survey
 
 (``--set``: any back-end setting, a dotted path into slam.localize.LocalizeSettings, applied to
 the vineyard defaults; repeatable; what experiments change without editing the code.)
@@ -41,6 +46,7 @@ def main() -> None:
     from slam.localize import localize, observation_keyframes
     from slam.loop_closure import RegistrationSettings
     from slam.metrics import (
+        IDENTITY,
         association_scores,
         ate,
         majority_only_ids,
@@ -101,6 +107,14 @@ def main() -> None:
         "--loop-closures", action="store_true", help="close loops after the run (slam.loop_closure; ranged trunks)"
     )
     parser.add_argument(
+        "--survey-sigma-m",
+        type=float,
+        default=None,
+        help="localize against the true trunks as a survey with this sigma (m) would place them",
+    )
+    parser.add_argument("--survey-without-diameters", action="store_true", help="the survey has no diameters")
+    parser.add_argument("--prior-map", type=Path, default=None, help="localize against this trunks.csv")
+    parser.add_argument(
         "--decompose",
         action="store_true",
         help="also solve with our ids minus their mistakes, and with the true ids one trunk per pass",
@@ -140,8 +154,14 @@ def main() -> None:
         frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs, trunk_diameters
     )
 
-    result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(true_at_frames[0]))
-    oracle = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=obs_truth)
+    prior = prior_map(args, trunk_ids, trunk_xy, trunk_diameters)
+    start = tuple(true_at_frames[0])
+    result = localize(odometry, observations, settings, start, prior_map=prior)
+    # the true ids are the survey's ids (an earlier run's map has its own)
+    oracle_prior = prior if args.survey_sigma_m is not None else None
+    oracle = localize(odometry, observations, settings, start, known_ids=obs_truth, prior_map=oracle_prior)
+    est_unaligned = ate(result.trajectory, truth, align=False)
+    oracle_unaligned = ate(oracle.trajectory, truth, align=False)
     est_ate = ate(result.trajectory, truth, align=True)
     est_sim = ate(result.trajectory, truth, align=True, with_scale=True)
     oracle_ate = ate(oracle.trajectory, truth, align=True)
@@ -192,6 +212,10 @@ def main() -> None:
         "settings": to_mapping(settings),
         "odometry_scale_estimated": result.diagnostics["odometry_scale"],
         "known_ids_odometry_scale_estimated": oracle.diagnostics["odometry_scale"],
+        "survey_sigma_m": args.survey_sigma_m,
+        "prior_map": None if args.prior_map is None else str(args.prior_map),
+        "ate_unaligned_rmse_m": est_unaligned.rmse_m,
+        "known_ids_ate_unaligned_rmse_m": oracle_unaligned.rmse_m,
         "ate_rmse_m": est_ate.rmse_m,
         "ate_max_m": est_ate.max_m,
         "ate_sim2_rmse_m": est_sim.rmse_m,
@@ -235,7 +259,7 @@ def main() -> None:
                 per_pass_ids(obs_truth, keyframe, pass_gap),
             ),
         ):
-            ref = localize(odometry, observations, settings, tuple(true_at_frames[0]), known_ids=ids)
+            ref = localize(odometry, observations, settings, start, known_ids=ids, prior_map=oracle_prior)
             ref_ate = ate(ref.trajectory, truth, align=True)
             ref_sim = ate(ref.trajectory, truth, align=True, with_scale=True)
             summary[f"{key}_ate_rmse_m"] = ref_ate.rmse_m
@@ -256,15 +280,22 @@ def main() -> None:
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     write_tum(args.out / "trajectory.tum", result.trajectory)
     (args.out / "trunks.csv").write_text(format_trunk_map_csv(result.trunk_map))
+    kind = "range + bearing" if args.ranges_within_m else "bearing-only"
+    title = f"{kind} SLAM on the simulator's truth (Sim(2)-aligned)"
+    shown = est_sim.alignment
+    if prior is not None:  # in the map's frame, the truth's: not aligned
+        title = f"{kind}, against a prior map, on the simulator's truth: ATE {est_unaligned.rmse_m:.2f} m unaligned"
+        shown = IDENTITY
     plot_localization(
         args.out / "map.png",
-        est_sim.alignment.apply_xy(result.trajectory.poses_xyyaw[:, :2]),
-        est_sim.alignment.apply_xy(result.trunk_map.positions_xy_m),
+        shown.apply_xy(result.trajectory.poses_xyyaw[:, :2]),
+        shown.apply_xy(result.trunk_map.positions_xy_m),
         dead_sim.alignment.apply_xy(dead.poses_xyyaw[:, :2]),
-        f"{'range + bearing' if args.ranges_within_m else 'bearing-only'} SLAM on the simulator's truth (Sim(2)-aligned)",
+        title,
         truth.poses_xyyaw[:, :2],
         trunk_xy,
         required_xy,
+        estimate_aligned=prior is None,
     )
     curves = {name: (start_m, np.degrees(err[:, 2])) for name, (start_m, err) in segments.items()}
     plot_heading_errors(
@@ -278,6 +309,12 @@ def main() -> None:
         f"{len(required)} trunks seen from >= 5 keyframes, odometry covariance x{args.odometry_scale:g}"
     )
     print()
+    if prior is not None:
+        print(
+            f"prior map: {len(prior)} trunks ({args.prior_map or f'the truth, {args.survey_sigma_m:g} m noise'}); "
+            f"ATE without alignment: own association {est_unaligned.rmse_m:.3f} m, "
+            f"known ids {oracle_unaligned.rmse_m:.3f} m, dead reckoning {ate(dead, truth, align=False).rmse_m:.3f} m"
+        )
     print(
         f"| estimate | ATE SE(2) m | ATE Sim(2) m | heading error over {RPE_DELTA_M:g} m, deg | "
         "map recall (0.3 m, Sim(2)) | precision | map RMSE m | purity | time s |"
@@ -301,6 +338,26 @@ def main() -> None:
             f"| {label} ({n_trunks} trunks) | {ref_se2:.3f} | {ref_sim2:.3f} | {ref_rot:.3f} | | | | | {seconds:.1f} |"
         )
     print(f"\nown association, {unassociated_line(result.diagnostics)}")
+
+
+def prior_map(args, trunk_ids, trunk_xy, trunk_diameters):
+    """The prior map the arguments ask for (None: none): the true trunks moved by
+    ``--survey-sigma-m`` of noise (declared with that sigma, at least 1 cm; the true diameters
+    unless --survey-without-diameters), or ``--prior-map``."""
+    from slam.io import read_trunk_map_csv
+    from slam.types import TrunkMap
+
+    if args.survey_sigma_m is not None and args.prior_map is not None:
+        raise SystemExit("give --survey-sigma-m or --prior-map, not both")
+    if args.prior_map is not None:
+        return read_trunk_map_csv(args.prior_map)
+    if args.survey_sigma_m is None:
+        return None
+    rng = np.random.default_rng(1000 + args.seed)
+    xy = trunk_xy + rng.normal(0.0, args.survey_sigma_m, trunk_xy.shape)
+    sigma = max(args.survey_sigma_m, 0.01)
+    diameters = np.full(len(trunk_ids), np.nan) if args.survey_without_diameters else trunk_diameters
+    return TrunkMap(trunk_ids, xy, np.tile(np.eye(2) * sigma**2, (len(trunk_ids), 1, 1)), diameters_m=diameters)
 
 
 def turning_stretches_m(truth, window_m: float = 5.0, min_deg: float = 45.0) -> list[tuple[float, float]]:

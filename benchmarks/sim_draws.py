@@ -31,6 +31,8 @@ HEADING = f"heading error over {RPE_DELTA_M:g} m, deg"
 
 # (summary key, row label, percent): the rows printed when the draws have them
 MEASURES = (
+    ("ate_unaligned_rmse_m", "own association, ATE unaligned m (against a prior map)", False),
+    ("known_ids_ate_unaligned_rmse_m", "known ids, ATE unaligned m (against a prior map)", False),
     ("ate_rmse_m", "own association, ATE SE(2) m", False),
     ("association_purity", "own association, purity", True),
     ("own_ids_mistakes_removed_ate_rmse_m", "own association, its mistakes removed, ATE m", False),

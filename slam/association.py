@@ -35,6 +35,16 @@ distance with iSAM2's joint marginal of their two latest poses, and within
 ``dormant_search_m``), their sightings count together and, once ``min_sightings``, are resolved
 as any track (a trunk seen briefly on each of several passes is mapped). The row structure of
 a vineyard is not used.
+
+**A prior map** (``add_prior_map``: a survey of the trunks, or an earlier run's map) changes the
+first question's order: its trunks enter the graph as the robot comes near and each keyframe's
+detections are first assigned to them, from the pose's own uncertainty (not the local one):
+the detections that fit one trunk unambiguously (the best assignment with such a detection on
+another trunk costs ``prior_ambiguity_margin`` more) fix the pose (a robust fit), and from that
+tighter pose every detection is assigned again. When too few fit from the odometry's prediction
+(after a headland turn, or a start set down by eye), a correlative search over the pose's
+uncertainty (``correlative_pose``) finds where the bearings fit the map first. The rest go on
+as above: tracks, and new trunks only if ``add_prior_map(..., new_trunks=True)``.
 """
 
 from __future__ import annotations
@@ -47,7 +57,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from slam.errors import check_settings
+from slam.errors import SlamError, check_settings
 from slam.graph import landmark_from_observation, landmark_key, pose_key
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 from slam.smoother import LandmarkSlam
@@ -99,6 +109,13 @@ class AssociationSettings:
     # (as for a trunk far away)
     ray_depth_diameter_m: float | None = None
     ray_depth_log_sigma: float = 0.3
+    # a prior map's trunks are candidates within max_range_m + this of the robot (the trunks
+    # beyond the range are seen too: they must compete for the detections, or a far trunk's
+    # detection goes to the farthest candidate) ...
+    prior_activation_margin_m: float = 6.0
+    # ... and a detection re-observes one only where the best assignment with it on another
+    # trunk costs this much more (d2; assign_with_margins)
+    prior_ambiguity_margin: float = 6.0
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -126,6 +143,8 @@ class AssociationSettings:
                     "ray_depth_diameter_m must be > 0 (or None)",
                 ),
                 (self.ray_depth_log_sigma > 0, "ray_depth_log_sigma must be > 0"),
+                (self.prior_activation_margin_m >= 0, "prior_activation_margin_m must be >= 0"),
+                (self.prior_ambiguity_margin >= 0, "prior_ambiguity_margin must be >= 0"),
             ),
         )
 
@@ -157,6 +176,7 @@ class AssociationDiagnostics:
     # the dropped detections by why their track never became a trunk (DROP_REASONS)
     dropped_detections_by_reason: dict[str, int] = field(default_factory=dict)
     dormant_revived: int = 0  # short tracks joined by a later pass's sightings of their trunk
+    prior_trunks_activated: int = 0  # prior map trunks that came within reach (in the graph)
 
 
 # why a track never became a trunk (AssociationDiagnostics.dropped_detections_by_reason's keys),
@@ -169,6 +189,7 @@ DROP_REASONS = {
     "rays_disagree": "rays miss one point (several trunks or false detections in one track)",
     "ambiguous": "several mapped trunks fit",
     "late": "rays meet only at a later estimate than its last try",
+    "not_in_map": "fits no trunk of the prior map (prior_map.new_trunks is off)",
 }
 
 
@@ -218,6 +239,74 @@ def assign(cost: NDArray[np.float64], gate: float) -> list[tuple[int, int]]:
     return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if masked[r, c] < gate]
 
 
+def predicted_d2(
+    measurements: list[Measurement],
+    pose: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    points: NDArray[np.float64],
+    point_covs: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """(N, T) squared Mahalanobis distance of each detection to each point (T, 2) seen from
+    ``pose`` (its (3, 3) tangent covariance ``cov``; the points' (T, 2, 2) ``point_covs``),
+    with each detection's own noise: ``mahalanobis2`` of ``predict``, for every pair at once."""
+    x, y, yaw = (float(v) for v in pose)
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = points[:, 0] - x, points[:, 1] - y
+    px, py = c * dx + s * dy, -s * dx + c * dy
+    q = np.maximum(px * px + py * py, 1e-12)
+    r = np.sqrt(q)
+    d_meas_p = np.stack([np.stack([-py / q, px / q], -1), np.stack([px / r, py / r], -1)], 1)  # (T, 2, 2)
+    zeros, ones = np.zeros_like(px), np.ones_like(px)
+    d_p_pose = np.stack([np.stack([-ones, zeros, py], -1), np.stack([zeros, -ones, -px], -1)], 1)  # (T, 2, 3)
+    h_pose = d_meas_p @ d_p_pose
+    h_lm = d_meas_p @ np.array([[c, s], [-s, c]])
+    state = h_pose @ cov @ h_pose.transpose(0, 2, 1) + h_lm @ point_covs @ h_lm.transpose(0, 2, 1)  # (T, 2, 2)
+    bearing = np.arctan2(py, px)
+    out = np.empty((len(measurements), len(points)))
+    for i, m in enumerate(measurements):
+        nu_b = wrap_angle_rad(m.bearing_rad - bearing)
+        s_bb = state[:, 0, 0] + m.sigma_rad**2
+        if m.range_m is None:
+            out[i] = nu_b**2 / s_bb
+            continue
+        nu_r = m.range_m - r
+        s_rr = state[:, 1, 1] + float(m.range_sigma_m or 1.0) ** 2
+        s_br = state[:, 0, 1]
+        det = s_bb * s_rr - s_br**2
+        out[i] = (s_rr * nu_b**2 - 2 * s_br * nu_b * nu_r + s_bb * nu_r**2) / det
+    return out
+
+
+def assign_with_margins(cost: NDArray[np.float64], gates: NDArray[np.float64]) -> list[tuple[int, int, float]]:
+    """(row, column, margin) of the cheapest one-to-one assignment, each row either assigned
+    to a column whose cost is below its gate or left unassigned at the cost of its gate
+    ((R,) ``gates``). A pair's margin is how much more the best assignment costs in which
+    that row takes another column (the other rows rearranged as they fit best; inf when no
+    other column is within its gate): small where another assignment explains the rows almost
+    as well (trunks in line, or a common pose error shifting every bearing by one trunk)."""
+    n, m = cost.shape
+    if n == 0 or m == 0:
+        return []
+    aug = np.full((n, m + n), _NO_MATCH)
+    aug[:, :m] = np.where(cost < gates[:, None], cost, _NO_MATCH)
+    aug[np.arange(n), m + np.arange(n)] = gates
+
+    def best(matrix: NDArray[np.float64]) -> tuple[float, list[tuple[int, int]]]:
+        rows, cols = linear_sum_assignment(matrix)
+        return float(matrix[rows, cols].sum()), [(int(r), int(c)) for r, c in zip(rows, cols, strict=True)]
+
+    total, pairs = best(aug)
+    out = []
+    for r, c in pairs:
+        if c >= m:
+            continue
+        without = aug.copy()
+        without[r, c] = without[r, m + r] = _NO_MATCH
+        other = best(without)[0]
+        out.append((r, c, math.inf if other >= _NO_MATCH else other - total))
+    return out
+
+
 def mahalanobis2(
     m: Measurement, z_pred: NDArray[np.float64], s_state: NDArray[np.float64], r_meas: NDArray[np.float64]
 ) -> float:
@@ -261,6 +350,111 @@ def fuse_points(points: list[tuple[NDArray[np.float64], NDArray[np.float64]]]):
     return cov @ sum(np.linalg.solve(c, p) for p, c in points), cov
 
 
+_MIN_POSE_FIT = 3  # detections of a prior map's trunks that fix a pose
+_GRID_XY_M = 0.05  # the correlative pose search's steps
+_GRID_YAW_RAD = math.radians(0.25)
+
+
+def correlative_pose(
+    measurements: list[Measurement],
+    pose: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    points: NDArray[np.float64],
+    gates: NDArray[np.float64],
+    min_xy_m: float = 0.5,
+    max_xy_m: float = 1.0,
+    min_yaw_rad: float = math.radians(2.0),
+    max_yaw_rad: float = math.radians(10.0),
+    widths: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float] | None = None,
+    min_gain: float = 4.0,
+) -> NDArray[np.float64]:
+    """The pose on a grid about ``pose`` (within 3 sigma of ``cov``, (3, 3) in the pose's
+    tangent, clipped to ``min_xy_m``-``max_xy_m`` / ``min_yaw_rad``-``max_yaw_rad``: the
+    covariance is optimistic once lost; steps ``_GRID_XY_M``, ``_GRID_YAW_RAD``)
+    where the detections' bearings fit the known points (T, 2) best: each detection's d2 to
+    its nearest point's bearing, capped at its gate ((N,) ``gates``), summed, plus the
+    offset's d2 under ``cov`` (a correlative scan match, Olson 2009, of bearings). ``widths``:
+    the width cue, (N,) the detections' log widths, (T,) the points' log diameters (NaN:
+    none), (T,) the log variances and the cap of its d2. Unless the best pose's cost is at least
+    ``min_gain`` below the prediction's (about half a detection more explained), ``pose`` stands."""
+    sd = np.sqrt(np.diag(cov))
+    spans = np.array(
+        [
+            np.clip(3 * sd[0], min_xy_m, max_xy_m),
+            np.clip(3 * sd[1], min_xy_m, max_xy_m),
+            np.clip(3 * sd[2], min_yaw_rad, max_yaw_rad),
+        ]
+    )
+    steps = np.array([_GRID_XY_M, _GRID_XY_M, _GRID_YAW_RAD])
+    bearings = np.array([m.bearing_rad for m in measurements])
+    sigmas = np.array([m.sigma_rad for m in measurements])
+    info = np.linalg.inv(cov)
+
+    def best_of(axes: list[NDArray[np.float64]]) -> tuple[NDArray[np.float64], float]:
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        costs = _grid_costs(pose, grid, points, bearings, sigmas, gates, info, widths)
+        k = int(np.argmin(costs))
+        return grid[k], float(costs[k])
+
+    # coarse (steps x 2), then the fine steps about the coarse best
+    coarse, _cost = best_of([np.arange(-span, span + step, 2 * step) for span, step in zip(spans, steps, strict=True)])
+    offset, cost = best_of(
+        [np.arange(o - 2 * step, o + 2.5 * step, step) for o, step in zip(coarse, steps, strict=True)]
+    )
+    _zero, cost_here = best_of([np.zeros(1)] * 3)
+    if cost_here - cost < min_gain:
+        return np.asarray(pose, float)  # no clearly better place: the prediction stands
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    ox, oy, oyaw = offset  # in the robot's frame
+    return np.array([pose[0] + c * ox - s * oy, pose[1] + s * ox + c * oy, float(wrap_angle_rad(pose[2] + oyaw))])
+
+
+def _grid_costs(pose, offsets, points, bearings, sigmas, gates, info, widths, chunk: int = 128) -> NDArray[np.float64]:
+    """``correlative_pose``'s cost of each offset (K, 3) (x, y in the robot's frame at
+    ``pose``, yaw): the detections' capped d2 to their best fitting point (bearing, and the
+    width cue where ``widths`` has one) plus the offset's d2 under the inverse covariance
+    ``info``."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    out = np.einsum("ki,ij,kj->k", offsets, info, offsets)
+    for start in range(0, len(offsets), chunk):
+        o = offsets[start : start + chunk]
+        x = pose[0] + c * o[:, 0] - s * o[:, 1]
+        y = pose[1] + s * o[:, 0] + c * o[:, 1]
+        world = np.arctan2(points[None, :, 1] - y[:, None], points[None, :, 0] - x[:, None])  # (K, T)
+        yaw = pose[2] + o[:, 2]
+        err = wrap_angle_rad(world[:, None, :] - yaw[:, None, None] - bearings[None, :, None])  # (K, N, T)
+        d2 = (err / sigmas[None, :, None]) ** 2
+        if widths is not None:
+            log_widths, log_diameters, variances, cap = widths
+            distances = np.maximum(np.hypot(points[None, :, 0] - x[:, None], points[None, :, 1] - y[:, None]), 0.3)
+            expected = log_diameters[None, :] - np.log(distances)  # (K, T)
+            width_d2 = np.minimum((log_widths[None, :, None] - expected[:, None, :]) ** 2 / variances, cap)
+            d2 = d2 + np.nan_to_num(width_d2, nan=0.0)  # no width or no diameter: no cue
+        out[start : start + chunk] += np.minimum(np.min(d2, axis=2), gates[None, :]).sum(axis=1)
+    return out
+
+
+def _pose_array(p: gtsam.Pose2) -> NDArray[np.float64]:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def _residual(m: Measurement, pose: NDArray[np.float64], point: NDArray[np.float64], point_cov: NDArray[np.float64]):
+    """``m``'s residual to a known point seen from ``pose`` (bearing rad, and range m where it
+    has one), its Jacobian with respect to the pose's tangent and its covariance (the point's
+    and the detection's noise)."""
+    z, h_pose, h_lm = predict(pose, point)
+    n = 1 if m.range_m is None else 2
+    r = np.array([float(wrap_angle_rad(m.bearing_rad - z[0])), (m.range_m or z[1]) - z[1]])
+    s = h_lm @ point_cov @ h_lm.T + _noise(m)
+    return r[:n], h_pose[:n], s[:n, :n]
+
+
+def _within_sigmas(m: Measurement, pose, point, point_cov, sigmas: float) -> bool:
+    """Whether each component of ``m``'s residual to ``point`` is within ``sigmas``."""
+    r, _h, s = _residual(m, pose, point, point_cov)
+    return bool(np.all(np.abs(r) <= sigmas * np.sqrt(np.diag(s))))
+
+
 class AssociatingSlam:
     """A :class:`LandmarkSlam` fed with detections that carry no trunk ids.
 
@@ -281,6 +475,67 @@ class AssociatingSlam:
         self._odo_since_update: list[tuple[gtsam.Pose2, NDArray[np.float64]]] = []
         self._pose_cache: dict[int, NDArray[np.float64]] = {}
         self._landmark_cache: dict[int, NDArray[np.float64]] = {}
+        self._next_trunk_id = 0
+        # a prior map (add_prior_map): ids (P,), points (P, 2) m, covariances (P, 2, 2) m^2,
+        # and which of them are in the graph yet
+        self._prior_ids = np.zeros(0, np.int64)
+        self._prior_xy = np.zeros((0, 2))
+        self._prior_cov = np.zeros((0, 2, 2))
+        self._prior_diameter = np.zeros(0)
+        self._prior_active = np.zeros(0, bool)
+        self._prior_index: dict[int, int] = {}
+        self._prior_new_trunks = True
+
+    @property
+    def has_prior_map(self) -> bool:
+        return len(self._prior_ids) > 0
+
+    def add_prior_map(
+        self,
+        ids: NDArray[np.int64],
+        xy_m: NDArray[np.float64],
+        covariances_m2: NDArray[np.float64],
+        diameters_m: NDArray[np.float64] | None = None,
+        new_trunks: bool = False,
+    ) -> None:
+        """Trunks known before the run, ids (P,), points (P, 2) m in the map frame, covariances
+        (P, 2, 2) m^2: each enters the graph with its prior when the robot comes within
+        ``max_range_m + prior_activation_margin_m``; detections and tracks are tested against
+        them (re-observation, whatever ``single_reobservation`` / ``track_reobservation`` say).
+        Their diameters (P,) m (NaN: unknown) make the width cue's prediction. A track that
+        fits none of them becomes a new trunk only with ``new_trunks`` (ids above the map's;
+        else it is dropped, counted as "not_in_map"). Call once, before the first update."""
+        if self.has_prior_map or self._trunks:
+            raise SlamError("add_prior_map: once, before any trunk is mapped")
+        ids = np.asarray(ids, np.int64)
+        self._prior_ids = ids
+        self._prior_xy = np.asarray(xy_m, np.float64).reshape(-1, 2)
+        self._prior_cov = np.asarray(covariances_m2, np.float64).reshape(-1, 2, 2)
+        self._prior_diameter = np.full(len(ids), np.nan) if diameters_m is None else np.asarray(diameters_m, float)
+        self._prior_active = np.zeros(len(ids), bool)
+        self._prior_index = {int(t): k for k, t in enumerate(ids)}
+        self._prior_new_trunks = new_trunks
+        self._next_trunk_id = int(ids.max()) + 1 if len(ids) else 0
+
+    def _activate_prior_near(self, pose: NDArray[np.float64]) -> None:
+        """The prior map's trunks within reach of ``pose`` into the graph."""
+        if not self.has_prior_map:
+            return
+        # a metre more than candidates reach (_candidates): in the graph before they are tested
+        reach = self.settings.max_range_m + self.settings.prior_activation_margin_m + 1.0
+        near = ~self._prior_active & (np.hypot(*(self._prior_xy - pose[:2]).T) <= reach)
+        for k in np.flatnonzero(near):
+            self._activate_prior(int(k))
+
+    def _activate_prior(self, k: int) -> None:
+        """The prior map's ``k``-th trunk into the graph: a mapped trunk not seen yet."""
+        trunk_id = int(self._prior_ids[k])
+        self.slam.add_prior_landmark(trunk_id, self._prior_xy[k], self._prior_cov[k])
+        self._prior_active[k] = True
+        obj = _Object(last_keyframe=-(10**9), trunk_id=trunk_id)  # never "recent" until seen
+        self._objects.append(obj)
+        self._trunks[trunk_id] = obj
+        self.diagnostics.prior_trunks_activated += 1
 
     # ---- the LandmarkSlam side ---------------------------------------------------------------
     def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0)) -> None:
@@ -291,6 +546,7 @@ class AssociatingSlam:
         self._odo_since_update.append((gtsam.Pose2(*map(float, increment_xyyaw)), np.asarray(covariance, float)))
 
     def update(self) -> None:
+        self._activate_prior_near(self.slam.latest_pose_xyyaw)
         self.slam.update()
         self._pose_cache.clear()
         self._landmark_cache.clear()
@@ -311,7 +567,11 @@ class AssociatingSlam:
         self._dormant.clear()
 
     def add_known(self, m: Measurement, trunk_id: int) -> None:
-        """A detection of the latest pose whose trunk is known (no association)."""
+        """A detection of the latest pose whose trunk is known (no association); a prior map's
+        trunk enters the graph first if it has not."""
+        k = self._prior_index.get(trunk_id)
+        if k is not None and not self._prior_active[k]:
+            self._activate_prior(k)
         self.slam.add_observation(trunk_id, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m)
         self.associations[m.index] = trunk_id
 
@@ -331,11 +591,16 @@ class AssociatingSlam:
         continued: set[int] = set()
         touched: list[_Object] = []
         # objects that predict a point first (mapped trunks, tracks that triangulate or have a
-        # range), then bearing-only tracks of one ray: a lone ray fits too much to compete
+        # range), then bearing-only tracks of one ray: a lone ray fits too much to compete;
+        # a prior map's trunks first: the map is what the run is localized against
+        if self.has_prior_map:
+            self._reobserve_rest(measurements, continued, touched, pose_id, pose)
         for tier in (
             [j for j, p in enumerate(predictors) if p is not None],
             [j for j, p in enumerate(predictors) if p is None],
         ):
+            # a prior map's trunks are re-observed only (above: the pose's joint marginal with them)
+            tier = [j for j in tier if recent[j].trunk_id not in self._prior_index]
             rows = [i for i in range(len(measurements)) if i not in continued]
             if not tier or not rows:
                 continue
@@ -350,15 +615,8 @@ class AssociatingSlam:
                 self._attach(obj, pose_id, measurements[i])
                 touched.append(obj)
                 self.diagnostics.continued += 1
-        seen_now = {o.trunk_id for o in touched if o.trunk_id is not None}
-        rest = [i for i in range(len(measurements)) if i not in continued]
-        if rest and self.settings.single_reobservation:
-            for i, trunk_id in self._reobserve([measurements[i] for i in rest], pose, seen_now):
-                continued.add(rest[i])
-                obj = self._trunks[trunk_id]
-                self._attach(obj, pose_id, measurements[rest[i]])
-                touched.append(obj)
-                self.diagnostics.reobserved += 1
+        if not self.has_prior_map and self.settings.single_reobservation:
+            self._reobserve_rest(measurements, continued, touched, pose_id, pose)
         for i, m in enumerate(measurements):
             if i not in continued:
                 obj = _Object()
@@ -370,6 +628,27 @@ class AssociatingSlam:
         for obj in list(touched):
             if obj.trunk_id is None and len(obj.sightings) >= self.settings.min_sightings:
                 self._resolve_track(obj, pose, seen_now)
+
+    def _reobserve_rest(
+        self,
+        measurements: list[Measurement],
+        continued: set[int],
+        touched: list[_Object],
+        pose_id: int,
+        pose: NDArray[np.float64],
+    ) -> None:
+        """The detections not ``continued`` that re-observe a mapped trunk (``_reobserve``)
+        attached to it; ``continued`` and ``touched`` updated."""
+        rest = [i for i in range(len(measurements)) if i not in continued]
+        if not rest:
+            return
+        seen_now = {o.trunk_id for o in touched if o.trunk_id is not None}
+        for i, trunk_id in self._reobserve([measurements[i] for i in rest], pose, seen_now):
+            continued.add(rest[i])
+            obj = self._trunks[trunk_id]
+            self._attach(obj, pose_id, measurements[rest[i]])
+            touched.append(obj)
+            self.diagnostics.reobserved += 1
 
     def _active_for(self, obj: _Object) -> int:
         """How many keyframes an unseen object stays a candidate for continuity: a lone ray
@@ -552,13 +831,17 @@ class AssociatingSlam:
         elif any(d < _NO_MATCH for d in d2):
             self.diagnostics.ambiguous_tracks += 1
             self._drop(track, count=False, reason="ambiguous")
-        else:
+        elif not self.has_prior_map or self._prior_new_trunks:
             self._promote(track, xy)
+        else:
+            self._drop(track, reason="not_in_map")
 
     def _reobserve(self, measurements: list[Measurement], pose, seen_now: set[int]) -> list[tuple[int, int]]:
         """(detection index, trunk id) of detections that re-observe a mapped trunk not seen in
         this keyframe: Hungarian over the joint-marginal d2 within the gate, and only where no
         second trunk comes within ``ambiguity_margin`` of the chosen one."""
+        if self.has_prior_map:
+            return self._reobserve_prior(measurements, pose, seen_now)
         trunks = self._candidates(pose, seen_now)
         base = self.slam.last_optimised_pose_id
         if not trunks or base is None:
@@ -574,14 +857,135 @@ class AssociatingSlam:
             out.append((i, trunks[j]))
         return out
 
-    def _candidates(self, pose: NDArray[np.float64], seen_now: set[int]) -> list[int]:
-        """Mapped trunks iSAM2 has, not seen in this keyframe, within ``max_range_m``."""
+    def _reobserve_prior(self, measurements: list[Measurement], pose, seen_now: set[int]) -> list[tuple[int, int]]:
+        """(detection index, trunk id) of detections that re-observe a prior map's trunk, in two
+        rounds: those that fit one trunk unambiguously (``assign_with_margins``: by at least
+        ``ambiguity_margin``) from the odometry's prediction of the pose fix the pose
+        (``_fit_pose``), and from that far tighter pose every detection is assigned again. The
+        trunks are taken at their estimates with the map's covariance (their correlation with
+        the pose left out)."""
+        trunks = self._candidates(pose, seen_now, prior_only=True)
+        base = self.slam.last_optimised_pose_id
+        if not trunks or base is None:
+            return []
+        jac, q_acc = self._pose_chain()
+        cov = jac @ self.slam.isam.marginalCovariance(pose_key(base)) @ jac.T + q_acc  # the latest pose's
+        points = np.array([self._landmark(t) for t in trunks])
+        point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
+        dofs = [2 if m.range_m is not None else 1 for m in measurements]
+        gates = np.array([gate_chi2(self.settings.gate_probability, d) for d in dofs])
+        margin = self.settings.prior_ambiguity_margin
+        costs = self._prior_costs(measurements, pose, cov, trunks, points, point_covs)
+        first = [(i, j) for i, j, gap in assign_with_margins(costs, gates) if gap >= margin]
+        if len(first) < _MIN_POSE_FIT:  # lost: search the pose's uncertainty for where the detections fit
+            searched = correlative_pose(
+                measurements, pose, cov, points, gates, widths=self._grid_widths(measurements, trunks)
+            )
+            tight = np.diag([_GRID_XY_M**2, _GRID_XY_M**2, _GRID_YAW_RAD**2])
+            costs = self._prior_costs(measurements, searched, tight, trunks, points, point_covs)
+            first = [(i, j) for i, j, gap in assign_with_margins(costs, gates) if gap >= margin]
+            if len(first) < _MIN_POSE_FIT:
+                return []
+        pose, cov = self._fit_pose(pose, cov, [(measurements[i], points[j], point_covs[j]) for i, j in first])
+        costs = self._prior_costs(measurements, pose, cov, trunks, points, point_covs)
+        return [(i, trunks[j]) for i, j, gap in assign_with_margins(costs, gates) if gap >= margin]
+
+    def _prior_costs(self, measurements, pose, cov, trunks, points, point_covs) -> NDArray[np.float64]:
+        """(detections, trunks) d2 of each detection to each trunk's point (points (T, 2),
+        covariances ``point_covs`` (T, 2, 2)) seen from ``pose`` (its (3, 3) tangent
+        covariance ``cov``), plus the width cue (``_width_costs``)."""
+        return predicted_d2(measurements, pose, cov, points, point_covs) + self._width_costs(
+            measurements, pose, trunks, points
+        )
+
+    def _fit_pose(
+        self, pose: NDArray[np.float64], cov: NDArray[np.float64], matches: list[tuple[Measurement, NDArray, NDArray]]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The pose (x, y, yaw) and its (3, 3) tangent covariance that best fit the prediction
+        ``pose`` / ``cov`` and the detections of known points ``matches`` (detection, point
+        (2,), its (2, 2) covariance): Gauss-Newton with Huber weights (k = 1.345), then once
+        more without the detections left beyond 3 sigma."""
+        start = gtsam.Pose2(*map(float, pose))
+        prior_info = np.linalg.inv(cov)
+        kept = list(matches)
+        for _round in range(2):
+            delta = np.zeros(3)
+            for _iteration in range(5):
+                fitted = _pose_array(start.retract(delta))
+                info, grad = prior_info.copy(), -prior_info @ delta
+                for m, point, point_cov in kept:
+                    r, h, s = _residual(m, fitted, point, point_cov)
+                    sd = np.sqrt(np.diag(s))
+                    w = np.minimum(1.0, 1.345 / np.maximum(np.abs(r) / sd, 1e-12))  # Huber
+                    s_inv = np.linalg.inv(s) * np.sqrt(np.outer(w, w))
+                    info += h.T @ s_inv @ h
+                    grad += h.T @ s_inv @ r
+                delta = delta + np.linalg.solve(info, grad)
+            fitted = _pose_array(start.retract(delta))
+            inliers = [(m, p, c) for m, p, c in kept if _within_sigmas(m, fitted, p, c, 3.0)]
+            if len(inliers) == len(kept):
+                break
+            kept = inliers
+        return fitted, np.linalg.inv(info)
+
+    def _grid_widths(self, measurements: list[Measurement], trunks: list[int]):
+        """The width cue as ``correlative_pose`` takes it (None: the cue is off)."""
+        model = self._width_model(trunks)
+        if model is None:
+            return None
+        log_widths = np.array([math.log(m.width_rad) if m.width_rad else np.nan for m in measurements])
+        return log_widths, model[0], model[1], self.settings.width_cost_cap
+
+    def _width_model(self, trunks: list[int]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The width cue's prediction per trunk: (T,) log diameters (NaN: none known) and (T,)
+        variances of a detection's log width about log(diameter / distance): the prior map's
+        diameter, else ``ray_depth_diameter_m`` with ``ray_depth_log_sigma`` more spread;
+        None when the cue is off (``width_log_sigma``)."""
+        sigma = self.settings.width_log_sigma
+        if sigma is None:
+            return None
+        diameters = np.array(
+            [self._prior_diameter[self._prior_index[t]] if t in self._prior_index else np.nan for t in trunks]
+        )
+        variances = np.full(len(trunks), sigma**2)
+        unknown = ~np.isfinite(diameters)
+        if self.settings.ray_depth_diameter_m is not None:
+            diameters[unknown] = self.settings.ray_depth_diameter_m
+            variances[unknown] += self.settings.ray_depth_log_sigma**2
+        return np.log(diameters), variances
+
+    def _width_costs(
+        self, measurements: list[Measurement], pose: NDArray[np.float64], trunks: list[int], points: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """(detections, trunks) the width cue's capped d2 (``_width_model``; points (T, 2)):
+        0 where the cue is off, a detection has no width or a trunk no diameter."""
+        out = np.zeros((len(measurements), len(trunks)))
+        model = self._width_model(trunks)
+        if model is None:
+            return out
+        log_diameters, variances = model
+        expected = log_diameters - np.log(np.maximum(np.hypot(*(points - pose[:2]).T), 0.3))
+        for i, m in enumerate(measurements):
+            if m.width_rad:
+                d2 = np.minimum((math.log(m.width_rad) - expected) ** 2 / variances, self.settings.width_cost_cap)
+                out[i] = np.nan_to_num(d2, nan=0.0)
+        return out
+
+    def _candidates(self, pose: NDArray[np.float64], seen_now: set[int], prior_only: bool = False) -> list[int]:
+        """Mapped trunks iSAM2 has, not seen in this keyframe, within ``max_range_m`` (with
+        ``prior_only``: the prior map's alone, within their reach: the trunks a little beyond
+        the range are seen too, and must compete)."""
+        reach = self.settings.max_range_m
+        if prior_only:
+            reach += self.settings.prior_activation_margin_m
         out = []
         for t in self.slam.landmark_ids:
-            if t in seen_now or not self.slam.isam.valueExists(landmark_key(t)):
+            if t in seen_now or (prior_only and t not in self._prior_index):
+                continue
+            if not self.slam.isam.valueExists(landmark_key(t)):
                 continue
             xy = self._landmark(t)
-            if math.hypot(xy[0] - pose[0], xy[1] - pose[1]) <= self.settings.max_range_m:
+            if math.hypot(xy[0] - pose[0], xy[1] - pose[1]) <= reach:
                 out.append(t)
         return out
 
@@ -701,7 +1105,8 @@ class AssociatingSlam:
 
     def _promote(self, track: _Object, xy: NDArray[np.float64]) -> None:
         sightings = track.sightings
-        trunk_id = len(self._trunks)
+        trunk_id = self._next_trunk_id
+        self._next_trunk_id += 1
         self.slam.add_landmark(trunk_id, xy, _as_observations(sightings))
         track.trunk_id = trunk_id
         self._trunks[trunk_id] = track

@@ -1,5 +1,5 @@
 """Trajectory and map files: TUM trajectories (interoperable with evo), trunk maps as CSV and
-GeoJSON, associations as CSV.
+GeoJSON (and trunk maps read back from CSV: a prior map), associations as CSV.
 
 TUM format: one pose a line, ``timestamp tx ty tz qx qy qz qw``, timestamp in seconds, ``#``
 comments allowed. Planar poses are written with tz = z (0 unless given) and a rotation about z.
@@ -110,6 +110,77 @@ def format_trunk_map_csv(trunk_map: TrunkMap, kinds: list[str] | None = None) ->
             f"{trunk_map.n_observations[i]},{diameter}"
         )
     return "\n".join(lines) + "\n"
+
+
+TRUNK_MAP_COLUMNS = ("id", "x_m", "y_m")  # what read_trunk_map_csv needs; the rest is optional
+_COVARIANCE_COLUMNS = ("cov_xx_m2", "cov_xy_m2", "cov_yy_m2")
+
+
+def _csv_number(path: Path, lineno: int, col: dict[str, int], cells: list[str], name: str, default: float) -> float:
+    """Column ``name`` of one CSV row as a float (``default`` where absent or empty)."""
+    if name not in col or cells[col[name]] == "":
+        return default
+    try:
+        return float(cells[col[name]])
+    except ValueError:
+        raise TrajectoryFileError(f"{path}:{lineno}: {name} is not a number: {cells[col[name]]!r}") from None
+
+
+def read_trunk_map_csv(path: Path) -> TrunkMap:
+    """A trunk map from CSV with a header naming at least ``id, x_m, y_m`` (metres, the map
+    frame); ``cov_xx_m2, cov_xy_m2, cov_yy_m2``, ``n_observations`` and ``diameter_m`` are read
+    where present (NaN / 0 where absent or empty). Reads what ``format_trunk_map_csv`` writes
+    and a simulator's ``truth/trunks.csv`` alike; other columns (``kind``, ``row``) are ignored."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise TrajectoryFileError(f"{path}: no such trunk map file") from None
+    except (UnicodeDecodeError, IsADirectoryError):
+        raise TrajectoryFileError(f"{path}: not a text file; expected a CSV trunk map") from None
+    rows = [line.strip() for line in text.splitlines()]
+    rows = [r for r in rows if r and not r.startswith("#")]
+    if not rows:
+        raise TrajectoryFileError(f"{path}: empty; expected a header with {', '.join(TRUNK_MAP_COLUMNS)}")
+    header = [c.strip() for c in rows[0].split(",")]
+    missing = [c for c in TRUNK_MAP_COLUMNS if c not in header]
+    if missing:
+        raise TrajectoryFileError(
+            f"{path}: the header has no {', '.join(missing)} column; a trunk map needs "
+            f"{', '.join(TRUNK_MAP_COLUMNS)} (metres), as vitrude localize's trunks.csv has"
+        )
+    col = {name: header.index(name) for name in header}
+    ids, xy, covs, counts, diameters = [], [], [], [], []
+    for lineno, row in enumerate(rows[1:], start=2):
+        cells = [c.strip() for c in row.split(",")]
+        if len(cells) != len(header):
+            raise TrajectoryFileError(f"{path}:{lineno}: {len(cells)} cells, the header has {len(header)}")
+
+        def number(name: str, default: float = math.nan, cells=cells, lineno=lineno) -> float:
+            return _csv_number(path, lineno, col, cells, name, default)
+
+        trunk_id = number("id")
+        if not float(trunk_id).is_integer():
+            raise TrajectoryFileError(f"{path}:{lineno}: id must be an integer, got {cells[col['id']]!r}")
+        x, y = number("x_m"), number("y_m")
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise TrajectoryFileError(f"{path}:{lineno}: x_m and y_m must be finite numbers")
+        cxx, cxy, cyy = (number(c) for c in _COVARIANCE_COLUMNS)
+        ids.append(int(trunk_id))
+        xy.append((x, y))
+        covs.append(((cxx, cxy), (cxy, cyy)))
+        counts.append(int(number("n_observations", 0.0)))
+        diameters.append(number("diameter_m"))
+    if len(set(ids)) != len(ids):
+        duplicate = next(i for i in ids if ids.count(i) > 1)
+        raise TrajectoryFileError(f"{path}: trunk id {duplicate} appears more than once")
+    return TrunkMap(
+        np.array(ids, np.int64),
+        np.array(xy, np.float64).reshape(-1, 2),
+        np.array(covs, np.float64).reshape(-1, 2, 2),
+        np.array(counts, np.int64),
+        np.array(diameters, np.float64),
+    )
 
 
 def format_trunk_map_geojson(

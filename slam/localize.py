@@ -6,24 +6,61 @@ Observations are grouped by stamp; a stamp becomes a keyframe when the odometry 
 observations of the other stamps are skipped and counted). Keyframes are linked by the
 odometry between them; :class:`slam.association.AssociatingSlam` decides which observation is
 which trunk; iSAM2 runs once per keyframe and a batch LM polish at the end.
+
+With a prior map (a surveyed map, or an earlier run's ``trunks.csv``, in the map frame of the
+start pose) its trunks enter the graph with their covariances as the robot comes near, and
+the detections are tested against them first: the map holds the scale and the drift that
+bearings alone cannot (``PriorMapSettings``).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from slam.association import AssociatingSlam, AssociationSettings, Measurement
-from slam.errors import RecordError
+from slam.errors import RecordError, check_settings
 from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
 from slam.landmarks import DiameterSettings, trunk_diameters_m
 from slam.loop_closure import RegistrationSettings, TrunkSightings, closure_pairs, find_closures, merge_ids
 from slam.smoother import LandmarkSlam, SlamSettings
 from slam.types import BearingObservation, Odometry, Trajectory2D, TrunkMap
+
+
+@dataclass(frozen=True)
+class PriorMapSettings:
+    """How the trunks of a prior map (``localize(prior_map=...)``) are trusted."""
+
+    # each trunk's position sigma (m), the same for all (a survey's); None: the map's own
+    # covariances (a trunks.csv of ours has them)
+    sigma_m: float | None = None
+    # the odometry's covariance times this more (on top of odometry_covariance_scale): against
+    # a map the wheels' systematic errors (their scale) must give way to the trunks
+    # (docs/benchmarks.md, session 15)
+    odometry_covariance_factor: float = 10.0
+    # how well the start pose is known in the map's frame (a robot set down at the row's end
+    # by eye; replaces slam.first_pose_sigmas): the map's trunks place it
+    start_sigma_m: float = 0.2
+    start_sigma_deg: float = 2.0
+    # a track that fits none of the map's trunks becomes a new trunk (the map grows); off: a
+    # complete map's other tracks are false detections or its own trunks seen ambiguously
+    # (against a survey, off localizes better: docs/benchmarks.md, session 15)
+    new_trunks: bool = False
+
+    def __post_init__(self) -> None:
+        check_settings(
+            "prior map settings",
+            (
+                (self.sigma_m is None or self.sigma_m > 0, "sigma_m must be > 0 (or None)"),
+                (self.odometry_covariance_factor > 0, "odometry_covariance_factor must be > 0"),
+                (self.start_sigma_m > 0 and self.start_sigma_deg > 0, "start sigmas must be > 0"),
+            ),
+        )
 
 
 @dataclass(frozen=True)
@@ -37,6 +74,7 @@ class LocalizeSettings:
     loop_closure: RegistrationSettings | None = None
     loop_closure_rounds: int = 3
     diameters: DiameterSettings = field(default_factory=DiameterSettings)  # the map's, from the widths
+    prior_map: PriorMapSettings = field(default_factory=PriorMapSettings)
 
 
 @dataclass(frozen=True)
@@ -57,14 +95,21 @@ def localize(
     settings: LocalizeSettings = LocalizeSettings(),
     start_pose_xyyaw=(0.0, 0.0, 0.0),
     known_ids: Sequence[int] | NDArray[np.int64] | None = None,
+    prior_map: TrunkMap | None = None,
 ) -> SlamResult:
     """Run the back end over a recorded run (see the module). The map frame is the pose
     ``start_pose_xyyaw`` at the first keyframe. ``known_ids`` (one per observation, < 0:
     leave it out) replaces the data association, e.g. to measure what association costs.
     With ``settings.loop_closure`` (and no ``known_ids``) the run is then re-solved with the
-    ids that registering its map's stretches merged, for up to ``loop_closure_rounds`` rounds."""
+    ids that registering its map's stretches merged, for up to ``loop_closure_rounds`` rounds.
+    ``prior_map``: trunks known before the run, in the map frame (see the module), the start
+    pose then known to ``settings.prior_map``'s sigmas; the result's map holds the map's
+    trunks seen in the run (their ids kept) and the new ones (ids above)."""
     t0 = time.perf_counter()
-    result = _solve(odometry, observations, settings, start_pose_xyyaw, known_ids)
+    prior = None if prior_map is None else _prior_covariances(prior_map, settings.prior_map)
+    if prior is not None and settings.loop_closure is not None:
+        raise RecordError("a prior map and the post-run loop closure (loop_closure) together are not supported")
+    result = _solve(odometry, observations, settings, start_pose_xyyaw, known_ids, prior)
     if known_ids is not None or settings.loop_closure is None:
         return result
     association = result.diagnostics["association"]
@@ -79,13 +124,36 @@ def localize(
         )
         if not pairs:
             break
-        result = _solve(odometry, observations, settings, start_pose_xyyaw, merge_ids(result.trunk_ids, pairs))
+        result = _solve(odometry, observations, settings, start_pose_xyyaw, merge_ids(result.trunk_ids, pairs), None)
         rebuilds += result.diagnostics["isam2_rebuilds"]
     result.diagnostics["association"] = association
     result.diagnostics["isam2_rebuilds"] = rebuilds
     result.diagnostics["loop_closure_rounds"] = rounds
     result.diagnostics["total_s"] = time.perf_counter() - t0
     return result
+
+
+def _prior_covariances(prior_map: TrunkMap, settings: PriorMapSettings) -> TrunkMap:
+    """``prior_map`` with the covariances the graph uses: ``settings.sigma_m`` for every trunk,
+    or the map's own (each must be finite and positive definite)."""
+    if len(prior_map) == 0:
+        raise RecordError("the prior map has no trunks")
+    if settings.sigma_m is not None:
+        cov = np.tile(np.eye(2) * settings.sigma_m**2, (len(prior_map), 1, 1))
+    else:
+        cov = prior_map.covariances
+        bad = [
+            int(t)
+            for t, c in zip(prior_map.ids, cov, strict=True)
+            if not np.all(np.isfinite(c)) or np.linalg.eigvalsh(0.5 * (c + c.T)).min() <= 0
+        ]
+        if bad:
+            raise RecordError(
+                f"the prior map's trunk {bad[0]} (and {len(bad) - 1} more) has no usable covariance "
+                "(missing, or not positive definite); give every trunk one sigma (prior_map.sigma_m; "
+                "vitrude localize --prior-map-sigma-m)"
+            )
+    return TrunkMap(prior_map.ids, prior_map.positions_xy_m, cov, prior_map.n_observations, prior_map.diameters_m)
 
 
 def _observation_columns(observations: Sequence[BearingObservation]):
@@ -126,8 +194,10 @@ def _solve(
     settings: LocalizeSettings,
     start_pose_xyyaw,
     known_ids: Sequence[int] | NDArray[np.int64] | None,
+    prior_map: TrunkMap | None,
 ) -> SlamResult:
-    """One pass of the back end over the run: associated by the front end, or ``known_ids``."""
+    """One pass of the back end over the run: associated by the front end, or ``known_ids``;
+    ``prior_map`` (with the covariances to use) known before it."""
     t0 = time.perf_counter()
     track = OdometryTrack(odometry)
     by_stamp: dict[int, list[int]] = {}
@@ -137,7 +207,22 @@ def _solve(
     outside = sum(len(by_stamp[s]) for s in by_stamp if not track.covers(s))
     if not stamps:
         raise RecordError("no observation falls inside the odometry's time span")
-    front = AssociatingSlam(LandmarkSlam(settings.slam), settings.association)
+    slam_settings, odometry_scale = settings.slam, settings.odometry_covariance_scale
+    if prior_map is not None:
+        p = settings.prior_map
+        slam_settings = replace(
+            slam_settings, first_pose_sigmas=(p.start_sigma_m, p.start_sigma_m, math.radians(p.start_sigma_deg))
+        )
+        odometry_scale *= p.odometry_covariance_factor
+    front = AssociatingSlam(LandmarkSlam(slam_settings), settings.association)
+    if prior_map is not None:
+        front.add_prior_map(
+            prior_map.ids,
+            prior_map.positions_xy_m,
+            prior_map.covariances,
+            prior_map.diameters_m,
+            settings.prior_map.new_trunks,
+        )
     kf_stamps: list[int] = []
     last_pose = last_cov = None
     skipped = 0
@@ -152,7 +237,7 @@ def _solve(
         else:
             assert last_cov is not None  # set with last_pose
             increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
-            front.add_odometry(n, increment, inc_cov * settings.odometry_covariance_scale)
+            front.add_odometry(n, increment, inc_cov * odometry_scale)
         if known_ids is None:
             front.observe([_measurement(k, observations[k]) for k in by_stamp[stamp]])
         else:
@@ -171,7 +256,10 @@ def _solve(
             trunk_ids[k] = t
     counts = np.array([int(np.sum(trunk_ids == t)) for t in est.landmark_ids], np.int64)
     diameters = _trunk_diameters(observations, trunk_ids, kf, est.landmark_ids, est.landmarks_xy_m, settings.diameters)
-    trunk_map = TrunkMap(est.landmark_ids, est.landmarks_xy_m, est.landmark_covariances, counts, diameters)
+    seen = counts > 0 if prior_map is not None else np.ones(len(counts), bool)  # a prior trunk never seen: left out
+    trunk_map = TrunkMap(
+        est.landmark_ids[seen], est.landmarks_xy_m[seen], est.landmark_covariances[seen], counts[seen], diameters[seen]
+    )
     d = est.diagnostics
     diagnostics = {
         "keyframes": len(kf_stamps),
@@ -191,6 +279,14 @@ def _solve(
         "total_s": time.perf_counter() - t0,
         "association": dict(vars(front.diagnostics)),
     }
+    if prior_map is not None:
+        in_prior = np.isin(trunk_map.ids, prior_map.ids)
+        diagnostics["prior_map"] = {
+            "trunks": len(prior_map),
+            "trunks_seen": int(np.sum(in_prior)),
+            "new_trunks": int(np.sum(~in_prior)),
+            "observations_of_prior_trunks": int(np.sum(np.isin(trunk_ids, prior_map.ids))),
+        }
     trajectory = trajectory_at_odometry(track, kf.stamps_ns, kf.poses_xyyaw)
     return SlamResult(trajectory, kf, trunk_map, trunk_ids, diagnostics)
 

@@ -27,6 +27,7 @@ from slam.graph import (
     RobustKernel,
     between_factor,
     gaussian,
+    gaussian_from_covariance,
     landmark_from_observation,
     landmark_key,
     observation_factor,
@@ -276,15 +277,27 @@ class LandmarkSlam:
             )
             self.diagnostics.n_observation_factors += 1
 
-    def _start_landmark(self, landmark_id: int, xy: NDArray[np.float64]) -> None:
-        self._new_values.insert(landmark_key(landmark_id), gtsam.Point2(float(xy[0]), float(xy[1])))
-        if self.settings.landmark_prior_sigma_m is not None:
-            sigma = self.settings.landmark_prior_sigma_m
-            self._add(
-                gtsam.PriorFactorPoint2(
-                    landmark_key(landmark_id), gtsam.Point2(float(xy[0]), float(xy[1])), gaussian([sigma, sigma])
-                )
-            )
+    def add_prior_landmark(self, landmark_id: int, xy: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
+        """A landmark known before the run (a prior map's trunk): at ``xy`` (2,) m with a prior
+        of that (2, 2) covariance (m^2) instead of the weak one; observations come later."""
+        if landmark_id in self._landmarks or landmark_id in self._pending:
+            raise SlamError(f"landmark {landmark_id} already exists")
+        self._start_landmark(landmark_id, np.asarray(xy, float), np.asarray(covariance, float))
+
+    def _start_landmark(
+        self, landmark_id: int, xy: NDArray[np.float64], prior_covariance: NDArray[np.float64] | None = None
+    ) -> None:
+        """A new landmark's value and its prior: ``prior_covariance`` (a prior map's), else the
+        weak ``landmark_prior_sigma_m`` (None: none)."""
+        point = gtsam.Point2(float(xy[0]), float(xy[1]))
+        self._new_values.insert(landmark_key(landmark_id), point)
+        noise = None
+        if prior_covariance is not None:
+            noise = gaussian_from_covariance(prior_covariance)
+        elif self.settings.landmark_prior_sigma_m is not None:
+            noise = gaussian([self.settings.landmark_prior_sigma_m] * 2)
+        if noise is not None:
+            self._add(gtsam.PriorFactorPoint2(landmark_key(landmark_id), point, noise))
         self._landmarks.add(landmark_id)
         self.diagnostics.n_landmarks += 1
 

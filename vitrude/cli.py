@@ -8,6 +8,7 @@ and a nonzero exit; anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import logging
+import math
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -451,6 +452,22 @@ def localize(
         typer.Option(help="Image topic of the bag: its frames (--model) and camera (default: found by type)."),
     ] = None,
     odom_topic: Annotated[str | None, typer.Option(help="Odometry topic of the bag (default: found by type).")] = None,
+    prior_map: Annotated[
+        Path | None,
+        typer.Option(
+            help="Localize against this trunk map (a trunks.csv of an earlier run, or a survey: id,x_m,y_m columns).",
+        ),
+    ] = None,
+    prior_map_sigma_m: Annotated[
+        float | None,
+        typer.Option(
+            min=0.001, help="One position sigma for every trunk of --prior-map (default: the file's covariances)."
+        ),
+    ] = None,
+    start_pose: Annotated[
+        str | None,
+        typer.Option(metavar="X,Y,YAW_DEG", help="The run's start in the frame of --prior-map (default: 0,0,0)."),
+    ] = None,
     settings_set: Annotated[
         list[str] | None,
         typer.Option(
@@ -462,7 +479,7 @@ def localize(
     ] = None,
 ) -> None:
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
-    associations.csv, summary.json, map.png."""
+    associations.csv, summary.json, map.png. With --prior-map, against a known trunk map."""
     from slam.smoother import COVARIANCES_BATCH, COVARIANCES_ISAM2_SOME_MISSING, SlamSettings
     from vitrude.bags import BagReader, TopicChoice
     from vitrude.config import with_assignments
@@ -478,6 +495,7 @@ def localize(
     if (model is None) == (detections is None):
         raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
     with_assignments(localize_settings(), settings_set or [])  # a wrong --set fails before detecting
+    prior = _prior_map_choice(prior_map, prior_map_sigma_m, start_pose, loop_closures)
     topics = TopicChoice(image=image_topic, odometry=odom_topic)
     if detections is None:
         assert model is not None  # exactly one of the two was given
@@ -498,6 +516,7 @@ def localize(
         loop_closures,
         settings_set or [],
         topics,
+        prior,
     )
     if summary["odometry_scale_rejected"] is not None:
         _echo(
@@ -536,6 +555,12 @@ def localize(
         f"{summary['bearings_associated']}/{summary['bearings']} bearings associated)"
     )
     _echo(unassociated_line(summary["diagnostics"]))
+    if "prior_map" in summary["diagnostics"]:
+        p = summary["diagnostics"]["prior_map"]
+        _echo(
+            f"against the prior map: {p['trunks_seen']} of its {p['trunks']} trunks seen "
+            f"({p['observations_of_prior_trunks']} bearings), {p['new_trunks']} new trunks"
+        )
     if summary["diameters_camera_unread"]:
         _echo(
             f"trunk diameters from every width, seen from base_link (no camera from the bag: "
@@ -543,6 +568,8 @@ def localize(
         )
     if "truth" in summary:
         t = summary["truth"]
+        if t["ate_unaligned_rmse_m"] is not None:
+            _echo(f"against the truth, in the prior map's frame: ATE {t['ate_unaligned_rmse_m']:.3f} m (unaligned)")
         _echo(
             f"against the truth: ATE {t['ate_rmse_m']:.3f} m (Sim(2) {t['ate_sim2_rmse_m']:.3f} m), dead reckoning "
             f"{t['dead_reckoning_ate_rmse_m']:.3f} m; map recall {100 * t['map_recall']:.1f} %, "
@@ -559,6 +586,29 @@ def localize(
                 f"heading error over {t['rpe_delta_m']:g} m of path: {t['rpe_rot_deg']:.3f} deg, "
                 f"dead reckoning {t['dead_reckoning_rpe_rot_deg']:.3f} deg"
             )
+
+
+def _prior_map_choice(path: Path | None, sigma_m: float | None, start_pose: str | None, loop_closures: bool):
+    """`vitrude localize`'s prior-map options as a ``PriorMapChoice`` (None: no map), checked
+    before anything runs."""
+    from vitrude.pipeline import PriorMapChoice
+
+    if path is None:
+        if sigma_m is not None or start_pose is not None:
+            raise VitrudeError("--prior-map-sigma-m and --start-pose need --prior-map")
+        return None
+    if loop_closures:
+        raise VitrudeError("--loop-closures with --prior-map: not supported (the map closes the loops)")
+    if not path.is_file():
+        raise VitrudeError(f"{path}: no such trunk map (--prior-map)")
+    start = (0.0, 0.0, 0.0)
+    if start_pose is not None:
+        try:
+            x, y, yaw_deg = (float(v) for v in start_pose.split(","))
+        except ValueError:
+            raise VitrudeError(f"--start-pose {start_pose!r}: expected X,Y,YAW_DEG (metres, metres, degrees)") from None
+        start = (x, y, math.radians(yaw_deg))
+    return PriorMapChoice(path, sigma_m, start)
 
 
 def main() -> None:

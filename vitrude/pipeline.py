@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import os
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -223,6 +224,19 @@ RPE_DELTA_M = 5.0  # the heading error against the truth is measured over this m
 # quantised pixels (docs/benchmarks.md, session 13)
 MIN_DIAMETER_WIDTH_PX = 8.0
 
+
+@dataclass(frozen=True)
+class PriorMapChoice:
+    """Localize against a prior trunk map (``slam.localize``): its CSV (``slam.io.
+    read_trunk_map_csv``: a trunks.csv of ours, a survey with id, x_m, y_m), one position
+    sigma (m) for all its trunks (None: the file's covariances), and the run's start pose in
+    the map's frame (x m, y m, yaw rad)."""
+
+    path: Path
+    sigma_m: float | None = None
+    start_pose_xyyaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
 LOCALIZE_FILES = (
     "trajectory.tum",
     "keyframes.tum",
@@ -351,6 +365,7 @@ def localize_to_folder(
     loop_closures: bool = False,
     settings_set: Sequence[str] = (),
     topics: TopicChoice | None = None,
+    prior_map: PriorMapChoice | None = None,
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
     writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
@@ -360,11 +375,19 @@ def localize_to_folder(
     scale factor (prior 1 +- ``ODOMETRY_SCALE_PRIOR_SIGMA``); without ranges nothing metric
     constrains it. ``settings_set``: ``KEY=VALUE`` changes of the back end's settings
     (``vitrude.config.with_assignments`` on ``localize_settings``'s). ``topics``: the bag's
-    odometry and image topics by name (None: found by type)."""
+    odometry and image topics by name (None: found by type). ``prior_map``: localize against
+    it (the trajectory and map in its frame; against the truth the ATE is then also taken
+    without alignment)."""
     import json
     import shutil
 
-    from slam.io import format_associations_csv, format_trunk_map_csv, format_trunk_map_geojson, format_tum
+    from slam.io import (
+        format_associations_csv,
+        format_trunk_map_csv,
+        format_trunk_map_geojson,
+        format_tum,
+        read_trunk_map_csv,
+    )
     from slam.keyframes import dead_reckoning
     from slam.localize import localize
     from vitrude.bags import BagReader
@@ -374,6 +397,7 @@ def localize_to_folder(
         raise VitrudeError(f"{bag}: no such bag")
     if estimate_scale is None:
         estimate_scale = ranges_within_m is not None
+    prior = None if prior_map is None else read_trunk_map_csv(prior_map.path)
     observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m)
     with BagReader(bag, topics) as reader:
         odometry_topic = reader.odometry_topic()
@@ -392,7 +416,12 @@ def localize_to_folder(
         ),
         settings_set,
     )
-    result = localize(odometry, observations, settings)
+    start = (0.0, 0.0, 0.0)
+    if prior_map is not None:
+        start = prior_map.start_pose_xyyaw
+        if prior_map.sigma_m is not None:
+            settings = replace(settings, prior_map=replace(settings.prior_map, sigma_m=prior_map.sigma_m))
+    result = localize(odometry, observations, settings, start, prior_map=prior)
     dead = dead_reckoning(odometry)
     trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv
     trunk_ids[rows] = result.trunk_ids
@@ -418,9 +447,11 @@ def localize_to_folder(
         # why the diameters took every width, from base_link (None: the bag's camera was read)
         "diameters_camera_unread": camera_unread,
         "bearings_associated": int(np.sum(result.trunk_ids >= 0)),
+        "prior_map": None if prior_map is None else str(prior_map.path),
+        "start_pose_xyyaw": list(start),
         "diagnostics": result.diagnostics,
     }
-    truth = _truth_scores(truth_dir, result, dead) if truth_dir is not None else None
+    truth = _truth_scores(truth_dir, result, dead, prior is not None) if truth_dir is not None else None
     if truth is not None:
         summary["truth"] = truth["scores"]
     staging = out / ".localize.partial"
@@ -455,14 +486,16 @@ def _diameters_camera(reader) -> tuple[Camera | None, str | None]:
     return camera, None
 
 
-def _truth_scores(truth_dir: Path, result, dead) -> dict:
+def _truth_scores(truth_dir: Path, result, dead, in_map_frame: bool = False) -> dict:
     """ATE (SE(2) and Sim(2)) and the heading error over ``RPE_DELTA_M`` of path (RPE; None on a
     shorter run) of the estimate and of dead reckoning against truth/trajectory.tum, and the map
     (SE(2)-aligned as the trajectory, 0.3 m radius) against the true trunks within 6 m of the
     keyframes' true poses (the ones the run passed), with the matched trunks' diameters: the
-    median of estimated / true and the median relative error (None without diameters)."""
+    median of estimated / true and the median relative error (None without diameters).
+    ``in_map_frame`` (localized against a prior map in the truth's frame): the ATE without
+    alignment too, and the map and plot not aligned."""
     from slam.io import read_tum
-    from slam.metrics import associate, ate, map_scores
+    from slam.metrics import IDENTITY, associate, ate, map_scores
     from vitrude.sim.simulate import read_truth_trunks_with_diameters
 
     truth_dir = Path(truth_dir)
@@ -472,15 +505,17 @@ def _truth_scores(truth_dir: Path, result, dead) -> dict:
     dr, dr_sim = ate(dead, truth, align=True), ate(dead, truth, align=True, with_scale=True)
     _i, j = associate(result.keyframes, truth, max_dt_ns=50_000_000)
     near = np.min(np.linalg.norm(trunk_xy[:, None] - truth.poses_xyyaw[j][None, :, :2], axis=2), axis=1) <= 6.0
-    scores = map_scores(result.trunk_map, trunk_xy[near], radius_m=0.3, alignment=est.alignment)
+    alignment = IDENTITY if in_map_frame else est.alignment
+    scores = map_scores(result.trunk_map, trunk_xy[near], radius_m=0.3, alignment=alignment)
     ratio = result.trunk_map.diameters_m[scores.matches[:, 0]] / trunk_diameters[near][scores.matches[:, 1]]
     ratio = ratio[np.isfinite(ratio)]
     return {
         "truth": truth,
         "trunk_xy": trunk_xy,
-        "alignment": est.alignment,
+        "alignment": alignment,
         "dead_alignment": dr.alignment,
         "scores": {
+            "ate_unaligned_rmse_m": ate(result.trajectory, truth, align=False).rmse_m if in_map_frame else None,
             "ate_rmse_m": est.rmse_m,
             "ate_sim2_rmse_m": est_sim.rmse_m,
             "dead_reckoning_ate_rmse_m": dr.rmse_m,
@@ -541,6 +576,9 @@ def _plot_localization(path: Path, result, dead, truth: dict | None) -> None:
         f"ATE {s['ate_rmse_m']:.2f} m (dead reckoning {s['dead_reckoning_ate_rmse_m']:.2f} m), "
         f"map recall {100 * s['map_recall']:.0f} %"
     )
+    in_map_frame = s["ate_unaligned_rmse_m"] is not None
+    if in_map_frame:
+        title = f"against the prior map: ATE {s['ate_unaligned_rmse_m']:.2f} m in its frame, unaligned"
     align = truth["alignment"]
     plot_localization(
         path,
@@ -550,4 +588,5 @@ def _plot_localization(path: Path, result, dead, truth: dict | None) -> None:
         title,
         truth["truth"].poses_xyyaw[:, :2],
         truth["trunk_xy"],
+        estimate_aligned=not in_map_frame,
     )

@@ -206,9 +206,11 @@ def plot_localization(
     truth_xy: NDArray[np.float64] | None = None,
     true_trunks_xy: NDArray[np.float64] | None = None,
     required_trunks_xy: NDArray[np.float64] | None = None,
+    estimate_aligned: bool = True,
 ) -> None:
     """Top view of a localized run: (N, 2) estimated trajectory, (M, 2) trunk map and (K, 2)
-    dead reckoning (all already aligned on the truth when one is given), with the true
+    dead reckoning (all already aligned on the truth when one is given; the estimate not with
+    ``estimate_aligned`` False: localized against a map in the truth's frame), with the true
     trajectory, the true trunks and the ones a map should have when given. The view is the
     route plus 8 m, so far-off trunks do not shrink it."""
     plt = _pyplot()
@@ -221,7 +223,8 @@ def plot_localization(
     if truth_xy is not None:
         ax.plot(truth_xy[:, 0], truth_xy[:, 1], c="k", lw=1.0, label="truth")
     ax.plot(dead_reckoning_xy[:, 0], dead_reckoning_xy[:, 1], c="tab:orange", lw=0.8, label="dead reckoning" + aligned)
-    ax.plot(estimate_xy[:, 0], estimate_xy[:, 1], c="tab:blue", lw=0.9, ls="--", label="estimate" + aligned)
+    label = "estimate" + (aligned if estimate_aligned else " (in the map's frame)")
+    ax.plot(estimate_xy[:, 0], estimate_xy[:, 1], c="tab:blue", lw=0.9, ls="--", label=label)
     if len(trunk_map_xy):
         ax.scatter(trunk_map_xy[:, 0], trunk_map_xy[:, 1], s=12, marker="x", c="tab:red", label="trunk map")
     route = truth_xy if truth_xy is not None else estimate_xy

@@ -12,6 +12,8 @@ from slam.association import (
     AssociationSettings,
     Measurement,
     assign,
+    assign_with_margins,
+    correlative_pose,
     gate_chi2,
     predict,
 )
@@ -66,25 +68,38 @@ def _drive(
     range_sigma_fraction=None,
     sigma_b=0.01,
     diameters_m=None,
+    prior_map=None,
+    odometry_scale=1.0,
+    start_offset=(0.0, 0.0, 0.0),
+    slam_overrides=None,
+    seen_within_m=6.0,
     **assoc,
 ):
     """Drive down the alley; returns (AssociatingSlam, true ids per detection index, truth
     poses). Bearings have a ``sigma_b`` (rad) sigma; ranges 5 cm, or ``range_sigma_fraction``
     of the range; with ``diameters_m`` (one per trunk) each detection has an apparent width
-    (diameter over distance, 0.17 log-sigma; clutter 0.01-0.1 rad); ``assoc`` overrides
-    association settings."""
+    (diameter over distance, 0.17 log-sigma; clutter 0.01-0.1 rad); ``prior_map`` ((ids,
+    points, covariances)) is known before the run; the wheels read ``odometry_scale`` times
+    the travel; the first pose is given ``start_offset`` off the truth (robot frame);
+    trunks are seen within ``seen_within_m``; ``slam_overrides`` and ``assoc`` override slam
+    and association settings."""
     rng = np.random.default_rng(seed)
     width_rng = np.random.default_rng([seed, 1])  # the same bearings with widths or without
-    settings = SlamSettings(robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0)
+    settings = SlamSettings(
+        robust_kernel="huber", landmark_prior_sigma_m=50.0, min_parallax_deg=5.0, **(slam_overrides or {})
+    )
     front = AssociatingSlam(
         LandmarkSlam(settings),
-        AssociationSettings(min_parallax_deg=5.0, max_range_m=10.0, active_keyframes=8, **assoc),
+        AssociationSettings(**{"min_parallax_deg": 5.0, "max_range_m": 10.0, "active_keyframes": 8, **assoc}),
     )
     poses = np.column_stack(
         [np.arange(n_steps) * step_m - 2.0, 0.05 * np.sin(np.arange(n_steps) / 9.0), np.zeros(n_steps)]
     )
     poses[:, 2] = np.gradient(poses[:, 1], step_m)
-    front.add_first_pose(0, poses[0])
+    if prior_map is not None:
+        front.add_prior_map(*prior_map)
+    start = gtsam.Pose2(*poses[0]).compose(gtsam.Pose2(*start_offset))
+    front.add_first_pose(0, (start.x(), start.y(), start.theta()))
     truth_ids: list[int] = []
     odo_sigma = np.array([0.01, 0.005, 0.003])
     for i in range(n_steps):
@@ -93,6 +108,7 @@ def _drive(
             c, s = math.cos(a[2]), math.sin(a[2])
             d = b[:2] - a[:2]
             inc = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], b[2] - a[2]]) + rng.normal(0, odo_sigma)
+            inc[:2] *= odometry_scale
             front.add_odometry(i, inc, np.diag(odo_sigma**2))
         measurements = []
         x, y, yaw = poses[i]
@@ -100,7 +116,7 @@ def _drive(
             dx, dy = tx - x, ty - y
             r = math.hypot(dx, dy)
             b = math.atan2(dy, dx) - yaw
-            if 0.8 < r < 6.0 and abs(b) < math.radians(60):
+            if 0.8 < r < seen_within_m and abs(b) < math.radians(60):
                 sigma_r = 0.05 if range_sigma_fraction is None else range_sigma_fraction * r
                 truth_ids.append(j)
                 width = None if diameters_m is None else diameters_m[j] / r * math.exp(width_rng.normal(0, 0.17))
@@ -372,3 +388,104 @@ def test_association_settings_out_of_range_are_one_clear_error(change, message):
 
     with pytest.raises(RecordError, match=message):
         AssociationSettings(**change)
+
+
+def _survey(trunks, sigma_m=0.02, seed=5):
+    """A prior map of ``trunks``: ids of its own (100 on), each moved by ``sigma_m`` of noise."""
+    rng = np.random.default_rng(seed)
+    ids = np.arange(len(trunks)) + 100
+    covs = np.tile(np.eye(2) * sigma_m**2, (len(trunks), 1, 1))
+    return ids, trunks + rng.normal(0.0, sigma_m, trunks.shape), covs
+
+
+def _pose_errors_m(front, poses):
+    return np.hypot(*(front.estimate(polish=True).poses_xyyaw[:, :2] - poses[:, :2]).T)
+
+
+def _prior_purity(front, truth):
+    """Of the real trunks' detections associated with a prior map's trunk, the fraction with
+    their own (map id 100 + j)."""
+    pairs = [(truth[k], t) for k, t in front.associations.items() if t is not None and truth[k] >= 0 and t >= 100]
+    return np.mean([t == 100 + j for j, t in pairs]), len(pairs)
+
+
+def test_against_a_prior_map_the_wheels_scale_error_does_not_build_up():
+    """Wheels reading 5 % long, bearings only, 10 % clutter, trunks seen to 12 m (mapped
+    within 8): bearing-only SLAM keeps the wheels' scale (the end over 0.5 m off); against a
+    survey of the trunks (2 cm) the trajectory stays within 10 cm of the truth, unaligned, and
+    the detections go to their own trunks of the map (measured 95.7 %; taking every
+    assignment, ambiguous or not, 84 %)."""
+    trunks = _rows_world()
+    drive = partial(
+        _drive, trunks, False, false_rate=0.1, odometry_scale=1.05, n_steps=120, seen_within_m=12.0, max_range_m=8.0
+    )
+    mapped, truth, poses = drive(prior_map=_survey(trunks))
+    alone, _truth, _poses = drive()
+    assert _pose_errors_m(alone, poses).max() > 0.5
+    errors = _pose_errors_m(mapped, poses)
+    assert errors.max() < 0.1, np.round(errors[::10], 3)
+    purity, n = _prior_purity(mapped, truth)
+    assert purity >= 0.93 and n > 0.5 * np.sum(truth >= 0), (purity, n)
+    assert mapped.diagnostics.prior_trunks_activated == len(trunks)
+
+
+def test_a_start_4_degrees_off_is_found_on_the_prior_map():
+    """The robot set down by eye, its heading 4 deg off (said to within 3 deg, 0.1 m), trunks
+    seen to 12 m: from so loose a pose no detection fits one trunk; the correlative search of
+    the pose finds where the bearings fit the map, and the whole run is within 10 cm
+    (measured 3.5 cm; without the search 1.18 m, a row's trunks taken for their neighbours)."""
+    trunks = _rows_world()
+    front, _truth, poses = _drive(
+        trunks,
+        False,
+        prior_map=_survey(trunks),
+        start_offset=(0.0, 0.0, math.radians(4.0)),
+        slam_overrides={"first_pose_sigmas": (0.1, 0.1, math.radians(3.0))},
+        n_steps=60,
+        seen_within_m=12.0,
+        max_range_m=8.0,
+    )
+    errors = _pose_errors_m(front, poses)
+    assert errors.max() < 0.1, np.round(errors[:10], 3)
+
+
+@pytest.mark.parametrize("new_trunks", [False, True])
+def test_only_the_prior_maps_trunks_are_mapped_unless_new_trunks_are_asked_for(new_trunks):
+    trunks = _rows_world()
+    front, _truth, _poses = _drive(trunks, False, prior_map=(*_survey(trunks), None, new_trunks), n_steps=60)
+    ids = front.estimate(polish=True).landmark_ids
+    new = ids[(ids < 100) | (ids >= 100 + len(trunks))]
+    dropped = front.diagnostics.dropped_detections_by_reason.get("not_in_map", 0)
+    if new_trunks:
+        assert len(new) > 0 and np.all(new >= 100 + len(trunks)) and dropped == 0  # ids above the map's
+    else:
+        assert len(new) == 0 and dropped > 0  # the clutter's tracks
+
+
+def test_assignment_margins_say_how_much_worse_the_next_best_explanation_is():
+    cost = np.array([[0.5, 3.0], [3.0, 0.5]])
+    out = assign_with_margins(cost, np.array([10.0, 10.0]))
+    # row 0 on column 1 forces row 1 onto column 0 (3 + 3) instead of 0.5 + 0.5
+    assert sorted(out) == [(0, 0, pytest.approx(5.0)), (1, 1, pytest.approx(5.0))]
+    apart = assign_with_margins(np.array([[0.5, 50.0], [50.0, 0.5]]), np.array([10.0, 10.0]))
+    assert [m for _r, _c, m in apart] == [math.inf, math.inf]  # no other column within the gate
+    # a row beyond every gate stays unassigned
+    assert assign_with_margins(np.array([[20.0, 30.0]]), np.array([10.0])) == []
+
+
+def test_the_correlative_search_finds_the_pose_the_bearings_fit():
+    points = _rows_world(length_m=12.0)
+    true_pose = np.array([2.0, 0.1, 0.05])
+    measurements = []
+    for k, (px, py) in enumerate(points):
+        z = predict(true_pose, np.array([px, py]))[0]
+        if 0.8 < z[1] < 8.0 and abs(z[0]) < 1.0:
+            measurements.append(Measurement(k, float(z[0]), 0.01))
+    guess = np.array([2.3, -0.1, 0.05 + math.radians(3.0)])
+    cov = np.diag([0.2**2, 0.2**2, math.radians(2.0) ** 2])
+    gates = np.full(len(measurements), gate_chi2(0.999, 1))
+    found = correlative_pose(measurements, guess, cov, points, gates)
+    # a coarse search (5 cm, 0.25 deg steps, a grid step of position traded for yaw): the
+    # fit to the detections it then assigns refines it; the guess was 3 deg off
+    assert np.hypot(*(found[:2] - true_pose[:2])) < 0.06
+    assert abs(found[2] - true_pose[2]) < math.radians(0.75)

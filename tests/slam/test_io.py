@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -61,3 +63,51 @@ def test_write_is_atomic_no_partial_left(tmp_path):
     path = tmp_path / "t.tum"
     write_tum(path, _trajectory(3))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.tum"]
+
+
+def test_a_trunk_map_reads_back_as_written_and_a_survey_needs_only_ids_and_positions(tmp_path):
+    from slam.io import format_trunk_map_csv, read_trunk_map_csv
+    from slam.types import TrunkMap
+
+    written = TrunkMap(
+        np.array([3, 7], np.int64),
+        np.array([[1.25, -2.5], [4.0, 0.125]]),
+        np.array([[[0.01, 0.002], [0.002, 0.04]], [[0.09, 0.0], [0.0, 0.01]]]),
+        np.array([5, 9], np.int64),
+        np.array([0.11, np.nan]),
+    )
+    path = tmp_path / "trunks.csv"
+    path.write_text(format_trunk_map_csv(written, kinds=["trunk", "mast"]))
+    back = read_trunk_map_csv(path)
+    np.testing.assert_array_equal(back.ids, written.ids)
+    np.testing.assert_allclose(back.positions_xy_m, written.positions_xy_m)
+    np.testing.assert_allclose(back.covariances, written.covariances)
+    np.testing.assert_array_equal(back.n_observations, written.n_observations)
+    np.testing.assert_allclose(back.diameters_m, written.diameters_m)  # NaN where unknown
+    survey = tmp_path / "survey.csv"
+    survey.write_text("id,row,x_m,y_m\n1,0,0.5,1.5\n2,0,1.5,1.5\n")
+    m = read_trunk_map_csv(survey)
+    assert m.ids.tolist() == [1, 2] and np.isnan(m.covariances).all() and np.isnan(m.diameters_m).all()
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("", "empty; expected a header with id, x_m, y_m"),
+        ("id,x,y\n1,2,3\n", "the header has no x_m, y_m column"),
+        ("id,x_m,y_m\n1,2\n", ":2: 2 cells, the header has 3"),
+        ("id,x_m,y_m\n1,two,3\n", ":2: x_m is not a number: 'two'"),
+        ("id,x_m,y_m\n1.5,2,3\n", ":2: id must be an integer"),
+        ("id,x_m,y_m\n1,,3\n", ":2: x_m and y_m must be finite numbers"),
+        ("id,x_m,y_m\n1,2,3\n1,4,5\n", "trunk id 1 appears more than once"),
+    ],
+)
+def test_a_broken_trunk_map_is_one_clear_error_naming_the_line(tmp_path, text, message):
+    from slam.io import read_trunk_map_csv
+
+    path = tmp_path / "map.csv"
+    path.write_text(text)
+    with pytest.raises(TrajectoryFileError, match=re.escape(message)):
+        read_trunk_map_csv(path)
+    with pytest.raises(TrajectoryFileError, match="no such trunk map file"):
+        read_trunk_map_csv(tmp_path / "nope.csv")

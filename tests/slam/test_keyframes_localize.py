@@ -75,11 +75,11 @@ def test_trajectory_at_every_odometry_stamp_follows_the_corrected_keyframes():
         track.at(int(stamps[-1]) + 1)
 
 
-def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
-    """Two rows of trunks 1 m apart, bearings only (0.5 deg noise, 10 % false), odometry with
-    a yaw bias: localize() beats dead reckoning and maps the trunks, with their diameters from
-    the detections' widths (exact here, seen from a camera 0.6 m ahead of base_link; the cue
-    itself off, as AssociationSettings' default)."""
+def _alley_run():
+    """Two rows of trunks 1 m apart, 28 m driven at 20 Hz, bearings at 5 Hz (0.5 deg noise, 10 %
+    false, widths exact as seen from a camera 0.6 m ahead), odometry with a yaw-rate bias:
+    (odometry, observations, their true trunk (-1: false), true poses, stamps, trunks,
+    diameters, settings)."""
     rng = np.random.default_rng(3)
     xs = np.arange(0.0, 30.0, 1.0)
     trunks = np.vstack(
@@ -125,12 +125,22 @@ def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
         odometry_covariance_scale=4.0,  # the yaw bias is not in the reported covariance
         diameters=DiameterSettings(viewpoint_xy_m=(0.6, 0.0)),
     )
+    return odometry, observations, np.array(obs_truth), truth, stamps, trunks, diameters, settings
+
+
+def test_localize_bearing_only_rows_without_ids_recovers_map_and_trajectory():
+    """Two rows of trunks 1 m apart, bearings only (0.5 deg noise, 10 % false), odometry with
+    a yaw bias: localize() beats dead reckoning and maps the trunks, with their diameters from
+    the detections' widths (exact here, seen from a camera 0.6 m ahead of base_link; the cue
+    itself off, as AssociationSettings' default)."""
+    odometry, observations, obs_truth, truth, stamps, trunks, diameters, settings = _alley_run()
+    n = len(stamps)
+    odo = np.array([o.pose_odom_base.as_array() for o in odometry])
     result = localize(odometry, observations, settings, start_pose_xyyaw=tuple(truth[0]))
     reference = Trajectory2D(stamps, truth)
     ours = ate(result.trajectory, reference, align=False)
     dead = ate(Trajectory2D(stamps, odo), reference, align=False)
     assert len(result.trajectory) == n  # every odometry stamp
-    obs_truth = np.array(obs_truth)
     purity = association_scores(result.trunk_ids[obs_truth >= 0], obs_truth[obs_truth >= 0])
     assert purity.purity >= 0.9, purity  # measured 92.4 %
     assert dead.max_m > 0.3
@@ -213,3 +223,53 @@ def test_keyframe_settings_out_of_range_are_one_clear_error():
         KeyframeSettings(min_distance_m=-0.3)
     with pytest.raises(RecordError, match="min_rotation_deg must be >= 0"):
         KeyframeSettings(min_rotation_deg=-5.0)
+
+
+def _survey_of(trunks, sigma_m, seed=4, covariances=True):
+    rng = np.random.default_rng(seed)
+    xy = trunks + rng.normal(0.0, sigma_m, trunks.shape)
+    cov = np.tile(np.eye(2) * sigma_m**2, (len(trunks), 1, 1)) if covariances else np.zeros((0, 2, 2))
+    return TrunkMap(np.arange(len(trunks), dtype=np.int64) + 500, xy, cov)
+
+
+def test_localize_against_a_prior_map_keeps_its_ids_and_leaves_out_the_trunks_never_seen():
+    """The alley run against a survey of its trunks (2 cm) and of trunks it never passes: the
+    trajectory within 10 cm of the truth unaligned (dead reckoning over 0.3 m off), the map's
+    trunks seen keep their ids, the ones never seen are not in the result, no new trunk (the
+    default against a map); the start is found from 0.3 m off (said to within 0.2 m)."""
+    odometry, observations, obs_truth, truth, stamps, trunks, _d, settings = _alley_run()
+    far = trunks + [0.0, 40.0]  # another alley, never driven
+    survey = _survey_of(np.vstack([trunks, far]), 0.02)
+    start = (truth[0, 0] + 0.3, truth[0, 1], truth[0, 2])
+    result = localize(odometry, observations, settings, start, prior_map=survey)
+    reference = Trajectory2D(stamps, truth)
+    assert ate(result.trajectory, reference, align=False).max_m < 0.1
+    ids = result.trunk_map.ids
+    seen = ids[ids < 500 + len(survey)]
+    assert len(seen) and np.all(seen >= 500) and np.all(seen < 500 + len(trunks))  # none of the far alley
+    d = result.diagnostics["prior_map"]
+    assert d["trunks"] == len(survey) and d["trunks_seen"] == len(seen) == len(ids) and d["new_trunks"] == 0
+    own = [(t, j) for t, j in zip(result.trunk_ids, obs_truth, strict=True) if j >= 0 and 500 <= t < 500 + len(trunks)]
+    assert np.mean([t == 500 + j for t, j in own]) >= 0.97, len(own)
+
+
+def test_a_prior_map_without_covariances_needs_one_sigma_and_no_post_run_loop_closure():
+    from dataclasses import replace
+
+    from slam.localize import PriorMapSettings
+    from slam.loop_closure import RegistrationSettings
+
+    odometry, observations, _truth, truth, _stamps, trunks, _d, settings = _alley_run()
+    bare = _survey_of(trunks, 0.02, covariances=False)  # a survey's id, x_m, y_m only
+    with pytest.raises(RecordError, match=r"no usable covariance .*--prior-map-sigma-m"):
+        localize(odometry, observations, settings, tuple(truth[0]), prior_map=bare)
+    with pytest.raises(RecordError, match="loop closure"):
+        localize(
+            odometry,
+            observations,
+            replace(settings, loop_closure=RegistrationSettings(), prior_map=PriorMapSettings(sigma_m=0.05)),
+            tuple(truth[0]),
+            prior_map=bare,
+        )
+    with pytest.raises(RecordError, match="sigma_m must be > 0"):
+        PriorMapSettings(sigma_m=0.0)

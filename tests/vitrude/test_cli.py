@@ -303,3 +303,66 @@ def test_model_and_dataset_errors_are_one_line(tmp_path):
     assert result.returncode == 2 and "unknown dataset recipe 'NoSuchSet'" in result.stderr
     result = run("detect", str(tmp_path / "nothing"), "--model", "m.npz", "--out", str(tmp_path / "o"))
     assert result.returncode == 2 and "no such bag, image or folder" in result.stderr
+
+
+def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_saw(tmp_path):
+    """Wheels reading 10 % short down an alley of trunks, bearings only: against a survey of
+    the trunks (id, x_m, y_m; one sigma given), started where the survey's frame says, the
+    trajectory ends where the robot did, not where the wheels say; bad prior-map options are
+    one line each, nothing written."""
+    import math
+
+    import numpy as np
+
+    from vitrude.bags import BagWriter
+
+    rng = np.random.default_rng(2)
+    xs = np.arange(0.0, 24.0, 1.0)
+    trunks = np.vstack(
+        [np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs + 0.5, np.full(len(xs), -1.4)])]
+    )
+    bag, rows = tmp_path / "robot.mcap", []
+    start = np.array([-1.0, 0.2, 0.0])
+    with BagWriter(bag, "mcap") as writer:
+        for k in range(200):  # 20 m along x at 1 m/s
+            stamp, x = k * 100_000_000, start[0] + 0.1 * k
+            wheels = np.array([0.09 * k, 0.0, 0.0])  # in the odometry frame, from (0, 0, 0)
+            writer.write_odometry("/odom", stamp, wheels, np.eye(3) * 1e-4 * (1 + k), (0.9, 0.0), "odom")  # grows
+            for tx, ty in trunks:
+                b = math.atan2(ty - start[1], tx - x)
+                if 1.0 < math.hypot(tx - x, ty - start[1]) < 10.0 and abs(b) < 0.8:
+                    rows.append(f"/cam,{stamp},0.0,,1.0,{b + rng.normal(0, 0.008):.6f},0.008,,,,,,\n")
+    csv = tmp_path / "detections.csv"
+    header = "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,width_rad,v_px,width_px,"
+    csv.write_text(header + "u_base_px\n" + "".join(rows))
+    survey = tmp_path / "survey.csv"
+    survey.write_text("id,x_m,y_m\n" + "".join(f"{k},{x:.3f},{y:.3f}\n" for k, (x, y) in enumerate(trunks)))
+    command = ("--quiet", "localize", str(bag), "--detections", str(csv), "--out")
+    for bad, said in (
+        (("--prior-map", str(tmp_path / "none.csv")), "no such trunk map (--prior-map)"),
+        (("--start-pose", "1,2,3"), "--prior-map-sigma-m and --start-pose need --prior-map"),
+        (("--prior-map", str(survey), "--start-pose", "1,2"), "expected X,Y,YAW_DEG"),
+        (
+            ("--prior-map", str(survey)),
+            "give every trunk one sigma (prior_map.sigma_m; vitrude localize --prior-map-sigma-m)",
+        ),
+        (("--prior-map", str(csv), "--prior-map-sigma-m", "0.02"), "the header has no id, x_m, y_m column"),
+    ):
+        failed = run(*command, str(tmp_path / "no"), *bad)
+        assert failed.returncode != 0 and "Traceback" not in failed.stderr, failed.stderr
+        assert said in failed.stderr and len(failed.stderr.strip().splitlines()) == 1, failed.stderr
+        assert not (tmp_path / "no").exists()
+    out = tmp_path / "loc"
+    done = run(
+        *command, str(out), "--prior-map", str(survey), "--prior-map-sigma-m", "0.02", "--start-pose", "-1,0.2,0"
+    )
+    assert done.returncode == 0, done.stderr
+    last = (out / "trajectory.tum").read_text().splitlines()[-1].split()
+    assert float(last[1]) == pytest.approx(start[0] + 19.9, abs=0.1)  # the wheels say 17.9 m
+    assert float(last[2]) == pytest.approx(0.2, abs=0.1)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["prior_map"] == str(survey) and summary["start_pose_xyyaw"] == [-1.0, 0.2, 0.0]
+    assert summary["settings"]["prior_map"]["sigma_m"] == 0.02
+    seen = summary["diagnostics"]["prior_map"]["trunks_seen"]
+    assert seen > 0.8 * len(trunks)
+    assert f"against the prior map: {seen} of its {len(trunks)} trunks seen" in done.stdout

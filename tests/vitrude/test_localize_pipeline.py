@@ -119,12 +119,13 @@ def test_the_settings_the_drop_reasons_name_are_the_ones_set_changes():
     from vitrude.config import with_assignments
     from vitrude.pipeline import localize_settings
 
-    named = [m for text in DROP_REASONS.values() for m in re.findall(r"\b(association\.\w+)", text)]
-    assert len(named) == 3
+    named = [m for text in DROP_REASONS.values() for m in re.findall(r"\b((?:association|prior_map)\.\w+)", text)]
+    assert len(named) == 4
     settings = localize_settings()
     for path in named:
-        value = getattr(settings.association, path.split(".")[1])
-        assert with_assignments(settings, [f"{path}={value}"]) == settings
+        section, name = path.split(".")
+        value = getattr(getattr(settings, section), name)
+        assert with_assignments(settings, [f"{path}={str(value).lower()}"]) == settings
 
 
 def test_a_bag_whose_camera_cannot_be_read_localizes_with_the_diameters_from_every_width(tmp_path):
