@@ -58,7 +58,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from slam.errors import SlamError, check_settings
-from slam.graph import landmark_from_observation, landmark_key, pose_key
+from slam.graph import landmark_from_observation, landmark_key, pose_key, xyyaw_of
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 from slam.smoother import LandmarkSlam
 from slam.types import wrap_angle_rad
@@ -432,10 +432,6 @@ def _grid_costs(pose, offsets, points, bearings, sigmas, gates, info, widths, ch
             d2 = d2 + np.nan_to_num(width_d2, nan=0.0)  # no width or no diameter: no cue
         out[start : start + chunk] += np.minimum(np.min(d2, axis=2), gates[None, :]).sum(axis=1)
     return out
-
-
-def _pose_array(p: gtsam.Pose2) -> NDArray[np.float64]:
-    return np.array([p.x(), p.y(), p.theta()])
 
 
 def _residual(m: Measurement, pose: NDArray[np.float64], point: NDArray[np.float64], point_cov: NDArray[np.float64]):
@@ -911,7 +907,7 @@ class AssociatingSlam:
         for _round in range(2):
             delta = np.zeros(3)
             for _iteration in range(5):
-                fitted = _pose_array(start.retract(delta))
+                fitted = xyyaw_of(start.retract(delta))
                 info, grad = prior_info.copy(), -prior_info @ delta
                 for m, point, point_cov in kept:
                     r, h, s = _residual(m, fitted, point, point_cov)
@@ -921,7 +917,7 @@ class AssociatingSlam:
                     info += h.T @ s_inv @ h
                     grad += h.T @ s_inv @ r
                 delta = delta + np.linalg.solve(info, grad)
-            fitted = _pose_array(start.retract(delta))
+            fitted = xyyaw_of(start.retract(delta))
             inliers = [(m, p, c) for m, p, c in kept if _within_sigmas(m, fitted, p, c, 3.0)]
             if len(inliers) == len(kept):
                 break

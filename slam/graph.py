@@ -53,6 +53,11 @@ def pose2(xyyaw: NDArray[np.float64] | tuple[float, float, float]) -> gtsam.Pose
     return gtsam.Pose2(x, y, yaw)
 
 
+def xyyaw_of(p: gtsam.Pose2) -> NDArray[np.float64]:
+    """``pose2``'s inverse: (3,) x m, y m, yaw rad."""
+    return np.array([p.x(), p.y(), p.theta()])
+
+
 def between_factor(i: int, j: int, increment_xyyaw, covariance) -> gtsam.BetweenFactorPose2:
     return gtsam.BetweenFactorPose2(
         pose_key(i), pose_key(j), pose2(increment_xyyaw), gaussian_from_covariance(covariance)

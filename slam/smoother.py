@@ -35,6 +35,7 @@ from slam.graph import (
     pose_key,
     prior_factor,
     scaled_between_factor,
+    xyyaw_of,
 )
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 
@@ -170,7 +171,7 @@ class LandmarkSlam:
     @property
     def latest_pose_xyyaw(self) -> NDArray[np.float64]:
         """The latest pose: optimised, or predicted from odometry if added since the update."""
-        return self._pose_array(self._last_pose)
+        return xyyaw_of(self._last_pose)
 
     @property
     def last_optimised_pose_id(self) -> int | None:
@@ -182,7 +183,7 @@ class LandmarkSlam:
         return sorted(self._landmarks)
 
     def pose_xyyaw(self, pose_id: int) -> NDArray[np.float64]:
-        return self._pose_array(self._estimate_pose(pose_id))
+        return xyyaw_of(self._estimate_pose(pose_id))
 
     def landmark_xy(self, landmark_id: int) -> NDArray[np.float64]:
         """A landmark's current estimate (its initial position if added since the update)."""
@@ -238,7 +239,7 @@ class LandmarkSlam:
             return
         if range_m is not None:
             self._start_landmark(
-                landmark_id, landmark_from_observation(self._pose_array(self._last_pose), bearing_rad, range_m)
+                landmark_id, landmark_from_observation(xyyaw_of(self._last_pose), bearing_rad, range_m)
             )
             # rays buffered while it waited to triangulate join it now
             rays = [(p, b, sig, None, None) for p, b, sig in self._pending.pop(landmark_id, [])]
@@ -301,10 +302,6 @@ class LandmarkSlam:
         self._landmarks.add(landmark_id)
         self.diagnostics.n_landmarks += 1
 
-    @staticmethod
-    def _pose_array(p: gtsam.Pose2) -> NDArray[np.float64]:
-        return np.array([p.x(), p.y(), p.theta()])
-
     def _try_triangulate(self) -> None:
         if not self._pending:
             return
@@ -313,7 +310,7 @@ class LandmarkSlam:
             rays = self._pending[landmark_id]
             if len(rays) < s.min_sightings:
                 continue
-            poses = np.array([self._pose_array(self._estimate_pose(i)) for i, _b, _s in rays])
+            poses = np.array([xyyaw_of(self._estimate_pose(i)) for i, _b, _s in rays])
             bearings = np.array([b for _i, b, _s in rays])
             if parallax_rad(poses, bearings) < math.radians(s.min_parallax_deg):
                 continue
@@ -414,7 +411,7 @@ class LandmarkSlam:
         d.n_poses = len(self._pose_ids)
         d.n_pending_bearing_only = len(self._pending)
         pose_ids = np.array(self._pose_ids, np.int64)
-        poses = np.array([self._pose_array(values.atPose2(pose_key(i))) for i in pose_ids])
+        poses = np.array([xyyaw_of(values.atPose2(pose_key(i))) for i in pose_ids])
         lm_ids = np.array(sorted(self._landmarks), np.int64)
         lms = np.array([values.atPoint2(landmark_key(j)) for j in lm_ids]).reshape(-1, 2)
         covs = self._landmark_covariances(graph, values, lm_ids)
