@@ -586,11 +586,11 @@ class AssociatingSlam:
             widths = [self._width_prediction(o, p, pose) for o, p in zip(recent, predictors, strict=True)]
         continued: set[int] = set()
         touched: list[_Object] = []
-        # objects that predict a point first (mapped trunks, tracks that triangulate or have a
-        # range), then bearing-only tracks of one ray: a lone ray fits too much to compete;
         # a prior map's trunks first: the map is what the run is localized against
         if self.has_prior_map:
             self._reobserve_rest(measurements, continued, touched, pose_id, pose)
+        # objects that predict a point first (mapped trunks, tracks that triangulate or have a
+        # range), then bearing-only tracks of one ray: a lone ray fits too much to compete
         for tier in (
             [j for j, p in enumerate(predictors) if p is not None],
             [j for j, p in enumerate(predictors) if p is None],
@@ -856,7 +856,7 @@ class AssociatingSlam:
     def _reobserve_prior(self, measurements: list[Measurement], pose, seen_now: set[int]) -> list[tuple[int, int]]:
         """(detection index, trunk id) of detections that re-observe a prior map's trunk, in two
         rounds: those that fit one trunk unambiguously (``assign_with_margins``: by at least
-        ``ambiguity_margin``) from the odometry's prediction of the pose fix the pose
+        ``prior_ambiguity_margin``) from the odometry's prediction of the pose fix the pose
         (``_fit_pose``), and from that far tighter pose every detection is assigned again. The
         trunks are taken at their estimates with the map's covariance (their correlation with
         the pose left out)."""
@@ -868,31 +868,26 @@ class AssociatingSlam:
         cov = jac @ self.slam.isam.marginalCovariance(pose_key(base)) @ jac.T + q_acc  # the latest pose's
         points = np.array([self._landmark(t) for t in trunks])
         point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
-        dofs = [2 if m.range_m is not None else 1 for m in measurements]
-        gates = np.array([gate_chi2(self.settings.gate_probability, d) for d in dofs])
+        by_dof = {d: gate_chi2(self.settings.gate_probability, d) for d in (1, 2)}  # scipy's ppf: once
+        gates = np.array([by_dof[2 if m.range_m is not None else 1] for m in measurements])
         margin = self.settings.prior_ambiguity_margin
-        costs = self._prior_costs(measurements, pose, cov, trunks, points, point_covs)
-        first = [(i, j) for i, j, gap in assign_with_margins(costs, gates) if gap >= margin]
+        width_model = self._width_model(trunks)  # once per keyframe: each assignment below uses it
+
+        def unambiguous(at_pose, at_cov) -> list[tuple[int, int]]:
+            costs = predicted_d2(measurements, at_pose, at_cov, points, point_covs)
+            costs += self._width_costs(measurements, at_pose, points, width_model)
+            return [(i, j) for i, j, gap in assign_with_margins(costs, gates) if gap >= margin]
+
+        first = unambiguous(pose, cov)
         if len(first) < _MIN_POSE_FIT:  # lost: search the pose's uncertainty for where the detections fit
             searched = correlative_pose(
-                measurements, pose, cov, points, gates, widths=self._grid_widths(measurements, trunks)
+                measurements, pose, cov, points, gates, widths=self._grid_widths(measurements, width_model)
             )
-            tight = np.diag([_GRID_XY_M**2, _GRID_XY_M**2, _GRID_YAW_RAD**2])
-            costs = self._prior_costs(measurements, searched, tight, trunks, points, point_covs)
-            first = [(i, j) for i, j, gap in assign_with_margins(costs, gates) if gap >= margin]
+            first = unambiguous(searched, np.diag([_GRID_XY_M**2, _GRID_XY_M**2, _GRID_YAW_RAD**2]))
             if len(first) < _MIN_POSE_FIT:
                 return []
         pose, cov = self._fit_pose(pose, cov, [(measurements[i], points[j], point_covs[j]) for i, j in first])
-        costs = self._prior_costs(measurements, pose, cov, trunks, points, point_covs)
-        return [(i, trunks[j]) for i, j, gap in assign_with_margins(costs, gates) if gap >= margin]
-
-    def _prior_costs(self, measurements, pose, cov, trunks, points, point_covs) -> NDArray[np.float64]:
-        """(detections, trunks) d2 of each detection to each trunk's point (points (T, 2),
-        covariances ``point_covs`` (T, 2, 2)) seen from ``pose`` (its (3, 3) tangent
-        covariance ``cov``), plus the width cue (``_width_costs``)."""
-        return predicted_d2(measurements, pose, cov, points, point_covs) + self._width_costs(
-            measurements, pose, trunks, points
-        )
+        return [(i, trunks[j]) for i, j in unambiguous(pose, cov)]
 
     def _fit_pose(
         self, pose: NDArray[np.float64], cov: NDArray[np.float64], matches: list[tuple[Measurement, NDArray, NDArray]]
@@ -924,9 +919,8 @@ class AssociatingSlam:
             kept = inliers
         return fitted, np.linalg.inv(info)
 
-    def _grid_widths(self, measurements: list[Measurement], trunks: list[int]):
-        """The width cue as ``correlative_pose`` takes it (None: the cue is off)."""
-        model = self._width_model(trunks)
+    def _grid_widths(self, measurements: list[Measurement], model):
+        """The width cue as ``correlative_pose`` takes it, from ``_width_model``'s (None: off)."""
         if model is None:
             return None
         log_widths = np.array([math.log(m.width_rad) if m.width_rad else np.nan for m in measurements])
@@ -951,12 +945,12 @@ class AssociatingSlam:
         return np.log(diameters), variances
 
     def _width_costs(
-        self, measurements: list[Measurement], pose: NDArray[np.float64], trunks: list[int], points: NDArray[np.float64]
+        self, measurements: list[Measurement], pose: NDArray[np.float64], points: NDArray[np.float64], model
     ) -> NDArray[np.float64]:
-        """(detections, trunks) the width cue's capped d2 (``_width_model``; points (T, 2)):
-        0 where the cue is off, a detection has no width or a trunk no diameter."""
-        out = np.zeros((len(measurements), len(trunks)))
-        model = self._width_model(trunks)
+        """(detections, trunks) the width cue's capped d2 (``model``: ``_width_model``'s for the
+        trunks at points (T, 2)): 0 where the cue is off, a detection has no width or a trunk
+        no diameter."""
+        out = np.zeros((len(measurements), len(points)))
         if model is None:
             return out
         log_diameters, variances = model

@@ -513,6 +513,7 @@ def _truth_scores(truth_dir: Path, result, dead, in_map_frame: bool = False) -> 
         "truth": truth,
         "trunk_xy": trunk_xy,
         "alignment": alignment,
+        "in_map_frame": in_map_frame,
         "dead_alignment": dr.alignment,
         "scores": {
             "ate_unaligned_rmse_m": ate(result.trajectory, truth, align=False).rmse_m if in_map_frame else None,
@@ -576,7 +577,7 @@ def _plot_localization(path: Path, result, dead, truth: dict | None) -> None:
         f"ATE {s['ate_rmse_m']:.2f} m (dead reckoning {s['dead_reckoning_ate_rmse_m']:.2f} m), "
         f"map recall {100 * s['map_recall']:.0f} %"
     )
-    in_map_frame = s["ate_unaligned_rmse_m"] is not None
+    in_map_frame = truth["in_map_frame"]
     if in_map_frame:
         title = f"against the prior map: ATE {s['ate_unaligned_rmse_m']:.2f} m in its frame, unaligned"
     align = truth["alignment"]
