@@ -8,8 +8,10 @@ Writers write to a temporary file and rename it, so a crash never leaves a half-
 
 from __future__ import annotations
 
+import csv
 import math
 import os
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +132,8 @@ def read_trunk_map_csv(path: Path) -> TrunkMap:
     """A trunk map from CSV with a header naming at least ``id, x_m, y_m`` (metres, the map
     frame); ``cov_xx_m2, cov_xy_m2, cov_yy_m2``, ``n_observations`` and ``diameter_m`` are read
     where present (NaN / 0 where absent or empty). Reads what ``format_trunk_map_csv`` writes
-    and a simulator's ``truth/trunks.csv`` alike; other columns (``kind``, ``row``) are ignored."""
+    and a simulator's ``truth/trunks.csv`` alike; other columns (``kind``, ``row``) are ignored,
+    and so are blank lines and ``#`` comments (errors name the file's own line)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -138,11 +141,18 @@ def read_trunk_map_csv(path: Path) -> TrunkMap:
         raise TrajectoryFileError(f"{path}: no such trunk map file") from None
     except (UnicodeDecodeError, IsADirectoryError):
         raise TrajectoryFileError(f"{path}: not a text file; expected a CSV trunk map") from None
-    rows = [line.strip() for line in text.splitlines()]
-    rows = [r for r in rows if r and not r.startswith("#")]
+    numbered = [
+        (n, line)
+        for n, line in enumerate(text.splitlines(), start=1)
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
+    rows = [
+        (n, [c.strip() for c in cells])
+        for (n, _line), cells in zip(numbered, csv.reader(line for _n, line in numbered), strict=True)
+    ]
     if not rows:
         raise TrajectoryFileError(f"{path}: empty; expected a header with {', '.join(TRUNK_MAP_COLUMNS)}")
-    header = [c.strip() for c in rows[0].split(",")]
+    header = rows[0][1]
     missing = [c for c in TRUNK_MAP_COLUMNS if c not in header]
     if missing:
         raise TrajectoryFileError(
@@ -151,29 +161,24 @@ def read_trunk_map_csv(path: Path) -> TrunkMap:
         )
     col = {name: header.index(name) for name in header}
     ids, xy, covs, counts, diameters = [], [], [], [], []
-    for lineno, row in enumerate(rows[1:], start=2):
-        cells = [c.strip() for c in row.split(",")]
+    for lineno, cells in rows[1:]:
         if len(cells) != len(header):
             raise TrajectoryFileError(f"{path}:{lineno}: {len(cells)} cells, the header has {len(header)}")
-
-        def number(name: str, default: float = math.nan, cells=cells, lineno=lineno) -> float:
-            return _csv_number(path, lineno, col, cells, name, default)
-
-        trunk_id = number("id")
+        trunk_id = _csv_number(path, lineno, col, cells, "id", math.nan)
         if not float(trunk_id).is_integer():
             raise TrajectoryFileError(f"{path}:{lineno}: id must be an integer, got {cells[col['id']]!r}")
-        x, y = number("x_m"), number("y_m")
+        x, y = (_csv_number(path, lineno, col, cells, c, math.nan) for c in ("x_m", "y_m"))
         if not (math.isfinite(x) and math.isfinite(y)):
             raise TrajectoryFileError(f"{path}:{lineno}: x_m and y_m must be finite numbers")
-        cxx, cxy, cyy = (number(c) for c in _COVARIANCE_COLUMNS)
+        cxx, cxy, cyy = (_csv_number(path, lineno, col, cells, c, math.nan) for c in _COVARIANCE_COLUMNS)
         ids.append(int(trunk_id))
         xy.append((x, y))
         covs.append(((cxx, cxy), (cxy, cyy)))
-        counts.append(int(number("n_observations", 0.0)))
-        diameters.append(number("diameter_m"))
-    if len(set(ids)) != len(ids):
-        duplicate = next(i for i in ids if ids.count(i) > 1)
-        raise TrajectoryFileError(f"{path}: trunk id {duplicate} appears more than once")
+        counts.append(int(_csv_number(path, lineno, col, cells, "n_observations", 0.0)))
+        diameters.append(_csv_number(path, lineno, col, cells, "diameter_m", math.nan))
+    repeated = [t for t, n in Counter(ids).items() if n > 1]
+    if repeated:
+        raise TrajectoryFileError(f"{path}: trunk id {repeated[0]} appears more than once")
     return TrunkMap(
         np.array(ids, np.int64),
         np.array(xy, np.float64).reshape(-1, 2),

@@ -100,6 +100,7 @@ def test_a_trunk_map_reads_back_as_written_and_a_survey_needs_only_ids_and_posit
         ("id,x_m,y_m\n1.5,2,3\n", ":2: id must be an integer"),
         ("id,x_m,y_m\n1,,3\n", ":2: x_m and y_m must be finite numbers"),
         ("id,x_m,y_m\n1,2,3\n1,4,5\n", "trunk id 1 appears more than once"),
+        ("# a survey\nid,x_m,y_m\n\n1,2,oops\n", ":4: y_m is not a number: 'oops'"),  # the file's own line
     ],
 )
 def test_a_broken_trunk_map_is_one_clear_error_naming_the_line(tmp_path, text, message):
