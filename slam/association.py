@@ -43,13 +43,18 @@ the detections that fit one trunk unambiguously (the best assignment with such a
 another trunk costs ``prior_ambiguity_margin`` more) fix the pose (a robust fit), and from that
 tighter pose every detection is assigned again. When too few fit from the odometry's prediction
 (after a headland turn, or a start set down by eye), a correlative search over the pose's
-uncertainty (``correlative_pose``) finds where the bearings fit the map first. The rest go on
-as above: tracks, and new trunks only if ``add_prior_map(..., new_trunks=True)``.
+uncertainty (``correlative_pose``) finds where the bearings of the latest
+``prior_search_keyframes`` keyframes, moved rigidly with the pose as the estimate has them,
+fit the map (one keyframe's few bearings alias along a row of look-alike trunks), and their
+unambiguous fits together fix the pose (``fit_pose``); a search in vain makes the next wait a
+keyframe longer each time, up to the window's length. The rest go on as above: tracks, and new
+trunks only if ``add_prior_map(..., new_trunks=True)``.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import gtsam
@@ -116,6 +121,11 @@ class AssociationSettings:
     # ... and a detection re-observes one only where the best assignment with it on another
     # trunk costs this much more (d2; assign_with_margins)
     prior_ambiguity_margin: float = 6.0
+    # when too few detections fit from the odometry's prediction, the correlative search
+    # matches the detections of this many latest keyframes (moved rigidly with the pose, as
+    # the estimate has them) and their fits fix the pose together: one keyframe's bearings
+    # alias along a row of look-alike trunks
+    prior_search_keyframes: int = 5
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -145,6 +155,7 @@ class AssociationSettings:
                 (self.ray_depth_log_sigma > 0, "ray_depth_log_sigma must be > 0"),
                 (self.prior_activation_margin_m >= 0, "prior_activation_margin_m must be >= 0"),
                 (self.prior_ambiguity_margin >= 0, "prior_ambiguity_margin must be >= 0"),
+                (self.prior_search_keyframes >= 1, "prior_search_keyframes must be >= 1"),
             ),
         )
 
@@ -177,6 +188,8 @@ class AssociationDiagnostics:
     dropped_detections_by_reason: dict[str, int] = field(default_factory=dict)
     dormant_revived: int = 0  # short tracks joined by a later pass's sightings of their trunk
     prior_trunks_activated: int = 0  # prior map trunks that came within reach (in the graph)
+    pose_searches: int = 0  # correlative searches of the pose against a prior map (too few fit) ...
+    pose_searches_fitted: int = 0  # ... and those after which enough fitted to fix the pose
 
 
 # why a track never became a trunk (AssociationDiagnostics.dropped_detections_by_reason's keys),
@@ -353,6 +366,8 @@ def fuse_points(points: list[tuple[NDArray[np.float64], NDArray[np.float64]]]):
 _MIN_POSE_FIT = 3  # detections of a prior map's trunks that fix a pose
 _GRID_XY_M = 0.05  # the correlative pose search's steps
 _GRID_YAW_RAD = math.radians(0.25)
+_IDENTITY = gtsam.Pose2()
+_SEARCH_CANDIDATES = 4  # the coarse grid's best basins refined on the fine one
 
 
 def correlative_pose(
@@ -367,16 +382,21 @@ def correlative_pose(
     max_yaw_rad: float = math.radians(10.0),
     widths: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float] | None = None,
     min_gain: float = 4.0,
+    relative_xyyaw: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """The pose on a grid about ``pose`` (within 3 sigma of ``cov``, (3, 3) in the pose's
     tangent, clipped to ``min_xy_m``-``max_xy_m`` / ``min_yaw_rad``-``max_yaw_rad``: the
-    covariance is optimistic once lost; steps ``_GRID_XY_M``, ``_GRID_YAW_RAD``)
-    where the detections' bearings fit the known points (T, 2) best: each detection's d2 to
+    covariance is optimistic once lost; a coarse grid of twice the steps with the bearings
+    blurred by half a cell, its ``_SEARCH_CANDIDATES`` best basins refined at steps
+    ``_GRID_XY_M``, ``_GRID_YAW_RAD``) where the detections' bearings fit the known points
+    (T, 2) best: each detection's d2 to
     its nearest point's bearing, capped at its gate ((N,) ``gates``), summed, plus the
     offset's d2 under ``cov`` (a correlative scan match, Olson 2009, of bearings). ``widths``:
     the width cue, (N,) the detections' log widths, (T,) the points' log diameters (NaN:
-    none), (T,) the log variances and the cap of its d2. Unless the best pose's cost is at least
-    ``min_gain`` below the prediction's (about half a detection more explained), ``pose`` stands."""
+    none), (T,) the log variances and the cap of its d2. ``relative_xyyaw`` (N, 3): where each
+    detection was made from, relative to ``pose`` (the keyframes of a window moved rigidly with
+    it; None: all from ``pose``). Unless the best pose's cost is at least ``min_gain`` below the
+    prediction's (about half a detection more explained), ``pose`` stands."""
     sd = np.sqrt(np.diag(cov))
     spans = np.array(
         [
@@ -390,18 +410,29 @@ def correlative_pose(
     sigmas = np.array([m.sigma_rad for m in measurements])
     info = np.linalg.inv(cov)
 
-    def best_of(axes: list[NDArray[np.float64]]) -> tuple[NDArray[np.float64], float]:
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        costs = _grid_costs(pose, grid, points, bearings, sigmas, gates, info, widths)
-        k = int(np.argmin(costs))
-        return grid[k], float(costs[k])
+    rel = np.zeros((len(bearings), 3)) if relative_xyyaw is None else np.asarray(relative_xyyaw, float)
+    # the coarse grid (steps x 2) sees each bearing blurred by what half a cell turns it: a
+    # sharp fit between its nodes is not missed (multi-resolution, as Olson's)
+    blur = (math.sqrt(2.0) * steps[0], steps[2])
+    pairs, coarse_sigmas = _search_pairs(pose, spans + 2 * steps, points, bearings, sigmas, gates, rel, blur)
+    fine_sigmas = sigmas[pairs[0]]
 
-    # coarse (steps x 2), then the fine steps about the coarse best
-    coarse, _cost = best_of([np.arange(-span, span + step, 2 * step) for span, step in zip(spans, steps, strict=True)])
-    offset, cost = best_of(
-        [np.arange(o - 2 * step, o + 2.5 * step, step) for o, step in zip(coarse, steps, strict=True)]
-    )
-    _zero, cost_here = best_of([np.zeros(1)] * 3)
+    def costs_of(grid: NDArray[np.float64], pair_sigmas: NDArray[np.float64]) -> NDArray[np.float64]:
+        return _grid_costs(pose, grid, points, bearings, gates, info, widths, rel, pairs, pair_sigmas)
+
+    def grid_of(axes: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+    coarse = grid_of([np.arange(-span, span + step, 2 * step) for span, step in zip(spans, steps, strict=True)])
+    coarse_costs = costs_of(coarse, coarse_sigmas)
+    offset, cost = np.zeros(3), math.inf
+    for centre in _distinct_best(coarse, coarse_costs, 4 * steps, _SEARCH_CANDIDATES):  # each refined
+        fine = grid_of([np.arange(o - 2 * step, o + 2.5 * step, step) for o, step in zip(centre, steps, strict=True)])
+        fine_costs = costs_of(fine, fine_sigmas)
+        k = int(np.argmin(fine_costs))
+        if fine_costs[k] < cost:
+            offset, cost = fine[k], float(fine_costs[k])
+    cost_here = float(costs_of(np.zeros((1, 3)), fine_sigmas)[0])
     if cost_here - cost < min_gain:
         return np.asarray(pose, float)  # no clearly better place: the prediction stands
     c, s = math.cos(pose[2]), math.sin(pose[2])
@@ -409,28 +440,90 @@ def correlative_pose(
     return np.array([pose[0] + c * ox - s * oy, pose[1] + s * ox + c * oy, float(wrap_angle_rad(pose[2] + oyaw))])
 
 
-def _grid_costs(pose, offsets, points, bearings, sigmas, gates, info, widths, chunk: int = 128) -> NDArray[np.float64]:
+def _distinct_best(
+    grid: NDArray[np.float64], costs: NDArray[np.float64], apart: NDArray[np.float64], n: int
+) -> list[NDArray[np.float64]]:
+    """The ``n`` cheapest rows of ``grid`` (K, 3) none of which lies within ``apart`` (3,) of
+    a cheaper one on every axis (the best of each basin, not one basin's neighbours)."""
+    out: list[NDArray[np.float64]] = []
+    for k in np.argsort(costs):
+        if all(np.any(np.abs(grid[k] - kept) > apart) for kept in out):
+            out.append(grid[k])
+            if len(out) == n:
+                break
+    return out
+
+
+def _search_pairs(pose, spans, points, bearings, sigmas, gates, rel, blur):
+    """(detection, point) index pairs ((P,), (P,)), sorted by detection, that can fit within
+    their gate somewhere in the search box (offsets within ``spans`` (3,) of ``pose``), and
+    their blurred sigmas (P,) rad: each detection's sigma and what ``blur`` (m, rad) turns
+    its bearing to the point, summed in quadrature. The pairs left out cost the gate
+    wherever the pose is, under either sigma: leaving them out changes no cost. A detection
+    seen from ``pose * rel`` moves within (span_xy * sqrt 2 + |rel_xy| * span_yaw) of there,
+    which turns a point d away by at most asin of that over d, and the yaw by span_yaw."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    sensor = np.stack([pose[0] + c * rel[:, 0] - s * rel[:, 1], pose[1] + s * rel[:, 0] + c * rel[:, 1]], axis=1)
+    reach = math.hypot(spans[0], spans[1]) + np.hypot(rel[:, 0], rel[:, 1]) * spans[2]  # (N,)
+    d = points[None, :, :] - sensor[:, None, :]  # (N, T, 2)
+    distance = np.hypot(d[..., 0], d[..., 1])
+    turn = np.where(
+        distance > reach[:, None], np.arcsin(np.minimum(reach[:, None] / np.maximum(distance, 1e-9), 1.0)), np.pi
+    )
+    err = np.abs(wrap_angle_rad(np.arctan2(d[..., 1], d[..., 0]) - pose[2] - rel[:, 2:3] - bearings[:, None]))
+    blurred = np.hypot(sigmas[:, None], blur[0] / np.maximum(distance, 0.3) + blur[1])  # (N, T)
+    fits = err - turn - spans[2] <= np.sqrt(gates)[:, None] * blurred
+    detection, point = np.nonzero(fits)  # row-major: sorted by detection
+    return (detection, point), blurred[detection, point]
+
+
+def _grid_costs(
+    pose, offsets, points, bearings, gates, info, widths, rel, pairs, pair_sigmas, chunk: int = 256
+) -> NDArray[np.float64]:
     """``correlative_pose``'s cost of each offset (K, 3) (x, y in the robot's frame at
     ``pose``, yaw): the detections' capped d2 to their best fitting point (bearing, and the
     width cue where ``widths`` has one) plus the offset's d2 under the inverse covariance
-    ``info``."""
+    ``info``; each detection seen from ``pose`` moved by the offset, then by its ``rel``
+    (N, 3) row; only the (detection, point) ``pairs`` (``_search_pairs``) can fit, each with
+    its bearing sigma ``pair_sigmas`` (P,) rad. A bearing's error is taken as its tangent
+    (cross over dot of the ray and the point's direction; a point behind never fits): within
+    a gate the two differ by under 0.3 %, and no trigonometry is left per offset and pair."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
     out = np.einsum("ki,ij,kj->k", offsets, info, offsets)
+    pi, pt = pairs
+    paired = np.unique(pi)
+    out += gates.sum() - gates[paired].sum()  # the detections nothing can fit
+    if not len(pi):
+        return out
+    starts = np.searchsorted(pi, paired)
+    px, py = points[pt, 0], points[pt, 1]
+    rx, ry = rel[pi, 0], rel[pi, 1]
+    ray = rel[pi, 2] + bearings[pi]  # the ray's direction in the robot's frame
+    ray_c, ray_s = np.cos(ray), np.sin(ray)
+    scale = 1.0 / pair_sigmas
+    if widths is not None:
+        log_widths, log_diameters, variances, cap = widths
+        # log(width) - (log(diameter) - log(distance)); no width or no diameter: no cue
+        offset_log = log_widths[pi] - log_diameters[pt]
+        cue = np.isfinite(offset_log)
+        offset_log = np.where(cue, offset_log, 0.0)
+        inverse_variance = np.where(cue, 1.0 / variances[pt], 0.0)
     for start in range(0, len(offsets), chunk):
         o = offsets[start : start + chunk]
-        x = pose[0] + c * o[:, 0] - s * o[:, 1]
-        y = pose[1] + s * o[:, 0] + c * o[:, 1]
-        world = np.arctan2(points[None, :, 1] - y[:, None], points[None, :, 0] - x[:, None])  # (K, T)
-        yaw = pose[2] + o[:, 2]
-        err = wrap_angle_rad(world[:, None, :] - yaw[:, None, None] - bearings[None, :, None])  # (K, N, T)
-        d2 = (err / sigmas[None, :, None]) ** 2
+        x = (pose[0] + c * o[:, 0] - s * o[:, 1])[:, None]
+        y = (pose[1] + s * o[:, 0] + c * o[:, 1])[:, None]
+        yaw = pose[2] + o[:, 2][:, None]
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        dx = px - (x + cy * rx - sy * ry)  # (K, P): from the sensor to the point
+        dy = py - (y + sy * rx + cy * ry)
+        wc, ws = cy * ray_c - sy * ray_s, sy * ray_c + cy * ray_s  # the ray in the world
+        along = dx * wc + dy * ws
+        d2 = np.where(along > 0, ((dy * wc - dx * ws) / np.where(along > 0, along, 1.0) * scale) ** 2, np.inf)
         if widths is not None:
-            log_widths, log_diameters, variances, cap = widths
-            distances = np.maximum(np.hypot(points[None, :, 0] - x[:, None], points[None, :, 1] - y[:, None]), 0.3)
-            expected = log_diameters[None, :] - np.log(distances)  # (K, T)
-            width_d2 = np.minimum((log_widths[None, :, None] - expected[:, None, :]) ** 2 / variances, cap)
-            d2 = d2 + np.nan_to_num(width_d2, nan=0.0)  # no width or no diameter: no cue
-        out[start : start + chunk] += np.minimum(np.min(d2, axis=2), gates[None, :]).sum(axis=1)
+            log_distance = 0.5 * np.log(np.maximum(dx * dx + dy * dy, 0.09))
+            d2 += np.minimum((offset_log + log_distance) ** 2 * inverse_variance, cap)
+        best = np.minimum.reduceat(d2, starts, axis=1)  # (K, detections with a pair)
+        out[start : start + chunk] += np.minimum(best, gates[paired][None, :]).sum(axis=1)
     return out
 
 
@@ -449,6 +542,45 @@ def _within_sigmas(m: Measurement, pose, point, point_cov, sigmas: float) -> boo
     """Whether each component of ``m``'s residual to ``point`` is within ``sigmas``."""
     r, _h, s = _residual(m, pose, point, point_cov)
     return bool(np.all(np.abs(r) <= sigmas * np.sqrt(np.diag(s))))
+
+
+def fit_pose(
+    pose: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    matches: list[tuple[Measurement, NDArray, NDArray, gtsam.Pose2]],
+    start: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The pose (x, y, yaw) and its (3, 3) tangent covariance that best fit the prediction
+    ``pose`` / ``cov`` and the detections of known points ``matches`` (detection, point
+    (2,), its (2, 2) covariance, where it was seen from relative to the pose): Gauss-Newton
+    from ``start`` (None: ``pose``) with Huber weights (k = 1.345), then once more without
+    the detections left beyond 3 sigma."""
+    prior = gtsam.Pose2(*map(float, pose))
+    origin = prior if start is None else gtsam.Pose2(*map(float, start))
+    prior_offset = prior.localCoordinates(origin)  # the start in the prediction's tangent
+    prior_info = np.linalg.inv(cov)
+    # a detection seen from pose * rel moves with the pose's tangent through rel's adjoint
+    kept = [(m, p, c, rel, rel.inverse().AdjointMap()) for m, p, c, rel in matches]
+    for _round in range(2):
+        delta = np.zeros(3)
+        for _iteration in range(5):
+            at = origin.retract(delta)
+            info, grad = prior_info.copy(), -prior_info @ (prior_offset + delta)
+            for m, point, point_cov, rel, adjoint in kept:
+                r, h, s = _residual(m, xyyaw_of(at.compose(rel)), point, point_cov)
+                h = h @ adjoint
+                sd = np.sqrt(np.diag(s))
+                w = np.minimum(1.0, 1.345 / np.maximum(np.abs(r) / sd, 1e-12))  # Huber
+                s_inv = np.linalg.inv(s) * np.sqrt(np.outer(w, w))
+                info += h.T @ s_inv @ h
+                grad += h.T @ s_inv @ r
+            delta = delta + np.linalg.solve(info, grad)
+        at = origin.retract(delta)
+        inliers = [k for k in kept if _within_sigmas(k[0], xyyaw_of(at.compose(k[3])), k[1], k[2], 3.0)]
+        if len(inliers) == len(kept):
+            break
+        kept = inliers
+    return xyyaw_of(at), np.linalg.inv(info)
 
 
 class AssociatingSlam:
@@ -481,6 +613,10 @@ class AssociatingSlam:
         self._prior_active = np.zeros(0, bool)
         self._prior_index: dict[int, int] = {}
         self._prior_new_trunks = True
+        # the latest keyframes' (keyframe, pose id, detections) for the correlative search when lost
+        self._search_window: deque[tuple[int, int, list[Measurement]]] = deque(maxlen=settings.prior_search_keyframes)
+        self._failed_searches = 0  # in a row
+        self._next_search = 0  # the keyframe the next search may be at
 
     @property
     def has_prior_map(self) -> bool:
@@ -857,9 +993,10 @@ class AssociatingSlam:
         """(detection index, trunk id) of detections that re-observe a prior map's trunk, in two
         rounds: those that fit one trunk unambiguously (``assign_with_margins``: by at least
         ``prior_ambiguity_margin``) from the odometry's prediction of the pose fix the pose
-        (``_fit_pose``), and from that far tighter pose every detection is assigned again. The
-        trunks are taken at their estimates with the map's covariance (their correlation with
-        the pose left out)."""
+        (``fit_pose``), and from that far tighter pose every detection is assigned again. Too
+        few: the pose is searched for (``_search_pose``). The trunks are taken at their
+        estimates with the map's covariance (their correlation with the pose left out)."""
+        self._search_window.append((self._keyframe, self.slam.latest_pose_id, measurements))
         trunks = self._candidates(pose, seen_now, prior_only=True)
         base = self.slam.last_optimised_pose_id
         if not trunks or base is None:
@@ -869,55 +1006,70 @@ class AssociatingSlam:
         points = np.array([self._landmark(t) for t in trunks])
         point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
         by_dof = {d: gate_chi2(self.settings.gate_probability, d) for d in (1, 2)}  # scipy's ppf: once
-        gates = np.array([by_dof[2 if m.range_m is not None else 1] for m in measurements])
         margin = self.settings.prior_ambiguity_margin
         width_model = self._width_model(trunks)  # once per keyframe: each assignment below uses it
 
-        def unambiguous(at_pose, at_cov) -> list[tuple[int, int]]:
-            costs = predicted_d2(measurements, at_pose, at_cov, points, point_covs)
-            costs += self._width_costs(measurements, at_pose, points, width_model)
-            return [(i, j) for i, j, gap in assign_with_margins(costs, gates) if gap >= margin]
+        def gates_of(ms: list[Measurement]) -> NDArray[np.float64]:
+            return np.array([by_dof[2 if m.range_m is not None else 1] for m in ms])
 
-        first = unambiguous(pose, cov)
-        if len(first) < _MIN_POSE_FIT:  # lost: search the pose's uncertainty for where the detections fit
-            searched = correlative_pose(
-                measurements, pose, cov, points, gates, widths=self._grid_widths(measurements, width_model)
-            )
-            first = unambiguous(searched, np.diag([_GRID_XY_M**2, _GRID_XY_M**2, _GRID_YAW_RAD**2]))
-            if len(first) < _MIN_POSE_FIT:
+        def unambiguous(ms: list[Measurement], at_pose, at_cov) -> list[tuple[int, int]]:
+            costs = predicted_d2(ms, at_pose, at_cov, points, point_covs)
+            costs += self._width_costs(ms, at_pose, points, width_model)
+            return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= margin]
+
+        first = unambiguous(measurements, pose, cov)
+        if len(first) >= _MIN_POSE_FIT:
+            matches = [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
+            pose, cov = fit_pose(pose, cov, matches)
+        elif self._keyframe < self._next_search:
+            return []  # lost, and searched in vain lately: the next search sees these detections too
+        else:  # lost: search the pose's uncertainty for where the latest keyframes' detections fit
+            found = self._search_pose(pose, cov, points, point_covs, gates_of, unambiguous, width_model)
+            self.diagnostics.pose_searches += 1
+            if found is None:
+                # back off while it stays lost: every keyframe's detections still take part in a search
+                self._failed_searches += 1
+                self._next_search = self._keyframe + min(self._failed_searches, self.settings.prior_search_keyframes)
                 return []
-        pose, cov = self._fit_pose(pose, cov, [(measurements[i], points[j], point_covs[j]) for i, j in first])
-        return [(i, trunks[j]) for i, j in unambiguous(pose, cov)]
+            self._failed_searches = 0
+            self.diagnostics.pose_searches_fitted += 1
+            pose, cov = found
+        return [(i, trunks[j]) for i, j in unambiguous(measurements, pose, cov)]
 
-    def _fit_pose(
-        self, pose: NDArray[np.float64], cov: NDArray[np.float64], matches: list[tuple[Measurement, NDArray, NDArray]]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The pose (x, y, yaw) and its (3, 3) tangent covariance that best fit the prediction
-        ``pose`` / ``cov`` and the detections of known points ``matches`` (detection, point
-        (2,), its (2, 2) covariance): Gauss-Newton with Huber weights (k = 1.345), then once
-        more without the detections left beyond 3 sigma."""
-        start = gtsam.Pose2(*map(float, pose))
-        prior_info = np.linalg.inv(cov)
-        kept = list(matches)
-        for _round in range(2):
-            delta = np.zeros(3)
-            for _iteration in range(5):
-                fitted = xyyaw_of(start.retract(delta))
-                info, grad = prior_info.copy(), -prior_info @ delta
-                for m, point, point_cov in kept:
-                    r, h, s = _residual(m, fitted, point, point_cov)
-                    sd = np.sqrt(np.diag(s))
-                    w = np.minimum(1.0, 1.345 / np.maximum(np.abs(r) / sd, 1e-12))  # Huber
-                    s_inv = np.linalg.inv(s) * np.sqrt(np.outer(w, w))
-                    info += h.T @ s_inv @ h
-                    grad += h.T @ s_inv @ r
-                delta = delta + np.linalg.solve(info, grad)
-            fitted = xyyaw_of(start.retract(delta))
-            inliers = [(m, p, c) for m, p, c in kept if _within_sigmas(m, fitted, p, c, 3.0)]
-            if len(inliers) == len(kept):
-                break
-            kept = inliers
-        return fitted, np.linalg.inv(info)
+    def _search_pose(self, pose, cov, points, point_covs, gates_of, unambiguous, width_model):
+        """The latest pose (x, y, yaw) and its (3, 3) covariance from the detections of the
+        latest ``prior_search_keyframes`` keyframes (those without any count): ``correlative_pose`` over them all, each
+        keyframe where the estimate puts it relative to the latest, then each keyframe's
+        unambiguous fits at the found pose (grid-step covariance) fitted together
+        (``fit_pose``); None when fewer than ``_MIN_POSE_FIT`` fit."""
+        here = gtsam.Pose2(*map(float, pose))
+        latest = self.slam.latest_pose_id
+        oldest = self._keyframe - self.settings.prior_search_keyframes  # keyframes without detections count
+        window = [
+            (_IDENTITY if pid == latest else here.between(gtsam.Pose2(*map(float, self._pose(pid)))), ms)
+            for keyframe, pid, ms in self._search_window
+            if keyframe > oldest
+        ]
+        every = [m for _rel, ms in window for m in ms]
+        relative = np.array([xyyaw_of(rel) for rel, ms in window for _m in ms])
+        searched = correlative_pose(
+            every,
+            pose,
+            cov,
+            points,
+            gates_of(every),
+            widths=self._grid_widths(every, width_model),
+            relative_xyyaw=relative,
+        )
+        grid_cov = np.diag([_GRID_XY_M**2, _GRID_XY_M**2, _GRID_YAW_RAD**2])
+        at = gtsam.Pose2(*map(float, searched))
+        matches = []
+        for rel, ms in window:
+            for i, j in unambiguous(ms, xyyaw_of(at.compose(rel)), grid_cov):
+                matches.append((ms[i], points[j], point_covs[j], rel))
+        if len(matches) < _MIN_POSE_FIT:
+            return None
+        return fit_pose(pose, cov, matches, start=searched)
 
     def _grid_widths(self, measurements: list[Measurement], model):
         """The width cue as ``correlative_pose`` takes it, from ``_width_model``'s (None: off)."""

@@ -557,9 +557,11 @@ def localize(
     _echo(unassociated_line(summary["diagnostics"]))
     if "prior_map" in summary["diagnostics"]:
         p = summary["diagnostics"]["prior_map"]
+        a = summary["diagnostics"]["association"]
         _echo(
             f"against the prior map: {p['trunks_seen']} of its {p['trunks']} trunks seen "
-            f"({p['observations_of_prior_trunks']} bearings), {p['new_trunks']} new trunks"
+            f"({p['observations_of_prior_trunks']} bearings), {p['new_trunks']} new trunks; "
+            f"the pose searched for at {a['pose_searches']} keyframes, fixed after {a['pose_searches_fitted']}"
         )
     if summary["diameters_camera_unread"]:
         _echo(

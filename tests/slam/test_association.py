@@ -14,9 +14,11 @@ from slam.association import (
     assign,
     assign_with_margins,
     correlative_pose,
+    fit_pose,
     gate_chi2,
     predict,
 )
+from slam.graph import xyyaw_of
 from slam.metrics import association_scores
 from slam.smoother import LandmarkSlam, SlamSettings
 
@@ -381,6 +383,7 @@ def test_a_near_trunks_young_track_continues_at_the_depth_its_width_gives():
         ({"width_window": 0}, "width_window must be >= 1"),
         ({"ray_depth_diameter_m": 0.0}, "ray_depth_diameter_m must be > 0"),
         ({"ray_depth_log_sigma": -0.1}, "ray_depth_log_sigma must be > 0"),
+        ({"prior_search_keyframes": 0}, "prior_search_keyframes must be >= 1"),
     ],
 )
 def test_association_settings_out_of_range_are_one_clear_error(change, message):
@@ -489,3 +492,73 @@ def test_the_correlative_search_finds_the_pose_the_bearings_fit():
     # fit to the detections it then assigns refines it; the guess was 3 deg off
     assert np.hypot(*(found[:2] - true_pose[:2])) < 0.06
     assert abs(found[2] - true_pose[2]) < math.radians(0.75)
+
+
+def test_a_window_of_keyframes_fixes_a_pose_one_keyframes_two_bearings_cannot():
+    """Five keyframes 0.3 m apart, each seeing only its two nearest trunks: two bearings leave
+    a curve of poses that fit them exactly, so one keyframe's search settles anywhere on it
+    (measured 0.16 m and 3.25 deg off); the five moved rigidly together fit only the truth
+    (measured 1.5 cm, 0.25 deg). The coarse grid blurs the bearings: with sigmas of 0.3 deg
+    the fit is sharper than its 10 cm cells."""
+    rng = np.random.default_rng(2)
+    xs = np.arange(0.0, 14.0, 1.0)
+    jitter = rng.normal(0.0, 0.08, (2, len(xs)))  # planting: the rows are not a perfect lattice
+    points = np.vstack(
+        [
+            np.column_stack([xs + jitter[0], np.full(len(xs), 1.4)]),
+            np.column_stack([xs + 0.5 + jitter[1], np.full(len(xs), -1.4)]),
+        ]
+    )
+    true_pose = gtsam.Pose2(5.0, 0.1, 0.04)
+    measurements, relative = [], []
+    for k in (4, 3, 2, 1, 0):  # the latest last
+        rel = gtsam.Pose2(-0.3 * k, 0.0, -0.01 * k)
+        at = xyyaw_of(true_pose.compose(rel))
+        seen = sorted(
+            (z[1], float(z[0])) for z in (predict(at, p)[0] for p in points) if 0.8 < z[1] < 8.0 and abs(z[0]) < 1.0
+        )
+        for _range, bearing in seen[:2]:
+            measurements.append(Measurement(len(measurements), bearing, 0.005))
+            relative.append(xyyaw_of(rel))
+    guess = xyyaw_of(true_pose.compose(gtsam.Pose2(0.25, -0.15, math.radians(3.0))))
+    cov = np.diag([0.2**2, 0.2**2, math.radians(2.0) ** 2])
+    gates = np.full(len(measurements), gate_chi2(0.999, 1))
+    truth = xyyaw_of(true_pose)
+
+    def errors(found):
+        return np.hypot(*(found[:2] - truth[:2])), abs(found[2] - truth[2])
+
+    window = errors(correlative_pose(measurements, guess, cov, points, gates, relative_xyyaw=np.array(relative)))
+    alone = errors(correlative_pose(measurements[-2:], guess, cov, points, gates[-2:]))
+    assert window[0] < 0.03 and window[1] < math.radians(0.5), window
+    assert alone[0] > 0.1, alone  # what the window is for
+
+
+def test_fit_pose_recovers_the_pose_from_bearings_of_several_keyframes_with_their_information():
+    """Noise-free bearings from four keyframes relative to the latest: from a start 0.3 m and
+    3 deg off (the prediction 10 m loose) the fit is the truth to 1e-6, and its covariance is
+    the inverse of the information of the residuals' Jacobians taken by finite differences
+    through each keyframe's relative pose (a wrong chain through that pose fails both)."""
+    points = np.array([[2.0, 1.5], [3.5, -1.2], [6.0, 2.0], [8.0, -1.5], [4.5, 0.9]])
+    truth = gtsam.Pose2(1.0, 0.2, 0.1)
+    sigma = 0.01
+    matches = []
+    for k in range(4):
+        rel = gtsam.Pose2(-0.4 * k, 0.05 * k, -0.03 * k)
+        at = xyyaw_of(truth.compose(rel))
+        for p in points:
+            z = predict(at, p)[0]
+            matches.append((Measurement(len(matches), float(z[0]), sigma), p, np.zeros((2, 2)), rel))
+    start = xyyaw_of(truth.compose(gtsam.Pose2(0.3, -0.2, math.radians(3.0))))
+    loose = np.eye(3) * 100.0
+    fitted, cov = fit_pose(start, loose, matches, start=start)
+    assert np.allclose(fitted, xyyaw_of(truth), atol=1e-6)
+
+    def bearings_at(delta):
+        moved = truth.retract(delta)
+        return np.array([predict(xyyaw_of(moved.compose(rel)), p)[0][0] for _m, p, _c, rel in matches])
+
+    eps = 1e-6
+    jac = np.column_stack([(bearings_at(e * eps) - bearings_at(-e * eps)) / (2 * eps) for e in np.eye(3)])
+    expected = np.linalg.inv(np.linalg.inv(loose) + jac.T @ jac / sigma**2)
+    assert np.allclose(cov, expected, rtol=1e-5, atol=1e-12)
