@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gtsam
@@ -408,7 +409,7 @@ def correlative_pose(
     steps = np.array([_GRID_XY_M, _GRID_XY_M, _GRID_YAW_RAD])
     bearings = np.array([m.bearing_rad for m in measurements])
     sigmas = np.array([m.sigma_rad for m in measurements])
-    info = np.linalg.inv(cov)
+    info = np.asarray(np.linalg.inv(cov), np.float64)
 
     rel = np.zeros((len(bearings), 3)) if relative_xyyaw is None else np.asarray(relative_xyyaw, float)
     # the coarse grid (steps x 2) sees each bearing blurred by what half a cell turns it: a
@@ -454,7 +455,16 @@ def _distinct_best(
     return out
 
 
-def _search_pairs(pose, spans, points, bearings, sigmas, gates, rel, blur):
+def _search_pairs(
+    pose: NDArray[np.float64],
+    spans: NDArray[np.float64],
+    points: NDArray[np.float64],
+    bearings: NDArray[np.float64],
+    sigmas: NDArray[np.float64],
+    gates: NDArray[np.float64],
+    rel: NDArray[np.float64],
+    blur: tuple[float, float],
+) -> tuple[tuple[NDArray[np.intp], NDArray[np.intp]], NDArray[np.float64]]:
     """(detection, point) index pairs ((P,), (P,)), sorted by detection, that can fit within
     their gate somewhere in the search box (offsets within ``spans`` (3,) of ``pose``), and
     their blurred sigmas (P,) rad: each detection's sigma and what ``blur`` (m, rad) turns
@@ -478,7 +488,17 @@ def _search_pairs(pose, spans, points, bearings, sigmas, gates, rel, blur):
 
 
 def _grid_costs(
-    pose, offsets, points, bearings, gates, info, widths, rel, pairs, pair_sigmas, chunk: int = 256
+    pose: NDArray[np.float64],
+    offsets: NDArray[np.float64],
+    points: NDArray[np.float64],
+    bearings: NDArray[np.float64],
+    gates: NDArray[np.float64],
+    info: NDArray[np.float64],
+    widths: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float] | None,
+    rel: NDArray[np.float64],
+    pairs: tuple[NDArray[np.intp], NDArray[np.intp]],
+    pair_sigmas: NDArray[np.float64],
+    chunk: int = 256,
 ) -> NDArray[np.float64]:
     """``correlative_pose``'s cost of each offset (K, 3) (x, y in the robot's frame at
     ``pose``, yaw): the detections' capped d2 to their best fitting point (bearing, and the
@@ -1036,12 +1056,23 @@ class AssociatingSlam:
             pose, cov = found
         return [(i, trunks[j]) for i, j in unambiguous(measurements, pose, cov)]
 
-    def _search_pose(self, pose, cov, points, point_covs, gates_of, unambiguous, width_model):
+    def _search_pose(
+        self,
+        pose: NDArray[np.float64],
+        cov: NDArray[np.float64],
+        points: NDArray[np.float64],
+        point_covs: NDArray[np.float64],
+        gates_of: Callable[[list[Measurement]], NDArray[np.float64]],
+        unambiguous: Callable[[list[Measurement], NDArray[np.float64], NDArray[np.float64]], list[tuple[int, int]]],
+        width_model: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """The latest pose (x, y, yaw) and its (3, 3) covariance from the detections of the
-        latest ``prior_search_keyframes`` keyframes (those without any count): ``correlative_pose`` over them all, each
-        keyframe where the estimate puts it relative to the latest, then each keyframe's
-        unambiguous fits at the found pose (grid-step covariance) fitted together
-        (``fit_pose``); None when fewer than ``_MIN_POSE_FIT`` fit."""
+        latest ``prior_search_keyframes`` keyframes (those without detections count too):
+        ``correlative_pose`` over them all, each keyframe where the estimate puts it relative
+        to the latest, then each keyframe's unambiguous fits (``unambiguous``: detection and
+        trunk indices) at the found pose with the grid step's covariance, fitted together
+        (``fit_pose``); None when fewer than ``_MIN_POSE_FIT`` fit. ``points`` (T, 2) and
+        ``point_covs`` (T, 2, 2): the candidate trunks."""
         here = gtsam.Pose2(*map(float, pose))
         latest = self.slam.latest_pose_id
         oldest = self._keyframe - self.settings.prior_search_keyframes  # keyframes without detections count
