@@ -41,7 +41,8 @@ first question's order: its trunks enter the graph as the robot comes near and e
 detections are first assigned to them, from the pose's own uncertainty (not the local one):
 the detections that fit one trunk unambiguously (the best assignment with such a detection on
 another trunk costs ``prior_ambiguity_margin`` more) fix the pose (a robust fit), and from that
-tighter pose every detection is assigned again. When too few fit from the odometry's prediction
+tighter pose every detection is assigned again (on a smaller margin,
+``prior_fitted_ambiguity_margin``). When too few fit from the odometry's prediction
 (after a headland turn, or a start set down by eye), a correlative search over the pose's
 uncertainty (``correlative_pose``) finds where the bearings of the latest
 ``prior_search_keyframes`` keyframes, moved rigidly with the pose as the estimate has them,
@@ -127,6 +128,10 @@ class AssociationSettings:
     # the estimate has them) and their fits fix the pose together: one keyframe's bearings
     # alias along a row of look-alike trunks
     prior_search_keyframes: int = 5
+    # the last assignment, from the pose the first fits fixed (far tighter than the odometry's
+    # prediction), takes a detection on a smaller margin than prior_ambiguity_margin (None: the
+    # same): the far trunks along a row lie within 4-6 d2 of their neighbours
+    prior_fitted_ambiguity_margin: float | None = 4.0
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -157,6 +162,10 @@ class AssociationSettings:
                 (self.prior_activation_margin_m >= 0, "prior_activation_margin_m must be >= 0"),
                 (self.prior_ambiguity_margin >= 0, "prior_ambiguity_margin must be >= 0"),
                 (self.prior_search_keyframes >= 1, "prior_search_keyframes must be >= 1"),
+                (
+                    self.prior_fitted_ambiguity_margin is None or self.prior_fitted_ambiguity_margin >= 0,
+                    "prior_fitted_ambiguity_margin must be >= 0 (or None)",
+                ),
             ),
         )
 
@@ -1013,8 +1022,8 @@ class AssociatingSlam:
         """(detection index, trunk id) of detections that re-observe a prior map's trunk, in two
         rounds: those that fit one trunk unambiguously (``assign_with_margins``: by at least
         ``prior_ambiguity_margin``) from the odometry's prediction of the pose fix the pose
-        (``fit_pose``), and from that far tighter pose every detection is assigned again. Too
-        few: the pose is searched for (``_search_pose``). The trunks are taken at their
+        (``fit_pose``), and from that far tighter pose every detection is assigned again (by
+        ``prior_fitted_ambiguity_margin``). Too few: the pose is searched for (``_search_pose``). The trunks are taken at their
         estimates with the map's covariance (their correlation with the pose left out)."""
         self._search_window.append((self._keyframe, self.slam.latest_pose_id, measurements))
         trunks = self._candidates(pose, seen_now, prior_only=True)
@@ -1032,10 +1041,10 @@ class AssociatingSlam:
         def gates_of(ms: list[Measurement]) -> NDArray[np.float64]:
             return np.array([by_dof[2 if m.range_m is not None else 1] for m in ms])
 
-        def unambiguous(ms: list[Measurement], at_pose, at_cov) -> list[tuple[int, int]]:
+        def unambiguous(ms: list[Measurement], at_pose, at_cov, by: float = margin) -> list[tuple[int, int]]:
             costs = predicted_d2(ms, at_pose, at_cov, points, point_covs)
             costs += self._width_costs(ms, at_pose, points, width_model)
-            return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= margin]
+            return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= by]
 
         first = unambiguous(measurements, pose, cov)
         if len(first) >= _MIN_POSE_FIT:
@@ -1054,7 +1063,11 @@ class AssociatingSlam:
             self._failed_searches = 0
             self.diagnostics.pose_searches_fitted += 1
             pose, cov = found
-        return [(i, trunks[j]) for i, j in unambiguous(measurements, pose, cov)]
+        fitted_margin = self.settings.prior_fitted_ambiguity_margin
+        return [
+            (i, trunks[j])
+            for i, j in unambiguous(measurements, pose, cov, margin if fitted_margin is None else fitted_margin)
+        ]
 
     def _search_pose(
         self,

@@ -384,6 +384,7 @@ def test_a_near_trunks_young_track_continues_at_the_depth_its_width_gives():
         ({"ray_depth_diameter_m": 0.0}, "ray_depth_diameter_m must be > 0"),
         ({"ray_depth_log_sigma": -0.1}, "ray_depth_log_sigma must be > 0"),
         ({"prior_search_keyframes": 0}, "prior_search_keyframes must be >= 1"),
+        ({"prior_fitted_ambiguity_margin": -1.0}, "prior_fitted_ambiguity_margin must be >= 0"),
     ],
 )
 def test_association_settings_out_of_range_are_one_clear_error(change, message):

@@ -366,3 +366,7 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     seen = summary["diagnostics"]["prior_map"]["trunks_seen"]
     assert seen > 0.8 * len(trunks)
     assert f"against the prior map: {seen} of its {len(trunks)} trunks seen" in done.stdout
+    searched = summary["diagnostics"]["association"]
+    assert searched["pose_searches"] >= searched["pose_searches_fitted"] >= 0
+    said = f"searched for at {searched['pose_searches']} keyframes, fixed after {searched['pose_searches_fitted']}"
+    assert said in done.stdout
