@@ -433,6 +433,23 @@ def test_against_a_prior_map_the_wheels_scale_error_does_not_build_up():
     assert mapped.diagnostics.prior_trunks_activated == len(trunks)
 
 
+def test_from_the_fitted_pose_a_smaller_margin_assigns_more_detections_as_purely():
+    """The last assignment, from the pose the first fits fixed, on a margin of 4 d2 (the
+    default) instead of the first round's 6: more of the real trunks' detections go to the map
+    (measured 1559 against 1454 of 2312) and as many of them to their own trunk (98.1 against
+    97.7 %; a margin of 2: 1714 at 96.2 %)."""
+    trunks = _rows_world()
+    drive = partial(
+        _drive, trunks, False, false_rate=0.1, odometry_scale=1.05, n_steps=120, seen_within_m=12.0, max_range_m=8.0
+    )
+    smaller, truth, _poses = drive(prior_map=_survey(trunks))
+    same, _truth, _poses = drive(prior_map=_survey(trunks), prior_fitted_ambiguity_margin=None)
+    purity, n = _prior_purity(smaller, truth)
+    purity_same, n_same = _prior_purity(same, truth)
+    assert n > 1.05 * n_same, (n, n_same)
+    assert purity >= purity_same - 0.005 and purity >= 0.97, (purity, purity_same)
+
+
 def test_a_start_4_degrees_off_is_found_on_the_prior_map():
     """The robot set down by eye, its heading 4 deg off (said to within 3 deg, 0.1 m), trunks
     seen to 12 m: from so loose a pose no detection fits one trunk; the correlative search of
