@@ -7,7 +7,8 @@ Each detection is paired with the seen trunk (visible.csv, at most 90 % hidden) 
 the detection's row is nearest its column, within half the trunk's width; its true bearing and
 range are from the true base pose at the frame's stamp (truth/trajectory.tum, interpolated) to
 the trunk's base (truth/trunks.csv). Prints medians, robust sigmas (1.4826 MAD) and tails, and
-the errors in units of the sigma written to detections.csv.
+the errors in units of the sigma written to detections.csv; the bearings also by the trunk's
+true distance.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def main() -> None:
     stamps = det["stamp_ns"].astype(np.int64)
     poses = poses_at(read_tum(truth_dir / "trajectory.tum"), stamps)
     true_ids = detection_rows_truth_ids(det, visible, empty)
-    b_err, b_norm, r_err, r_norm, r_true = [], [], [], [], []
+    b_err, b_norm, b_range, r_err, r_norm, r_true = [], [], [], [], [], []
     for k in range(len(det)):
         if not np.isfinite(det["bearing_rad"][k]) or true_ids[k] < 0:
             continue
@@ -45,14 +46,15 @@ def main() -> None:
         tx, ty = trunk_xy[int(true_ids[k])]
         bearing = math.atan2(ty - y, tx - x) - yaw
         err = math.remainder(det["bearing_rad"][k] - bearing, 2 * math.pi)
+        true_range = math.hypot(tx - x, ty - y)
         b_err.append(err)
         b_norm.append(err / det["sigma_rad"][k])
+        b_range.append(true_range)
         if np.isfinite(det["range_m"][k]):
-            true_range = math.hypot(tx - x, ty - y)
             r_err.append(det["range_m"][k] - true_range)
             r_norm.append(r_err[-1] / det["range_sigma_m"][k])
             r_true.append(true_range)
-    b_err, b_norm = np.array(b_err), np.array(b_norm)
+    b_err, b_norm, b_range = np.array(b_err), np.array(b_norm), np.array(b_range)
     r_err, r_norm, r_true = np.array(r_err), np.array(r_norm), np.array(r_true)
     print(f"{args.detections}: {len(det)} detections, {len(b_err)} matched to a seen trunk, {len(r_err)} with a range")
     print()
@@ -60,11 +62,18 @@ def main() -> None:
         "| quantity | n | median error | robust sigma | 90 % of abs within | abs error / written sigma: median, 90 % |"
     )
     print("|---|---:|---:|---:|---:|---:|")
-    print(
-        f"| bearing (deg) | {len(b_err)} | {math.degrees(np.median(b_err)):+.2f} | "
-        f"{math.degrees(_robust_sigma(b_err)):.2f} | {math.degrees(np.quantile(np.abs(b_err), 0.9)):.2f} | "
-        f"{np.median(np.abs(b_norm)):.2f}, {np.quantile(np.abs(b_norm), 0.9):.2f} |"
+    bands = (("", np.ones(len(b_err), bool)),) + tuple(
+        (f", true range {lo:g}-{hi:g} m" if hi < 1e9 else f", true range >= {lo:g} m", (b_range >= lo) & (b_range < hi))
+        for lo, hi in ((0.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, 1e9))
     )
+    for band, sel in bands:  # the whole, then by the trunk's distance (near ones: the mount offset)
+        if np.any(sel):
+            e, n = b_err[sel], b_norm[sel]
+            print(
+                f"| bearing (deg){band} | {int(sel.sum())} | {math.degrees(np.median(e)):+.2f} | "
+                f"{math.degrees(_robust_sigma(e)):.2f} | {math.degrees(np.quantile(np.abs(e), 0.9)):.2f} | "
+                f"{np.median(np.abs(n)):.2f}, {np.quantile(np.abs(n), 0.9):.2f} |"
+            )
     for lo, hi in ((0.0, 4.0), (4.0, 8.0), (8.0, 1e9)):
         sel = (r_true >= lo) & (r_true < hi)
         if np.any(sel):
