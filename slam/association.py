@@ -65,7 +65,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from slam.errors import SlamError, check_settings
-from slam.graph import landmark_from_observation, landmark_key, pose_key, xyyaw_of
+from slam.graph import landmark_from_observation, landmark_key, pose2, pose_key, xyyaw_of
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 from slam.smoother import LandmarkSlam
 from slam.types import wrap_angle_rad
@@ -445,9 +445,7 @@ def correlative_pose(
     cost_here = float(costs_of(np.zeros((1, 3)), fine_sigmas)[0])
     if cost_here - cost < min_gain:
         return np.asarray(pose, float)  # no clearly better place: the prediction stands
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    ox, oy, oyaw = offset  # in the robot's frame
-    return np.array([pose[0] + c * ox - s * oy, pose[1] + s * ox + c * oy, float(wrap_angle_rad(pose[2] + oyaw))])
+    return xyyaw_of(pose2(pose).compose(pose2(offset)))  # the offset is in the robot's frame
 
 
 def _distinct_best(
@@ -521,7 +519,8 @@ def _grid_costs(
     out = np.einsum("ki,ij,kj->k", offsets, info, offsets)
     pi, pt = pairs
     paired = np.unique(pi)
-    out += gates.sum() - gates[paired].sum()  # the detections nothing can fit
+    paired_gates = gates[paired][None, :]
+    out += gates.sum() - paired_gates.sum()  # the detections nothing can fit
     if not len(pi):
         return out
     starts = np.searchsorted(pi, paired)
@@ -552,7 +551,7 @@ def _grid_costs(
             log_distance = 0.5 * np.log(np.maximum(dx * dx + dy * dy, 0.09))
             d2 += np.minimum((offset_log + log_distance) ** 2 * inverse_variance, cap)
         best = np.minimum.reduceat(d2, starts, axis=1)  # (K, detections with a pair)
-        out[start : start + chunk] += np.minimum(best, gates[paired][None, :]).sum(axis=1)
+        out[start : start + chunk] += np.minimum(best, paired_gates).sum(axis=1)
     return out
 
 
@@ -584,8 +583,8 @@ def fit_pose(
     (2,), its (2, 2) covariance, where it was seen from relative to the pose): Gauss-Newton
     from ``start`` (None: ``pose``) with Huber weights (k = 1.345), then once more without
     the detections left beyond 3 sigma."""
-    prior = gtsam.Pose2(*map(float, pose))
-    origin = prior if start is None else gtsam.Pose2(*map(float, start))
+    prior = pose2(pose)
+    origin = prior if start is None else pose2(start)
     prior_offset = prior.localCoordinates(origin)  # the start in the prediction's tangent
     prior_info = np.linalg.inv(cov)
     # a detection seen from pose * rel moves with the pose's tangent through rel's adjoint
@@ -704,7 +703,7 @@ class AssociatingSlam:
 
     def add_odometry(self, pose_id: int, increment_xyyaw, covariance) -> None:
         self.slam.add_odometry(pose_id, increment_xyyaw, covariance)
-        self._odo_since_update.append((gtsam.Pose2(*map(float, increment_xyyaw)), np.asarray(covariance, float)))
+        self._odo_since_update.append((pose2(increment_xyyaw), np.asarray(covariance, float)))
 
     def update(self) -> None:
         self._activate_prior_near(self.slam.latest_pose_xyyaw)
@@ -1086,11 +1085,11 @@ class AssociatingSlam:
         trunk indices) at the found pose with the grid step's covariance, fitted together
         (``fit_pose``); None when fewer than ``_MIN_POSE_FIT`` fit. ``points`` (T, 2) and
         ``point_covs`` (T, 2, 2): the candidate trunks."""
-        here = gtsam.Pose2(*map(float, pose))
+        here = pose2(pose)
         latest = self.slam.latest_pose_id
         oldest = self._keyframe - self.settings.prior_search_keyframes  # keyframes without detections count
         window = [
-            (_IDENTITY if pid == latest else here.between(gtsam.Pose2(*map(float, self._pose(pid)))), ms)
+            (_IDENTITY if pid == latest else here.between(pose2(self._pose(pid))), ms)
             for keyframe, pid, ms in self._search_window
             if keyframe > oldest
         ]
@@ -1106,7 +1105,7 @@ class AssociatingSlam:
             relative_xyyaw=relative,
         )
         grid_cov = np.diag([_GRID_XY_M**2, _GRID_XY_M**2, _GRID_YAW_RAD**2])
-        at = gtsam.Pose2(*map(float, searched))
+        at = pose2(searched)
         matches = []
         for rel, ms in window:
             for i, j in unambiguous(ms, xyyaw_of(at.compose(rel)), grid_cov):
