@@ -8,7 +8,8 @@ the detection's row is nearest its column, within half the trunk's width; its tr
 range are from the true base pose at the frame's stamp (truth/trajectory.tum, interpolated) to
 the trunk's base (truth/trunks.csv). Prints medians, robust sigmas (1.4826 MAD) and tails, and
 the errors in units of the sigma written to detections.csv; the bearings also by the trunk's
-true distance.
+true distance. Where detections.csv has them, the same for the bearings and ranges from the
+camera centre (camera_bearing_rad, camera_range_m: the bag's mount).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np
 def main() -> None:
     from slam.io import read_tum
     from vitrude.evaluate import detection_rows_truth_ids
+    from vitrude.pipeline import camera_of_bag
     from vitrude.sim.simulate import read_truth_trunks, read_visible_by_stamp
     from vitrude.sim.truth_bearings import poses_at
 
@@ -35,28 +37,50 @@ def main() -> None:
     visible, empty = read_visible_by_stamp(truth_dir)
     ids, xy = read_truth_trunks(truth_dir)
     trunk_xy = {int(i): (float(x), float(y)) for i, (x, y) in zip(ids, xy, strict=True)}
-    stamps = det["stamp_ns"].astype(np.int64)
-    poses = poses_at(read_tum(truth_dir / "trajectory.tum"), stamps)
+    poses = poses_at(read_tum(truth_dir / "trajectory.tum"), det["stamp_ns"].astype(np.int64))
     true_ids = detection_rows_truth_ids(det, visible, empty)
+    print(f"{args.detections}: {len(det)} detections")
+    _table("from base_link (bearing_rad, range_m)", det, poses, true_ids, trunk_xy, (0.0, 0.0), "")
+    if "camera_bearing_rad" in (det.dtype.names or ()):
+        camera = camera_of_bag(next(args.run.glob("*.mcap")), None)
+        mount = (float(camera.mount.x_m), float(camera.mount.y_m))
+        _table(
+            f"from the camera centre, {mount} m in base_link (camera_*)",
+            det,
+            poses,
+            true_ids,
+            trunk_xy,
+            mount,
+            "camera_",
+        )
+
+
+def _table(title, det, poses, true_ids, trunk_xy, origin_xy, prefix: str) -> None:
+    """The errors of the ``prefix`` columns against the true bearing and range from
+    ``origin_xy`` (base frame) at the true pose, by the trunk's true distance from there."""
+    bearings, ranges = det[f"{prefix}bearing_rad"], det[f"{prefix}range_m"]
+    range_sigmas = det[f"{prefix}range_sigma_m"]
     b_err, b_norm, b_range, r_err, r_norm, r_true = [], [], [], [], [], []
     for k in range(len(det)):
-        if not np.isfinite(det["bearing_rad"][k]) or true_ids[k] < 0:
+        if not np.isfinite(bearings[k]) or true_ids[k] < 0:
             continue
         x, y, yaw = poses[k]
+        ox = x + math.cos(yaw) * origin_xy[0] - math.sin(yaw) * origin_xy[1]
+        oy = y + math.sin(yaw) * origin_xy[0] + math.cos(yaw) * origin_xy[1]
         tx, ty = trunk_xy[int(true_ids[k])]
-        bearing = math.atan2(ty - y, tx - x) - yaw
-        err = math.remainder(det["bearing_rad"][k] - bearing, 2 * math.pi)
-        true_range = math.hypot(tx - x, ty - y)
+        err = math.remainder(bearings[k] - (math.atan2(ty - oy, tx - ox) - yaw), 2 * math.pi)
+        true_range = math.hypot(tx - ox, ty - oy)
         b_err.append(err)
         b_norm.append(err / det["sigma_rad"][k])
         b_range.append(true_range)
-        if np.isfinite(det["range_m"][k]):
-            r_err.append(det["range_m"][k] - true_range)
-            r_norm.append(r_err[-1] / det["range_sigma_m"][k])
+        if np.isfinite(ranges[k]):
+            r_err.append(ranges[k] - true_range)
+            r_norm.append(r_err[-1] / range_sigmas[k])
             r_true.append(true_range)
     b_err, b_norm, b_range = np.array(b_err), np.array(b_norm), np.array(b_range)
     r_err, r_norm, r_true = np.array(r_err), np.array(r_norm), np.array(r_true)
-    print(f"{args.detections}: {len(det)} detections, {len(b_err)} matched to a seen trunk, {len(r_err)} with a range")
+    print()
+    print(f"{title}: {len(b_err)} matched to a seen trunk, {len(r_err)} with a range")
     print()
     print(
         "| quantity | n | median error | robust sigma | 90 % of abs within | abs error / written sigma: median, 90 % |"

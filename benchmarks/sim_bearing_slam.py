@@ -42,7 +42,7 @@ import numpy as np
 
 def main() -> None:
     from slam.io import format_trunk_map_csv, read_tum, write_tum
-    from slam.keyframes import dead_reckoning
+    from slam.keyframes import dead_reckoning, sensor_pose
     from slam.localize import localize, observation_keyframes
     from slam.loop_closure import RegistrationSettings
     from slam.metrics import (
@@ -115,6 +115,14 @@ def main() -> None:
     parser.add_argument("--survey-without-diameters", action="store_true", help="the survey has no diameters")
     parser.add_argument("--prior-map", type=Path, default=None, help="localize against this trunks.csv")
     parser.add_argument(
+        "--sensor-xy-m",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("X", "Y"),
+        help="the bearings measured from a sensor this far ahead and left of base_link (m), and localized so",
+    )
+    parser.add_argument(
         "--decompose",
         action="store_true",
         help="also solve with our ids minus their mistakes, and with the true ids one trunk per pass",
@@ -150,16 +158,20 @@ def main() -> None:
     )
     seen = seen_in_visible_csv(truth_dir, frame_stamps, bs)
     true_at_frames = poses_at(truth, frame_stamps)
+    sensor_xy_m = (float(args.sensor_xy_m[0]), float(args.sensor_xy_m[1]))
+    sensor_at_frames = np.array([sensor_pose(p, sensor_xy_m) for p in true_at_frames])
     observations, obs_truth = bearings_from_truth(
-        frame_stamps, true_at_frames, seen, trunk_ids, trunk_xy, bs, trunk_diameters
+        frame_stamps, sensor_at_frames, seen, trunk_ids, trunk_xy, bs, trunk_diameters
     )
 
     prior = prior_map(args, trunk_ids, trunk_xy, trunk_diameters)
     start = tuple(true_at_frames[0])
-    result = localize(odometry, observations, settings, start, prior_map=prior)
+    result = localize(odometry, observations, settings, start, prior_map=prior, sensor_xy_m=sensor_xy_m)
     # the true ids are the survey's ids (an earlier run's map has its own)
     oracle_prior = prior if args.survey_sigma_m is not None else None
-    oracle = localize(odometry, observations, settings, start, known_ids=obs_truth, prior_map=oracle_prior)
+    oracle = localize(
+        odometry, observations, settings, start, known_ids=obs_truth, prior_map=oracle_prior, sensor_xy_m=sensor_xy_m
+    )
     est_unaligned = ate(result.trajectory, truth, align=False)
     oracle_unaligned = ate(oracle.trajectory, truth, align=False)
     est_ate = ate(result.trajectory, truth, align=True)
@@ -259,7 +271,9 @@ def main() -> None:
                 per_pass_ids(obs_truth, keyframe, pass_gap),
             ),
         ):
-            ref = localize(odometry, observations, settings, start, known_ids=ids, prior_map=oracle_prior)
+            ref = localize(
+                odometry, observations, settings, start, known_ids=ids, prior_map=oracle_prior, sensor_xy_m=sensor_xy_m
+            )
             ref_ate = ate(ref.trajectory, truth, align=True)
             ref_sim = ate(ref.trajectory, truth, align=True, with_scale=True)
             summary[f"{key}_ate_rmse_m"] = ref_ate.rmse_m

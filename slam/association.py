@@ -48,8 +48,11 @@ uncertainty (``correlative_pose``) finds where the bearings of the latest
 ``prior_search_keyframes`` keyframes, moved rigidly with the pose as the estimate has them,
 fit the map (one keyframe's few bearings alias along a row of look-alike trunks), and their
 unambiguous fits together fix the pose (``fit_pose``); a search in vain makes the next wait a
-keyframe longer each time, up to the window's length. The rest go on as above: tracks, and new
-trunks only if ``add_prior_map(..., new_trunks=True)``.
+keyframe longer each time, up to the window's length. Against the map the width cue may be
+one-sided (``prior_width_narrow_cost_cap`` 0, ``prior_width_wide_cost_cap`` large): a detection
+too wide for a trunk where it is costs (the trunk is too far for it), one too narrow does not
+(a partly hidden trunk looks far). The rest go
+on as above: tracks, and new trunks only if ``add_prior_map(..., new_trunks=True)``.
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import gtsam
 import numpy as np
@@ -71,6 +75,26 @@ from slam.smoother import LandmarkSlam
 from slam.types import wrap_angle_rad
 
 _NO_MATCH = 1e9
+
+
+class GridWidths(NamedTuple):
+    """The width cue as ``correlative_pose`` takes it: (N,) the detections' log widths (NaN:
+    none), (T,) the points' log diameters (NaN: none) and (T,) the variances of a log width
+    about its prediction, and the most its d2 adds for a detection narrower than its point
+    would look (``narrow_cap``) and for one wider (``wide_cap``; inf: uncapped)."""
+
+    log_widths: NDArray[np.float64]
+    log_diameters: NDArray[np.float64]
+    variances: NDArray[np.float64]
+    narrow_cap: float
+    wide_cap: float
+
+
+def width_d2(excess: NDArray[np.float64], inverse_variance, narrow_cap: float, wide_cap: float) -> NDArray[np.float64]:
+    """The width cue's d2 of log-width excesses (> 0: wider than predicted), capped at
+    ``narrow_cap`` below zero and ``wide_cap`` above."""
+    d2 = excess**2 * inverse_variance
+    return np.where(excess < 0, np.minimum(d2, narrow_cap), np.minimum(d2, wide_cap))
 
 
 @dataclass(frozen=True)
@@ -132,6 +156,15 @@ class AssociationSettings:
     # prediction), takes a detection on a smaller margin than prior_ambiguity_margin (None: the
     # same): the far trunks along a row lie within 4-6 d2 of their neighbours
     prior_fitted_ambiguity_margin: float | None = 4.0
+    # against a prior map a detection narrower than its trunk would look from where it is costs
+    # up to prior_width_narrow_cost_cap (d2), a wider one (the trunk too far for it) up to
+    # prior_width_wide_cost_cap (None: width_cost_cap, as continuity's; a large one: uncapped). A
+    # detector's widths are too narrow at times (partly hidden, a side edge missed: a fifth of
+    # its widths 2-6 times too narrow), seldom too wide (1 % over 2.6 times): one-sided (0 and
+    # large) fewer detections go to wrong trunks, but the localization was not better on the
+    # measured runs (docs/benchmarks.md, session 17), so both stay continuity's by default
+    prior_width_narrow_cost_cap: float | None = None
+    prior_width_wide_cost_cap: float | None = None
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -165,6 +198,12 @@ class AssociationSettings:
                 (
                     self.prior_fitted_ambiguity_margin is None or self.prior_fitted_ambiguity_margin >= 0,
                     "prior_fitted_ambiguity_margin must be >= 0 (or None)",
+                ),
+                (
+                    all(
+                        c is None or c >= 0 for c in (self.prior_width_narrow_cost_cap, self.prior_width_wide_cost_cap)
+                    ),
+                    "prior_width_narrow_cost_cap and prior_width_wide_cost_cap must be >= 0 (or None)",
                 ),
             ),
         )
@@ -390,7 +429,7 @@ def correlative_pose(
     max_xy_m: float = 1.0,
     min_yaw_rad: float = math.radians(2.0),
     max_yaw_rad: float = math.radians(10.0),
-    widths: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float] | None = None,
+    widths: GridWidths | None = None,
     min_gain: float = 4.0,
     relative_xyyaw: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
@@ -402,8 +441,7 @@ def correlative_pose(
     (T, 2) best: each detection's d2 to
     its nearest point's bearing, capped at its gate ((N,) ``gates``), summed, plus the
     offset's d2 under ``cov`` (a correlative scan match, Olson 2009, of bearings). ``widths``:
-    the width cue, (N,) the detections' log widths, (T,) the points' log diameters (NaN:
-    none), (T,) the log variances and the cap of its d2. ``relative_xyyaw`` (N, 3): where each
+    the width cue (``GridWidths``). ``relative_xyyaw`` (N, 3): where each
     detection was made from, relative to ``pose`` (the keyframes of a window moved rigidly with
     it; None: all from ``pose``). Unless the best pose's cost is at least ``min_gain`` below the
     prediction's (about half a detection more explained), ``pose`` stands."""
@@ -501,7 +539,7 @@ def _grid_costs(
     bearings: NDArray[np.float64],
     gates: NDArray[np.float64],
     info: NDArray[np.float64],
-    widths: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], float] | None,
+    widths: GridWidths | None,
     rel: NDArray[np.float64],
     pairs: tuple[NDArray[np.intp], NDArray[np.intp]],
     pair_sigmas: NDArray[np.float64],
@@ -530,7 +568,7 @@ def _grid_costs(
     ray_c, ray_s = np.cos(ray), np.sin(ray)
     scale = 1.0 / pair_sigmas
     if widths is not None:
-        log_widths, log_diameters, variances, cap = widths
+        log_widths, log_diameters, variances, narrow_cap, wide_cap = widths
         # log(width) - (log(diameter) - log(distance)); no width or no diameter: no cue
         offset_log = log_widths[pi] - log_diameters[pt]
         cue = np.isfinite(offset_log)
@@ -549,7 +587,7 @@ def _grid_costs(
         d2 = np.where(along > 0, ((dy * wc - dx * ws) / np.where(along > 0, along, 1.0) * scale) ** 2, np.inf)
         if widths is not None:
             log_distance = 0.5 * np.log(np.maximum(dx * dx + dy * dy, 0.09))
-            d2 += np.minimum((offset_log + log_distance) ** 2 * inverse_variance, cap)
+            d2 += width_d2(offset_log + log_distance, inverse_variance, narrow_cap, wide_cap)
         best = np.minimum.reduceat(d2, starts, axis=1)  # (K, detections with a pair)
         out[start : start + chunk] += np.minimum(best, paired_gates).sum(axis=1)
     return out
@@ -698,8 +736,8 @@ class AssociatingSlam:
         self.diagnostics.prior_trunks_activated += 1
 
     # ---- the LandmarkSlam side ---------------------------------------------------------------
-    def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0)) -> None:
-        self.slam.add_first_pose(pose_id, pose_xyyaw)
+    def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0), covariance=None) -> None:
+        self.slam.add_first_pose(pose_id, pose_xyyaw, covariance)
 
     def add_odometry(self, pose_id: int, increment_xyyaw, covariance) -> None:
         self.slam.add_odometry(pose_id, increment_xyyaw, covariance)
@@ -1114,12 +1152,18 @@ class AssociatingSlam:
             return None
         return fit_pose(pose, cov, matches, start=searched)
 
-    def _grid_widths(self, measurements: list[Measurement], model):
+    def _grid_widths(self, measurements: list[Measurement], model) -> GridWidths | None:
         """The width cue as ``correlative_pose`` takes it, from ``_width_model``'s (None: off)."""
         if model is None:
             return None
         log_widths = np.array([math.log(m.width_rad) if m.width_rad else np.nan for m in measurements])
-        return log_widths, model[0], model[1], self.settings.width_cost_cap
+        return GridWidths(log_widths, model[0], model[1], *self._prior_width_caps())
+
+    def _prior_width_caps(self) -> tuple[float, float]:
+        """The prior map's width cue's caps: narrower than predicted, wider (inf: uncapped)."""
+        narrow, wide = self.settings.prior_width_narrow_cost_cap, self.settings.prior_width_wide_cost_cap
+        cap = self.settings.width_cost_cap
+        return (cap if narrow is None else narrow), (cap if wide is None else wide)
 
     def _width_model(self, trunks: list[int]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """The width cue's prediction per trunk: (T,) log diameters (NaN: none known) and (T,)
@@ -1142,18 +1186,17 @@ class AssociatingSlam:
     def _width_costs(
         self, measurements: list[Measurement], pose: NDArray[np.float64], points: NDArray[np.float64], model
     ) -> NDArray[np.float64]:
-        """(detections, trunks) the width cue's capped d2 (``model``: ``_width_model``'s for the
-        trunks at points (T, 2)): 0 where the cue is off, a detection has no width or a trunk
-        no diameter."""
+        """(detections, trunks) the prior map's width cue's d2 (``model``: ``_width_model``'s
+        for the trunks at points (T, 2); capped as ``_prior_width_caps`` says): 0 where the cue is off, a detection has no width or a trunk no diameter."""
         out = np.zeros((len(measurements), len(points)))
         if model is None:
             return out
         log_diameters, variances = model
+        caps = self._prior_width_caps()
         expected = log_diameters - np.log(np.maximum(np.hypot(*(points - pose[:2]).T), 0.3))
         for i, m in enumerate(measurements):
-            if m.width_rad:
-                d2 = np.minimum((math.log(m.width_rad) - expected) ** 2 / variances, self.settings.width_cost_cap)
-                out[i] = np.nan_to_num(d2, nan=0.0)
+            if m.width_rad:  # > 0: wider than the trunk would look
+                out[i] = np.nan_to_num(width_d2(math.log(m.width_rad) - expected, 1.0 / variances, *caps), nan=0.0)
         return out
 
     def _candidates(self, pose: NDArray[np.float64], seen_now: set[int], prior_only: bool = False) -> list[int]:

@@ -98,8 +98,10 @@ def scaled_between_factor(i: int, j: int, increment_xyyaw, covariance) -> gtsam.
     )
 
 
-def prior_factor(i: int, pose_xyyaw, sigmas) -> gtsam.PriorFactorPose2:
-    return gtsam.PriorFactorPose2(pose_key(i), pose2(pose_xyyaw), gaussian(sigmas))
+def prior_factor(i: int, pose_xyyaw, sigmas=None, covariance=None) -> gtsam.PriorFactorPose2:
+    """A prior on pose ``i``: diagonal ``sigmas`` (x m, y m, yaw rad) or a (3, 3) ``covariance``."""
+    model = gaussian(sigmas) if covariance is None else gaussian_from_covariance(covariance)
+    return gtsam.PriorFactorPose2(pose_key(i), pose2(pose_xyyaw), model)
 
 
 def observation_factor(

@@ -136,3 +136,32 @@ def trajectory_at_odometry(
         out[n] = pose
     out[:, 2] = wrap_angle_rad(out[:, 2])
     return Trajectory2D(track.stamps_ns.copy(), out)
+
+
+def sensor_adjoint(sensor_xy_m: tuple[float, float]) -> NDArray[np.float64]:
+    """(3, 3) how a perturbation of the base pose moves a sensor mounted at ``sensor_xy_m``
+    (m, base frame, the base's heading): ``Ad(T^-1)`` of the mount T in GTSAM's Pose2 tangent
+    [x, y, yaw], so that (base * Exp(xi)) * T = (base * T) * Exp(Ad @ xi)."""
+    sx, sy = (float(v) for v in sensor_xy_m)
+    return np.array([[1.0, 0.0, -sy], [0.0, 1.0, sx], [0.0, 0.0, 1.0]])
+
+
+def sensor_pose(base_xyyaw: NDArray[np.float64], sensor_xy_m: tuple[float, float]) -> NDArray[np.float64]:
+    """(3,) the pose of a sensor mounted at ``sensor_xy_m`` on a base at ``base_xyyaw``."""
+    return Pose2D(*base_xyyaw).compose(Pose2D(*sensor_xy_m, 0.0)).as_array()
+
+
+def base_pose(sensor_xyyaw: NDArray[np.float64], sensor_xy_m: tuple[float, float]) -> NDArray[np.float64]:
+    """``sensor_pose``'s inverse: (3,) the base's pose from its sensor's."""
+    return Pose2D(*sensor_xyyaw).compose(Pose2D(*sensor_xy_m, 0.0).inverse()).as_array()
+
+
+def sensor_increment(
+    increment_xyyaw: NDArray[np.float64], covariance: NDArray[np.float64], sensor_xy_m: tuple[float, float]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """An increment of the base (in the earlier base frame) and its (3, 3) covariance as the
+    sensor's: T^-1 * increment * T, and Ad(T^-1) covariance Ad(T^-1)^T (``sensor_adjoint``)."""
+    mount = Pose2D(*sensor_xy_m, 0.0)
+    moved = mount.inverse().compose(Pose2D(*increment_xyyaw)).compose(mount).as_array()
+    ad = sensor_adjoint(sensor_xy_m)
+    return moved, ad @ np.asarray(covariance, np.float64) @ ad.T

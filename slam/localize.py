@@ -18,14 +18,24 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from slam.association import AssociatingSlam, AssociationSettings, Measurement
 from slam.errors import RecordError, check_settings
-from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
+from slam.keyframes import (
+    KeyframeSettings,
+    OdometryTrack,
+    base_pose,
+    is_keyframe,
+    odometry_increment,
+    sensor_adjoint,
+    sensor_increment,
+    sensor_pose,
+    trajectory_at_odometry,
+)
 from slam.landmarks import DiameterSettings, trunk_diameters_m
 from slam.loop_closure import RegistrationSettings, TrunkSightings, closure_pairs, find_closures, merge_ids
 from slam.smoother import LandmarkSlam, SlamSettings
@@ -96,9 +106,13 @@ def localize(
     start_pose_xyyaw=(0.0, 0.0, 0.0),
     known_ids: Sequence[int] | NDArray[np.int64] | None = None,
     prior_map: TrunkMap | None = None,
+    sensor_xy_m: tuple[float, float] = (0.0, 0.0),
 ) -> SlamResult:
     """Run the back end over a recorded run (see the module). The map frame is the pose
-    ``start_pose_xyyaw`` at the first keyframe. ``known_ids`` (one per observation, < 0:
+    ``start_pose_xyyaw`` at the first keyframe. ``sensor_xy_m``: where the observations'
+    bearings and ranges are measured from, in the base frame (m; a camera's mount, facing the
+    base's heading): the graph's poses are then that sensor's, the odometry moved to it, and the
+    results are the base's again. ``known_ids`` (one per observation, < 0:
     leave it out) replaces the data association, e.g. to measure what association costs.
     With ``settings.loop_closure`` (and no ``known_ids``) the run is then re-solved with the
     ids that registering its map's stretches merged, for up to ``loop_closure_rounds`` rounds.
@@ -109,7 +123,7 @@ def localize(
     prior = None if prior_map is None else _prior_covariances(prior_map, settings.prior_map)
     if prior is not None and settings.loop_closure is not None:
         raise RecordError("a prior map and the post-run loop closure (loop_closure) together are not supported")
-    result = _solve(odometry, observations, settings, start_pose_xyyaw, known_ids, prior)
+    result = _solve(odometry, observations, settings, start_pose_xyyaw, known_ids, prior, sensor_xy_m)
     if known_ids is not None or settings.loop_closure is None:
         return result
     association = result.diagnostics["association"]
@@ -124,7 +138,8 @@ def localize(
         )
         if not pairs:
             break
-        result = _solve(odometry, observations, settings, start_pose_xyyaw, merge_ids(result.trunk_ids, pairs), None)
+        merged = merge_ids(result.trunk_ids, pairs)
+        result = _solve(odometry, observations, settings, start_pose_xyyaw, merged, None, sensor_xy_m)
         rebuilds += result.diagnostics["isam2_rebuilds"]
     result.diagnostics["association"] = association
     result.diagnostics["isam2_rebuilds"] = rebuilds
@@ -195,9 +210,11 @@ def _solve(
     start_pose_xyyaw,
     known_ids: Sequence[int] | NDArray[np.int64] | None,
     prior_map: TrunkMap | None,
+    sensor_xy_m: tuple[float, float],
 ) -> SlamResult:
     """One pass of the back end over the run: associated by the front end, or ``known_ids``;
-    ``prior_map`` (with the covariances to use) known before it."""
+    ``prior_map`` (with the covariances to use) known before it; the graph's poses those of
+    the sensor at ``sensor_xy_m``."""
     t0 = time.perf_counter()
     track = OdometryTrack(odometry)
     by_stamp: dict[int, list[int]] = {}
@@ -208,12 +225,12 @@ def _solve(
     if not stamps:
         raise RecordError("no observation falls inside the odometry's time span")
     slam_settings, odometry_scale = settings.slam, settings.odometry_covariance_scale
+    first_sigmas = np.array(slam_settings.first_pose_sigmas, np.float64)
     if prior_map is not None:
         p = settings.prior_map
-        slam_settings = replace(
-            slam_settings, first_pose_sigmas=(p.start_sigma_m, p.start_sigma_m, math.radians(p.start_sigma_deg))
-        )
+        first_sigmas = np.array([p.start_sigma_m, p.start_sigma_m, math.radians(p.start_sigma_deg)])
         odometry_scale *= p.odometry_covariance_factor
+    ad = sensor_adjoint(sensor_xy_m)
     front = AssociatingSlam(LandmarkSlam(slam_settings), settings.association)
     if prior_map is not None:
         front.add_prior_map(
@@ -233,11 +250,12 @@ def _solve(
             continue
         n = len(kf_stamps)
         if last_pose is None:
-            front.add_first_pose(0, start_pose_xyyaw)
+            start = sensor_pose(np.asarray(start_pose_xyyaw, np.float64), sensor_xy_m)
+            front.add_first_pose(0, start, ad @ np.diag(first_sigmas**2) @ ad.T)
         else:
             assert last_cov is not None  # set with last_pose
             increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
-            front.add_odometry(n, increment, inc_cov * odometry_scale)
+            front.add_odometry(n, *sensor_increment(increment, inc_cov * odometry_scale, sensor_xy_m))
         if known_ids is None:
             front.observe([_measurement(k, observations[k]) for k in by_stamp[stamp]])
         else:
@@ -249,7 +267,7 @@ def _solve(
         last_pose, last_cov = pose, cov
     front.finish()
     est = front.estimate(polish=True)
-    kf = Trajectory2D(np.array(kf_stamps, np.int64), est.poses_xyyaw)
+    kf = Trajectory2D(np.array(kf_stamps, np.int64), np.array([base_pose(p, sensor_xy_m) for p in est.poses_xyyaw]))
     trunk_ids = np.full(len(observations), -1, np.int64)
     for k, t in front.associations.items():
         if t is not None:

@@ -197,10 +197,13 @@ class LandmarkSlam:
         self._new.add(factor)
         self.graph.add(factor)
 
-    def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0)) -> None:
+    def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0), covariance=None) -> None:
+        """The first pose, its prior's (3, 3) ``covariance`` or, when None, the settings'
+        ``first_pose_sigmas``."""
         if self._last_pose_id is not None:
             raise SlamError("the first pose was already added")
-        self._add(prior_factor(pose_id, pose_xyyaw, self.settings.first_pose_sigmas))
+        sigmas = self.settings.first_pose_sigmas if covariance is None else None
+        self._add(prior_factor(pose_id, pose_xyyaw, sigmas, covariance))
         self._new_values.insert(pose_key(pose_id), pose2(pose_xyyaw))
         self._last_pose_id, self._last_pose = pose_id, pose2(pose_xyyaw)
         self._pose_ids.append(pose_id)

@@ -193,21 +193,24 @@ def bearing_observation(
     sigma_u_px: float = 3.0,
     sigma_v_px: float = 6.0,
     ground_slope_rad: float = 0.05,
+    from_camera: bool = False,
 ) -> BearingObservation:
-    """A :class:`BearingObservation` from a :class:`TrunkDetection`.
+    """A :class:`BearingObservation` from a :class:`TrunkDetection`, measured from the base_link
+    origin or, with ``from_camera``, from the camera centre (its mount's x, y; the base's
+    heading): what a back end that knows where the camera sits (``slam.localize(...,
+    sensor_xy_m=)``) needs, with no distance to move it by.
 
-    Bearing (base frame, CCW+): with a range, the direction from the base_link origin to the
-    trunk's ground point; without one, of the vertical plane through the trunk's column seen
-    from the camera centre, moved to the base_link origin at the distance its apparent width
-    gives (``width_px``, a ``NOMINAL_TRUNK_DIAMETER_M`` trunk) when known (else the mount offset
-    adds an error of about offset / distance).
-    sigma_rad = sigma_u / fx.
+    Bearing (CCW+): with a range, the direction to the trunk's ground point; without one, of the
+    vertical plane through the trunk's column seen from the camera centre, for the base_link
+    origin moved there at the distance its apparent width gives (``width_px``, a
+    ``NOMINAL_TRUNK_DIAMETER_M`` trunk) when known (else the mount offset adds an error of
+    about offset / distance). sigma_rad = sigma_u / fx.
 
-    Range: when the base row is seen and its ray meets the ground ahead, the distance from the
-    base_link origin to that ground point, assuming the ground is locally flat. Its sigma
-    combines the base-row uncertainty ``sigma_v_px`` (propagated through the ray) with a local
-    ground slope of ``ground_slope_rad`` (terraces are flat, but not perfectly): honest, and it
-    grows quickly with distance.
+    Range: when the base row is seen and its ray meets the ground ahead, the distance to that
+    ground point, assuming the ground is locally flat. Its sigma combines the base-row
+    uncertainty ``sigma_v_px`` (propagated through the ray) with a local ground slope of
+    ``ground_slope_rad`` (terraces are flat, but not perfectly): honest, and it grows quickly
+    with distance.
     """
     from vitrude.records import BearingObservation
 
@@ -217,26 +220,27 @@ def bearing_observation(
     v_column = detection.v_px
     sigma_rad = sigma_u_px / k.fx_px
     width_rad = detection.width_px / k.fx_px if detection.width_px else None  # small angles
+    origin = camera.mount.translation_base_m[:2] if from_camera else np.zeros(2)
     # the ground point under a leaning trunk: its axis's column at the base row, when known
     u_ground = detection.u_px if detection.u_base_px is None else detection.u_base_px
     ground = ground_point_from_pixel(u_ground, v_ref, camera) if detection.v_base_px is not None else None
     if ground is None:
         bearing = float(bearing_from_pixel(detection.u_px, v_ref if v_column is None else v_column, camera))
-        if detection.width_px:  # from the camera centre to base_link, at the distance the width gives
+        if detection.width_px and not from_camera:  # to base_link, at the distance the width gives
             distance = k.fx_px * NOMINAL_TRUNK_DIAMETER_M / detection.width_px
             camera_xy = camera.mount.translation_base_m[:2]
             point = camera_xy + distance * np.array([np.cos(bearing), np.sin(bearing)])
             bearing = float(np.arctan2(point[1], point[0]))
         return BearingObservation(detection.stamp_ns, bearing, sigma_rad, None, None, float(detection.score), width_rad)
-    range_m = float(np.hypot(*ground))
-    bearing = float(np.arctan2(ground[1], ground[0]))
+    range_m = float(np.hypot(*(ground - origin)))
+    bearing = float(np.arctan2(*(ground - origin)[::-1]))
     # range sensitivity to the base row, by central difference
     up = ground_point_from_pixel(u_ground, v_ref - 1.0, camera)
     down = ground_point_from_pixel(u_ground, v_ref + 1.0, camera)
     if up is None or down is None:
         dr_dv = range_m  # at the horizon: the range is unbounded
     else:
-        dr_dv = abs(float(np.hypot(*up)) - float(np.hypot(*down))) / 2.0
+        dr_dv = abs(float(np.hypot(*(up - origin))) - float(np.hypot(*(down - origin)))) / 2.0
     height = camera.mount.z_m
     # a slope s tilts the ground: at distance r the ground is r*s higher or lower, which moves
     # the intersection by about r * (r * s / h)

@@ -58,6 +58,11 @@ class RobustKernelOpt(StrEnum):
     cauchy = "cauchy"
 
 
+class BearingsFromOpt(StrEnum):
+    base_link = "base_link"
+    camera = "camera"
+
+
 class ImportFormatOpt(StrEnum):
     folders = "folders"
     yolo = "yolo"
@@ -446,6 +451,13 @@ def localize(
             "(trunks with ranges only: give --ranges-within-m).",
         ),
     ] = False,
+    bearings_from: Annotated[
+        BearingsFromOpt,
+        typer.Option(
+            help="Where the bearings are measured from: base_link (moved there at a nominal trunk's distance) or "
+            "the camera centre (detections.csv's camera_* columns; the graph then knows the mount).",
+        ),
+    ] = BearingsFromOpt.base_link,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
     image_topic: Annotated[
         str | None,
@@ -517,6 +529,7 @@ def localize(
         settings_set or [],
         topics,
         prior,
+        bearings_from.value,
     )
     if summary["odometry_scale_rejected"] is not None:
         _echo(

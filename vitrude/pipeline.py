@@ -91,24 +91,43 @@ def _iter_source(source: Path, image_topic: str | None) -> Iterator[tuple[str, i
 
 
 def _bearing_columns(detection, camera, ground_slope_deg: float = 3.0) -> list[str]:
-    """bearing_rad, sigma_rad, range_m, range_sigma_m, width_rad of a detection ('' when
-    unknown); the range sigma allows for a local ground slope of ``ground_slope_deg``."""
-    if camera is None:
+    """bearing_rad, sigma_rad, range_m, range_sigma_m, width_rad of a detection, from the
+    base_link origin ('' when unknown); the range sigma allows for a local ground slope of
+    ``ground_slope_deg``."""
+    obs = _observation(detection, camera, ground_slope_deg, from_camera=False)
+    if obs is None:
         return ["", "", "", "", ""]
+    rng = ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
+    width = "" if obs.width_rad is None else f"{obs.width_rad:.6f}"
+    return [f"{obs.bearing_rad:.5f}", f"{obs.sigma_rad:.5f}", *rng, width]
+
+
+def _camera_bearing_columns(detection, camera, ground_slope_deg: float = 3.0) -> list[str]:
+    """camera_bearing_rad, camera_range_m, camera_range_sigma_m of a detection: from the camera
+    centre ('' when unknown; the bearing's sigma is sigma_rad's)."""
+    obs = _observation(detection, camera, ground_slope_deg, from_camera=True)
+    if obs is None:
+        return ["", "", ""]
+    rng = ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
+    return [f"{obs.bearing_rad:.5f}", *rng]
+
+
+def _observation(detection, camera, ground_slope_deg: float, from_camera: bool):
+    """``vitrude.camera.bearing_observation`` with the detector's sigmas (None without a camera)."""
+    if camera is None:
+        return None
     import math
 
     from vitrude.camera import bearing_observation
 
-    obs = bearing_observation(
+    return bearing_observation(
         detection,
         camera,
         sigma_u_px=BEARING_SIGMA_PX,
         sigma_v_px=BASE_ROW_SIGMA_PX,
         ground_slope_rad=math.radians(ground_slope_deg),
+        from_camera=from_camera,
     )
-    rng = ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
-    width = "" if obs.width_rad is None else f"{obs.width_rad:.6f}"
-    return [f"{obs.bearing_rad:.5f}", f"{obs.sigma_rad:.5f}", *rng, width]
 
 
 def detect_to_folder(
@@ -165,6 +184,9 @@ def detect_to_folder(
                     "v_px",
                     "width_px",
                     "u_base_px",
+                    "camera_bearing_rad",
+                    "camera_range_m",
+                    "camera_range_sigma_m",
                 ]
             )
             for name, stamp, rgb in _iter_source(source, image_topic):
@@ -194,6 +216,7 @@ def detect_to_folder(
                             "" if d.v_px is None else f"{d.v_px:.1f}",
                             "" if d.width_px is None else f"{d.width_px:.1f}",
                             "" if d.u_base_px is None else f"{d.u_base_px:.1f}",
+                            *_camera_bearing_columns(d, camera, ground_slope_deg),
                         ]
                     )
                 if not bag or (annotate_every and n_images % annotate_every == 0):
@@ -248,12 +271,17 @@ LOCALIZE_FILES = (
 )
 
 
-def read_detection_bearings(path: Path, ranges_within_m: float | None = None) -> tuple[list, NDArray[np.int64], int]:
+def read_detection_bearings(
+    path: Path, ranges_within_m: float | None = None, from_camera: bool = False
+) -> tuple[list, NDArray[np.int64], int]:
     """The bearing observations of a ``detections.csv`` (rows without a bearing are left out),
     the 0-based detection row of each and the number of rows. A range is kept when it is at most
     ``ranges_within_m`` (None: bearings only): the detector's flat-ground ranges are honest
     within about 4-8 m (docs/detection.md). The apparent width is read where there is one
-    (the ``width_rad`` column; files written before it have none)."""
+    (the ``width_rad`` column; files written before it have none). ``from_camera``: the
+    bearings and ranges from the camera centre (``camera_bearing_rad``, ``camera_range_m``,
+    ``camera_range_sigma_m``; a file without them, written before them, says so), else from
+    base_link."""
     from slam.errors import RecordError
     from slam.types import BearingObservation
 
@@ -267,14 +295,23 @@ def read_detection_bearings(path: Path, ranges_within_m: float | None = None) ->
         missing = {"stamp_ns", "bearing_rad", "sigma_rad", "range_m", "range_sigma_m"} - set(reader.fieldnames or ())
         if missing:
             raise VitrudeError(f"{path}: not a vitrude detections.csv (no column {', '.join(sorted(missing))})")
+        if from_camera and not _has_camera_bearings(reader.fieldnames):
+            raise VitrudeError(
+                f"{path}: no camera_bearing_rad column (written by an older vitrude detect): detect again, "
+                "or localize from its base_link bearings"
+            )
+        prefix = "camera_" if from_camera else ""  # the same columns, from the camera centre
+        bearing_column, range_column, sigma_column = (
+            f"{prefix}{c}" for c in ("bearing_rad", "range_m", "range_sigma_m")
+        )
         for k, row in enumerate(reader):
             n_rows = k + 1
-            if not row["bearing_rad"]:
+            if not row[bearing_column]:
                 continue
             try:
-                stamp, bearing, sigma = int(row["stamp_ns"]), float(row["bearing_rad"]), float(row["sigma_rad"])
-                rng = float(row["range_m"]) if row["range_m"] else None
-                rng_sigma = float(row["range_sigma_m"]) if row["range_sigma_m"] else None
+                stamp, bearing, sigma = int(row["stamp_ns"]), float(row[bearing_column]), float(row["sigma_rad"])
+                rng = float(row[range_column]) if row[range_column] else None
+                rng_sigma = float(row[sigma_column]) if row[sigma_column] else None
                 width = float(row["width_rad"]) if row.get("width_rad") else None
                 if rng is None or ranges_within_m is None or rng > ranges_within_m:
                     rng = rng_sigma = None
@@ -287,6 +324,10 @@ def read_detection_bearings(path: Path, ranges_within_m: float | None = None) ->
             f"{path}: no detection has a bearing (the bag needs CameraInfo and a /tf_static camera mount)"
         )
     return observations, np.array(rows, np.int64), n_rows
+
+
+def _has_camera_bearings(fieldnames) -> bool:
+    return {"camera_bearing_rad", "camera_range_m", "camera_range_sigma_m"} <= set(fieldnames or ())
 
 
 def localize_settings(
@@ -366,6 +407,7 @@ def localize_to_folder(
     settings_set: Sequence[str] = (),
     topics: TopicChoice | None = None,
     prior_map: PriorMapChoice | None = None,
+    bearings_from: str = "base_link",
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
     writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
@@ -377,7 +419,9 @@ def localize_to_folder(
     (``vitrude.config.with_assignments`` on ``localize_settings``'s). ``topics``: the bag's
     odometry and image topics by name (None: found by type). ``prior_map``: localize against
     it (the trajectory and map in its frame; against the truth the ATE is then also taken
-    without alignment)."""
+    without alignment). ``bearings_from``: "base_link" (detections.csv's bearing_rad, range_m)
+    or "camera" (its camera_* columns, measured from the camera centre: the back end's poses
+    are then the camera's, ``slam.localize(..., sensor_xy_m=)`` the bag's mount)."""
     import json
     import shutil
 
@@ -398,13 +442,19 @@ def localize_to_folder(
     if estimate_scale is None:
         estimate_scale = ranges_within_m is not None
     prior = None if prior_map is None else read_trunk_map_csv(prior_map.path)
-    observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m)
+    if bearings_from not in ("base_link", "camera"):
+        raise VitrudeError(f"bearings_from must be 'base_link' or 'camera', got {bearings_from!r}")
+    from_camera = bearings_from == "camera"
+    observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m, from_camera)
     with BagReader(bag, topics) as reader:
         odometry_topic = reader.odometry_topic()
         odometry = list(reader.odometry())
         camera, camera_unread = _diameters_camera(reader)
-    if len(odometry) < 2:
-        raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
+    sensor_xy_m = (0.0, 0.0)
+    if from_camera:
+        if camera is None:
+            raise VitrudeError(f"--bearings-from camera: {camera_unread}; the mount is where they are measured from")
+        sensor_xy_m = (float(camera.mount.x_m), float(camera.mount.y_m))
     settings = with_assignments(  # a wrong --set: `vitrude localize` has said so before reading
         localize_settings(
             odometry_covariance_scale,
@@ -421,7 +471,7 @@ def localize_to_folder(
         start = prior_map.start_pose_xyyaw
         if prior_map.sigma_m is not None:
             settings = replace(settings, prior_map=replace(settings.prior_map, sigma_m=prior_map.sigma_m))
-    result = localize(odometry, observations, settings, start, prior_map=prior)
+    result = localize(odometry, observations, settings, start, prior_map=prior, sensor_xy_m=sensor_xy_m)
     dead = dead_reckoning(odometry)
     trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv
     trunk_ids[rows] = result.trunk_ids
@@ -430,6 +480,9 @@ def localize_to_folder(
         "detections": str(detections),
         "odometry_topic": odometry_topic,
         "bearings": len(observations),
+        # where they are measured from: base_link, or the camera centre (at sensor_xy_m in base_link)
+        "bearings_from": bearings_from,
+        "sensor_xy_m": list(sensor_xy_m),
         "with_range": int(sum(o.range_m is not None for o in observations)),
         "with_width": int(sum(o.width_rad is not None for o in observations)),
         "ranges_within_m": ranges_within_m,

@@ -75,6 +75,7 @@ def _drive(
     start_offset=(0.0, 0.0, 0.0),
     slam_overrides=None,
     seen_within_m=6.0,
+    narrow_fraction=0.0,
     **assoc,
 ):
     """Drive down the alley; returns (AssociatingSlam, true ids per detection index, truth
@@ -83,8 +84,9 @@ def _drive(
     (diameter over distance, 0.17 log-sigma; clutter 0.01-0.1 rad); ``prior_map`` ((ids,
     points, covariances)) is known before the run; the wheels read ``odometry_scale`` times
     the travel; the first pose is given ``start_offset`` off the truth (robot frame);
-    trunks are seen within ``seen_within_m``; ``slam_overrides`` and ``assoc`` override slam
-    and association settings."""
+    trunks are seen within ``seen_within_m``; a ``narrow_fraction`` of the widths are 2-6
+    times too narrow (as a detector's, of a trunk partly hidden); ``slam_overrides`` and
+    ``assoc`` override slam and association settings."""
     rng = np.random.default_rng(seed)
     width_rng = np.random.default_rng([seed, 1])  # the same bearings with widths or without
     settings = SlamSettings(
@@ -122,6 +124,8 @@ def _drive(
                 sigma_r = 0.05 if range_sigma_fraction is None else range_sigma_fraction * r
                 truth_ids.append(j)
                 width = None if diameters_m is None else diameters_m[j] / r * math.exp(width_rng.normal(0, 0.17))
+                if width is not None and width_rng.random() < narrow_fraction:
+                    width /= math.exp(width_rng.uniform(math.log(2.0), math.log(6.0)))
                 measurements.append(
                     Measurement(
                         len(truth_ids) - 1,
@@ -448,6 +452,41 @@ def test_from_the_fitted_pose_a_smaller_margin_assigns_more_detections_as_purely
     purity_same, n_same = _prior_purity(same, truth)
     assert n > 1.05 * n_same, (n, n_same)
     assert purity >= purity_same - 0.005 and purity >= 0.97, (purity, purity_same)
+
+
+def test_against_a_prior_map_a_narrow_width_is_no_evidence_against_a_near_trunk():
+    """A fifth of the widths 2-6 times too narrow (as the detector's: partly hidden trunks),
+    trunks seen to 14 m: the one-sided width cue against a map (only a detection wider than its
+    trunk would look costs, uncapped) gives fewer detections to the wrong trunk than the
+    default, capped at 4 both ways (continuity's cap in vitrude localize) at about as many assigned
+    (measured, seeds 0 and 2: 21 and 16 wrong of 1747 and 1763 against 46 and 43 of 1765 and
+    1810; capped at 4 on the narrow side only, 75 and 15 of 1839 and 1819)."""
+    trunks = _rows_world()
+    diameters = 0.06 + 0.02 * (np.arange(len(trunks)) % 5)
+    prior = (*_survey(trunks), diameters)
+    drive = partial(
+        _drive,
+        trunks,
+        False,
+        odometry_scale=1.05,
+        n_steps=120,
+        seen_within_m=14.0,
+        max_range_m=8.0,
+        prior_map=prior,
+        diameters_m=diameters,
+        narrow_fraction=0.2,
+        width_log_sigma=0.17,
+    )
+    wrong, assigned = {}, {}
+    for one_sided in (True, False):
+        caps = {"prior_width_narrow_cost_cap": 0.0, "prior_width_wide_cost_cap": 1e9} if one_sided else {}
+        for seed in (0, 2):
+            front, truth, _poses = drive(seed=seed, width_cost_cap=4.0, **caps)
+            purity, n = _prior_purity(front, truth)
+            wrong[one_sided] = wrong.get(one_sided, 0) + round((1.0 - purity) * n)
+            assigned[one_sided] = assigned.get(one_sided, 0) + n
+    assert wrong[True] <= 0.75 * wrong[False], wrong
+    assert assigned[True] >= 0.97 * assigned[False], assigned
 
 
 def test_a_start_4_degrees_off_is_found_on_the_prior_map():

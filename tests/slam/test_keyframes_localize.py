@@ -273,3 +273,81 @@ def test_a_prior_map_without_covariances_needs_one_sigma_and_no_post_run_loop_cl
         )
     with pytest.raises(RecordError, match="sigma_m must be > 0"):
         PriorMapSettings(sigma_m=0.0)
+
+
+def test_sensor_frame_adjoint_and_increment_agree_with_gtsam():
+    """The odometry moved to a sensor mounted at (0.6, 0.1): the increment is the sensor poses'
+    between (T^-1 inc T), and the covariance maps by GTSAM's Pose2 adjoint of T^-1, so that a
+    perturbation of the base's increment moves the sensor's as the Jacobian says."""
+    import gtsam
+
+    from slam.keyframes import base_pose, sensor_adjoint, sensor_increment, sensor_pose
+
+    mount = (0.6, 0.1)
+    np.testing.assert_allclose(sensor_adjoint(mount), gtsam.Pose2(*mount, 0.0).inverse().AdjointMap(), atol=1e-15)
+    a, b = np.array([1.0, 2.0, 0.5]), np.array([1.8, 2.5, 0.9])
+    inc = Pose2D(*a).between(Pose2D(*b)).as_array()
+    cov = np.diag([1e-4, 4e-5, 1e-5])
+    moved, moved_cov = sensor_increment(inc, cov, mount)
+    np.testing.assert_allclose(
+        moved, Pose2D(*sensor_pose(a, mount)).between(Pose2D(*sensor_pose(b, mount))).as_array(), atol=1e-12
+    )
+    np.testing.assert_allclose(base_pose(sensor_pose(b, mount), mount), b, atol=1e-12)
+    # a small perturbation xi of the base's increment moves the sensor's by Ad xi
+    xi = np.array([1e-5, -2e-5, 3e-5])
+    base_moved = gtsam.Pose2(*inc).retract(xi)
+    sensor_moved = sensor_increment(np.array([base_moved.x(), base_moved.y(), base_moved.theta()]), cov, mount)[0]
+    delta = gtsam.Pose2(*moved).localCoordinates(gtsam.Pose2(*sensor_moved))
+    np.testing.assert_allclose(delta, sensor_adjoint(mount) @ xi, atol=1e-9)
+    ad = sensor_adjoint(mount)
+    np.testing.assert_allclose(moved_cov, ad @ cov @ ad.T, atol=1e-15)
+
+
+def _offset_camera_run(mount):
+    """Noise-free: a base driving a gentle curve past two rows of trunks, bearings measured from
+    a camera at ``mount`` (base frame, the base's heading), exact odometry: (odometry,
+    observations, their trunk ids, true poses, stamps, trunks)."""
+    xs = np.arange(0.0, 12.0, 1.0)
+    trunks = np.vstack(
+        [np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs + 0.5, np.full(len(xs), -1.4)])]
+    )
+    n = 121
+    stamps = (np.arange(n) * 100_000_000).astype(np.int64)
+    truth = np.column_stack([np.linspace(-2.0, 10.0, n), 0.2 * np.sin(np.linspace(0, 3, n)), np.zeros(n)])
+    truth[:, 2] = np.arctan2(np.gradient(truth[:, 1]), np.gradient(truth[:, 0]))
+    odometry = _odometry_along(truth, stamps, sigma=(1e-4, 1e-4, 1e-5))
+    observations, ids = [], []
+    for k in range(n):
+        x, y, yaw = truth[k]
+        cx = x + math.cos(yaw) * mount[0] - math.sin(yaw) * mount[1]
+        cy = y + math.sin(yaw) * mount[0] + math.cos(yaw) * mount[1]
+        for j, (tx, ty) in enumerate(trunks):
+            b = math.remainder(math.atan2(ty - cy, tx - cx) - yaw, 2 * math.pi)
+            if 0.5 < math.hypot(tx - cx, ty - cy) < 6.0 and abs(b) < 0.8:
+                observations.append(BearingObservation(int(stamps[k]), b, math.radians(0.2)))
+                ids.append(j)
+    return odometry, observations, np.array(ids), truth, stamps, trunks
+
+
+def test_localize_with_bearings_from_an_offset_camera_recovers_the_trunks_exactly():
+    """Known answer: noise-free bearings from a camera 0.6 m ahead and 0.1 m left of base_link,
+    the true ids: with ``sensor_xy_m`` the trunks and the base's trajectory come back to 1e-6 m
+    (measured: 1e-14); taken as bearings from base_link the same data maps them 0.6 m off."""
+    mount = (0.6, 0.1)
+    odometry, observations, ids, truth, stamps, trunks = _offset_camera_run(mount)
+    settings = LocalizeSettings(keyframes=KeyframeSettings(min_distance_m=0.2), slam=SlamSettings(min_parallax_deg=2.0))
+    reference = Trajectory2D(stamps, truth)
+
+    def worst_trunk_error(result) -> float:
+        return max(
+            float(np.linalg.norm(xy - trunks[t]))
+            for t, xy in zip(result.trunk_map.ids, result.trunk_map.positions_xy_m, strict=True)
+        )
+
+    known = localize(odometry, observations, settings, tuple(truth[0]), known_ids=ids, sensor_xy_m=mount)
+    assert len(known.trunk_map) >= len(np.unique(ids)) - 2  # the first of each row: too little parallax
+    assert worst_trunk_error(known) < 1e-6, worst_trunk_error(known)
+    assert ate(known.trajectory, reference, align=False).max_m < 1e-6
+    np.testing.assert_allclose(known.keyframes.poses_xyyaw[0], truth[0], atol=1e-6)  # the base's, not the camera's
+    wrong = localize(odometry, observations, settings, tuple(truth[0]), known_ids=ids)
+    assert worst_trunk_error(wrong) > 0.3, worst_trunk_error(wrong)

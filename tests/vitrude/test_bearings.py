@@ -24,6 +24,23 @@ def test_noise_free_detection_gives_true_bearing_and_range(trunk_xy):
     assert obs.sigma_rad == pytest.approx(3.0 / 500.0)
 
 
+@pytest.mark.parametrize("trunk_xy", [(2.0, 1.1), (4.0, -0.9), (1.5, 0.6)])
+@pytest.mark.parametrize("with_base", [True, False])
+def test_from_the_camera_the_bearing_and_range_are_the_camera_centres_exactly(trunk_xy, with_base):
+    """``from_camera``: measured from the mount's (x, y), whether the range is seen or not, and
+    with no width's distance needed (a width given changes nothing)."""
+    import dataclasses
+
+    seen = _detection_of(trunk_xy)  # without the base row: the column measured at that row
+    det = dataclasses.replace(seen, width_px=25.0, v_base_px=seen.v_base_px if with_base else None, v_px=seen.v_base_px)
+    obs = bearing_observation(det, CAMERA, from_camera=True)
+    dx, dy = trunk_xy[0] - CAMERA.mount.x_m, trunk_xy[1] - CAMERA.mount.y_m
+    assert obs.bearing_rad == pytest.approx(math.atan2(dy, dx), abs=1e-9)
+    assert (obs.range_m is not None) == with_base
+    if with_base:
+        assert obs.range_m == pytest.approx(math.hypot(dx, dy), abs=1e-9)
+
+
 def test_range_sigma_grows_with_distance():
     sigmas = [bearing_observation(_detection_of((d, 0.8)), CAMERA).range_sigma_m for d in (1.5, 3.0, 6.0, 12.0)]
     assert all(a < b for a, b in zip(sigmas, sigmas[1:], strict=False))

@@ -133,7 +133,7 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     lines = (out / "detections.csv").read_text().splitlines()
     assert (
         lines[0] == "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,width_rad,v_px,"
-        "width_px,u_base_px"
+        "width_px,u_base_px,camera_bearing_rad,camera_range_m,camera_range_sigma_m"
     )
     if len(lines) > 1:  # the bag has CameraInfo and /tf_static: every detection has a bearing
         assert all(row.split(",")[5] != "" for row in lines[1:])
@@ -188,6 +188,27 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     diameters = summary["settings"]["diameters"]
     assert diameters["min_width_rad"] == pytest.approx(MIN_DIAMETER_WIDTH_PX / camera.intrinsics.fx_px)
     assert diameters["viewpoint_xy_m"] == pytest.approx(list(camera.mount.translation_base_m[:2]))
+    # the bearings from base_link by default; from the camera centre on request, the graph's
+    # poses then the camera's (the results the base's)
+    assert summary["bearings_from"] == "base_link" and summary["sensor_xy_m"] == [0.0, 0.0]
+    cam = run(
+        "--quiet", "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out",
+        str(tmp_path / "loc1"), "--bearings-from", "camera", "--truth", str(outputs.truth_dir),
+    )  # fmt: skip
+    assert cam.returncode == 0, cam.stderr
+    summary1 = json.loads((tmp_path / "loc1" / "summary.json").read_text())
+    assert summary1["bearings_from"] == "camera"
+    assert summary1["sensor_xy_m"] == pytest.approx(list(camera.mount.translation_base_m[:2]))
+    assert summary1["bearings"] == summary["bearings"] and 0 <= summary1["truth"]["ate_rmse_m"] < 1.0
+    # a detections.csv written before the camera columns: one line saying so, nothing written
+    older = tmp_path / "older.csv"
+    older.write_text("".join(",".join(r.split(",")[:13]) + "\n" for r in lines))
+    refused = run(
+        "--quiet", "localize", str(outputs.bag), "--detections", str(older), "--out", str(tmp_path / "loc3"),
+        "--bearings-from", "camera",
+    )  # fmt: skip
+    assert refused.returncode != 0 and "no camera_bearing_rad column" in refused.stderr, refused.stderr
+    assert "Traceback" not in refused.stderr and not (tmp_path / "loc3" / "summary.json").exists()
     if summary["with_width"]:  # a detections.csv written before the width column: said, and localized
         old = tmp_path / "old.csv"
         old.write_text("".join(",".join(r.split(",")[:9] + r.split(",")[10:]) + "\n" for r in lines))

@@ -48,6 +48,22 @@ def test_widths_are_read_where_the_file_has_them(tmp_path):
     assert read_detection_bearings(old)[0][0].width_rad is None
 
 
+def test_bearings_from_the_camera_centre_are_read_from_their_own_columns(tmp_path):
+    """``from_camera``: camera_bearing_rad, camera_range_m, camera_range_sigma_m instead of the
+    base_link columns; a file written before them says so."""
+    header = HEADER.replace("\n", ",camera_bearing_rad,camera_range_m,camera_range_sigma_m\n")
+    path = tmp_path / "d.csv"
+    path.write_text(header + "/cam,100,10.0,300.0,1.2,0.50000,0.01000,3.500,0.400,290.0,12.0,0.52000,3.300,0.380\n")
+    base, _, _ = read_detection_bearings(path, ranges_within_m=4.0)
+    camera, _, _ = read_detection_bearings(path, ranges_within_m=4.0, from_camera=True)
+    assert (base[0].bearing_rad, base[0].range_m, base[0].range_sigma_m) == pytest.approx((0.5, 3.5, 0.4))
+    assert (camera[0].bearing_rad, camera[0].range_m, camera[0].range_sigma_m) == pytest.approx((0.52, 3.3, 0.38))
+    assert camera[0].sigma_rad == pytest.approx(0.01)
+    old = _write(tmp_path / "old.csv", ["/cam,100,10.0,,1.2,0.5,0.01,,,290.0,12.0\n"])
+    with pytest.raises(VitrudeError, match="no camera_bearing_rad column .*detect again"):
+        read_detection_bearings(old, from_camera=True)
+
+
 @pytest.mark.parametrize(
     "text, message",
     [
