@@ -51,8 +51,8 @@ unambiguous fits together fix the pose (``fit_pose``); a search in vain makes th
 keyframe longer each time, up to the window's length. Against the map the width cue may be
 one-sided (``prior_width_narrow_cost_cap`` 0, ``prior_width_wide_cost_cap`` large): a detection
 too wide for a trunk where it is costs (the trunk is too far for it), one too narrow does not
-(a partly hidden trunk looks far). The rest go
-on as above: tracks, and new trunks only if ``add_prior_map(..., new_trunks=True)``.
+(a partly hidden trunk looks far). The rest go on as above: tracks, and new trunks only if
+``add_prior_map(..., new_trunks=True)``.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class GridWidths(NamedTuple):
     """The width cue as ``correlative_pose`` takes it: (N,) the detections' log widths (NaN:
     none), (T,) the points' log diameters (NaN: none) and (T,) the variances of a log width
     about its prediction, and the most its d2 adds for a detection narrower than its point
-    would look (``narrow_cap``) and for one wider (``wide_cap``; inf: uncapped)."""
+    would look (``narrow_cap``) and for one wider (``wide_cap``)."""
 
     log_widths: NDArray[np.float64]
     log_diameters: NDArray[np.float64]
@@ -1160,7 +1160,7 @@ class AssociatingSlam:
         return GridWidths(log_widths, model[0], model[1], *self._prior_width_caps())
 
     def _prior_width_caps(self) -> tuple[float, float]:
-        """The prior map's width cue's caps: narrower than predicted, wider (inf: uncapped)."""
+        """The prior map's width cue's caps (d2): narrower than predicted, and wider."""
         narrow, wide = self.settings.prior_width_narrow_cost_cap, self.settings.prior_width_wide_cost_cap
         cap = self.settings.width_cost_cap
         return (cap if narrow is None else narrow), (cap if wide is None else wide)
@@ -1187,7 +1187,8 @@ class AssociatingSlam:
         self, measurements: list[Measurement], pose: NDArray[np.float64], points: NDArray[np.float64], model
     ) -> NDArray[np.float64]:
         """(detections, trunks) the prior map's width cue's d2 (``model``: ``_width_model``'s
-        for the trunks at points (T, 2); capped as ``_prior_width_caps`` says): 0 where the cue is off, a detection has no width or a trunk no diameter."""
+        for the trunks at points (T, 2); capped as ``_prior_width_caps`` says): 0 where the cue
+        is off, a detection has no width or a trunk no diameter."""
         out = np.zeros((len(measurements), len(points)))
         if model is None:
             return out

@@ -201,10 +201,10 @@ def bearing_observation(
     sensor_xy_m=)``) needs, with no distance to move it by.
 
     Bearing (CCW+): with a range, the direction to the trunk's ground point; without one, of the
-    vertical plane through the trunk's column seen from the camera centre, for the base_link
-    origin moved there at the distance its apparent width gives (``width_px``, a
-    ``NOMINAL_TRUNK_DIAMETER_M`` trunk) when known (else the mount offset adds an error of
-    about offset / distance). sigma_rad = sigma_u / fx.
+    vertical plane through the trunk's column seen from the camera centre (from base_link: moved
+    there at the distance its apparent width gives, ``width_px`` and a
+    ``NOMINAL_TRUNK_DIAMETER_M`` trunk, when known; else the mount offset adds an error of about
+    offset / distance). sigma_rad = sigma_u / fx.
 
     Range: when the base row is seen and its ray meets the ground ahead, the distance to that
     ground point, assuming the ground is locally flat. Its sigma combines the base-row
