@@ -115,6 +115,12 @@ def main() -> None:
     parser.add_argument("--survey-without-diameters", action="store_true", help="the survey has no diameters")
     parser.add_argument("--prior-map", type=Path, default=None, help="localize against this trunks.csv")
     parser.add_argument(
+        "--width-narrow-fraction",
+        type=float,
+        default=0.0,
+        help="this fraction of the true widths 2-6 times too narrow (the detector's: about 0.2)",
+    )
+    parser.add_argument(
         "--sensor-xy-m",
         type=float,
         nargs=2,
@@ -155,6 +161,7 @@ def main() -> None:
         range_within_m=args.ranges_within_m,
         seed=args.seed,
         ranged_only=args.ranged_only,
+        width_narrow_fraction=args.width_narrow_fraction,
     )
     seen = seen_in_visible_csv(truth_dir, frame_stamps, bs)
     true_at_frames = poses_at(truth, frame_stamps)

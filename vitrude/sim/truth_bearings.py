@@ -42,6 +42,10 @@ class TruthBearingSettings:
     width_log_bias: float = -0.10
     width_log_sigma: float = 0.17
     false_width_rad: tuple[float, float] = (0.006, 0.03)
+    # ... and this fraction of the true ones 2-6 times narrower still (log-uniform): the
+    # detector's narrow tail (partly hidden trunks, a side edge missed; a fifth of its widths on
+    # the default run, docs/benchmarks.md session 17)
+    width_narrow_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         if self.ranged_only and self.range_within_m is None:
@@ -49,6 +53,8 @@ class TruthBearingSettings:
         low, high = self.false_width_rad
         if self.width_log_sigma < 0 or not 0 < low <= high:
             raise ConfigError("truth bearings: width_log_sigma must be >= 0 and false_width_rad 0 < low <= high")
+        if not 0 <= self.width_narrow_fraction <= 1:
+            raise ConfigError("truth bearings: width_narrow_fraction must be within [0, 1]")
 
 
 def bearings_from_truth(
@@ -85,6 +91,8 @@ def bearings_from_truth(
             width = None
             if trunk_diameter_m is not None:
                 noise = width_rng.normal(settings.width_log_bias, settings.width_log_sigma)
+                if settings.width_narrow_fraction and width_rng.random() < settings.width_narrow_fraction:
+                    noise -= width_rng.uniform(math.log(2.0), math.log(6.0))
                 width = min(float(trunk_diameter_m[index[int(t)]]) / max(r, 0.05) * math.exp(noise), 3.0)
             bearing = float(math.remainder(b, 2 * math.pi))
             obs.append(BearingObservation(int(stamp), bearing, sigma, range_m, range_sigma, width_rad=width))

@@ -62,3 +62,26 @@ def test_widths_are_the_diameter_over_the_distance_with_the_detectors_error():
     assert len(false) == 6 and all(0.006 <= w <= 0.03 for w in false)
     ratio = [o.width_rad / (diameters[t - 7] / np.hypot(*xy[t - 7])) for o, t in zip(obs, truth, strict=True) if t >= 0]
     assert not np.allclose(ratio, 1.0)
+
+
+def test_a_fraction_of_the_widths_is_two_to_six_times_too_narrow_as_the_detectors():
+    """``width_narrow_fraction``: that share of the true widths 2-6 times narrower (and the
+    rest exact here); 0, the default, draws nothing more (the widths as before)."""
+    stamps = np.arange(400, dtype=np.int64)
+    poses = np.zeros((400, 3))
+    ids = np.array([7], np.int64)
+    xy = np.array([[3.0, 0.0]])
+    seen = [ids] * 400
+    exact = dict(false_fraction=0.0, width_log_bias=0.0, width_log_sigma=0.0, seed=4)
+    obs, _ = bearings_from_truth(
+        stamps, poses, seen, ids, xy, TruthBearingSettings(**exact, width_narrow_fraction=0.2), np.array([0.1])
+    )
+    ratio = np.array([o.width_rad for o in obs]) / (0.1 / 3.0)
+    narrow = ratio < 0.999
+    assert 0.15 < narrow.mean() < 0.25, narrow.mean()
+    assert np.all((ratio[narrow] >= 1 / 6 - 1e-9) & (ratio[narrow] <= 0.5 + 1e-9))
+    np.testing.assert_allclose(ratio[~narrow], 1.0)
+    default, _ = bearings_from_truth(stamps, poses, seen, ids, xy, TruthBearingSettings(**exact), np.array([0.1]))
+    np.testing.assert_allclose([o.width_rad for o in default], 0.1 / 3.0)
+    with pytest.raises(ConfigError, match="width_narrow_fraction"):
+        TruthBearingSettings(width_narrow_fraction=1.5)
