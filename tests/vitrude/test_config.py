@@ -92,6 +92,9 @@ def test_assignments_set_nested_settings_and_leave_the_rest():
     cfg = with_assignments(base, ["inner.rate_hz=12.5", "pair=[0, 1]", "maybe=null", "count=7"])
     assert cfg == Outer(inner=Inner(rate_hz=12.5, name="y"), pair=(0.0, 1.0), maybe=None, count=7)
     assert with_assignments(base, []) == base
+    # a number in exponent form without a dot (PyYAML reads 1e9 as a string) is a number
+    assert with_assignments(base, ["inner.rate_hz=1e9"]).inner.rate_hz == 1e9
+    assert with_assignments(base, ["inner.rate_hz=-2.5E-3"]).inner.rate_hz == -2.5e-3
 
 
 def test_assignments_set_the_back_ends_settings():
@@ -121,6 +124,8 @@ def test_assignments_set_the_back_ends_settings():
         ("inner..rate_hz=1", "expected KEY=VALUE"),
         ("inner.rate=1", "inner.rate: unknown key"),
         ("count=many", "count: expected an integer"),
+        ("count=1e3", "count: expected an integer"),
+        ("inner.rate_hz=1e", "inner.rate_hz: expected a number"),
         ("pair=[1, 2", "not YAML"),
     ],
 )
