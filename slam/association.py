@@ -90,6 +90,11 @@ class GridWidths(NamedTuple):
     wide_cap: float
 
 
+def _log_widths(measurements: list[Measurement]) -> NDArray[np.float64]:
+    """(N,) the detections' log apparent widths (NaN: none)."""
+    return np.array([math.log(m.width_rad) if m.width_rad else np.nan for m in measurements], np.float64)
+
+
 def width_d2(excess: NDArray[np.float64], inverse_variance, narrow_cap: float, wide_cap: float) -> NDArray[np.float64]:
     """The width cue's d2 of log-width excesses (> 0: wider than predicted), capped at
     ``narrow_cap`` below zero and ``wide_cap`` above."""
@@ -1060,8 +1065,9 @@ class AssociatingSlam:
         rounds: those that fit one trunk unambiguously (``assign_with_margins``: by at least
         ``prior_ambiguity_margin``) from the odometry's prediction of the pose fix the pose
         (``fit_pose``), and from that far tighter pose every detection is assigned again (by
-        ``prior_fitted_ambiguity_margin``). Too few: the pose is searched for (``_search_pose``). The trunks are taken at their
-        estimates with the map's covariance (their correlation with the pose left out)."""
+        ``prior_fitted_ambiguity_margin``). Too few: the pose is searched for
+        (``_search_pose``). The trunks are taken at their estimates with the map's covariance
+        (their correlation with the pose left out)."""
         self._search_window.append((self._keyframe, self.slam.latest_pose_id, measurements))
         trunks = self._candidates(pose, seen_now, prior_only=True)
         base = self.slam.last_optimised_pose_id
@@ -1156,8 +1162,7 @@ class AssociatingSlam:
         """The width cue as ``correlative_pose`` takes it, from ``_width_model``'s (None: off)."""
         if model is None:
             return None
-        log_widths = np.array([math.log(m.width_rad) if m.width_rad else np.nan for m in measurements])
-        return GridWidths(log_widths, model[0], model[1], *self._prior_width_caps())
+        return GridWidths(_log_widths(measurements), model[0], model[1], *self._prior_width_caps())
 
     def _prior_width_caps(self) -> tuple[float, float]:
         """The prior map's width cue's caps (d2): narrower than predicted, and wider."""
@@ -1189,16 +1194,12 @@ class AssociatingSlam:
         """(detections, trunks) the prior map's width cue's d2 (``model``: ``_width_model``'s
         for the trunks at points (T, 2); capped as ``_prior_width_caps`` says): 0 where the cue
         is off, a detection has no width or a trunk no diameter."""
-        out = np.zeros((len(measurements), len(points)))
         if model is None:
-            return out
+            return np.zeros((len(measurements), len(points)))
         log_diameters, variances = model
-        caps = self._prior_width_caps()
         expected = log_diameters - np.log(np.maximum(np.hypot(*(points - pose[:2]).T), 0.3))
-        for i, m in enumerate(measurements):
-            if m.width_rad:  # > 0: wider than the trunk would look
-                out[i] = np.nan_to_num(width_d2(math.log(m.width_rad) - expected, 1.0 / variances, *caps), nan=0.0)
-        return out
+        excess = _log_widths(measurements)[:, None] - expected[None, :]  # > 0: wider than the trunk would look
+        return np.nan_to_num(width_d2(excess, 1.0 / variances, *self._prior_width_caps()), nan=0.0)
 
     def _candidates(self, pose: NDArray[np.float64], seen_now: set[int], prior_only: bool = False) -> list[int]:
         """Mapped trunks iSAM2 has, not seen in this keyframe, within ``max_range_m`` (with

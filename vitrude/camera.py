@@ -232,8 +232,9 @@ def bearing_observation(
             point = camera_xy + distance * np.array([np.cos(bearing), np.sin(bearing)])
             bearing = float(np.arctan2(point[1], point[0]))
         return BearingObservation(detection.stamp_ns, bearing, sigma_rad, None, None, float(detection.score), width_rad)
-    range_m = float(np.hypot(*(ground - origin)))
-    bearing = float(np.arctan2(*(ground - origin)[::-1]))
+    dx, dy = ground - origin
+    range_m = float(np.hypot(dx, dy))
+    bearing = float(np.arctan2(dy, dx))
     # range sensitivity to the base row, by central difference
     up = ground_point_from_pixel(u_ground, v_ref - 1.0, camera)
     down = ground_point_from_pixel(u_ground, v_ref + 1.0, camera)

@@ -97,9 +97,8 @@ def _bearing_columns(detection, camera, ground_slope_deg: float = 3.0) -> list[s
     obs = _observation(detection, camera, ground_slope_deg, from_camera=False)
     if obs is None:
         return ["", "", "", "", ""]
-    rng = ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
     width = "" if obs.width_rad is None else f"{obs.width_rad:.6f}"
-    return [f"{obs.bearing_rad:.5f}", f"{obs.sigma_rad:.5f}", *rng, width]
+    return [f"{obs.bearing_rad:.5f}", f"{obs.sigma_rad:.5f}", *_range_cells(obs), width]
 
 
 def _camera_bearing_columns(detection, camera, ground_slope_deg: float = 3.0) -> list[str]:
@@ -108,8 +107,12 @@ def _camera_bearing_columns(detection, camera, ground_slope_deg: float = 3.0) ->
     obs = _observation(detection, camera, ground_slope_deg, from_camera=True)
     if obs is None:
         return ["", "", ""]
-    rng = ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
-    return [f"{obs.bearing_rad:.5f}", *rng]
+    return [f"{obs.bearing_rad:.5f}", *_range_cells(obs)]
+
+
+def _range_cells(obs) -> list[str]:
+    """range_m, range_sigma_m of an observation as detections.csv writes them ('' without)."""
+    return ["", ""] if obs.range_m is None else [f"{obs.range_m:.3f}", f"{obs.range_sigma_m:.3f}"]
 
 
 def _observation(detection, camera, ground_slope_deg: float, from_camera: bool):
