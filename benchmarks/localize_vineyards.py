@@ -2,6 +2,8 @@
 
     vitrude train build/datasets/RGB_4.npz --descriptor plus-colour --kernel linear --out MODEL
     python benchmarks/localize_vineyards.py --model MODEL --out DIR [--seeds default 11 12]
+    python benchmarks/localize_vineyards.py --model MODEL --out DIR --survey-sigma-m 0.05 \
+        --seeds default 11 12 13 14 [--no-particle-filter] [--bearings-from camera] [--set KEY=VALUE]
 
 For each vineyard (the default scene, or the default scene with `--seed N`) this runs what a
 user would: `vitrude simulate` (DIR/<name>/run), `vitrude detect` on its bag with the truth
@@ -10,14 +12,24 @@ user would: `vitrude simulate` (DIR/<name>/run), `vitrude detect` on its bag wit
 DIR/<name>/localize/draw_K).
 A vineyard already simulated or detected in DIR is reused. Prints, per vineyard, dead
 reckoning's ATE, each draw's and how many draws beat dead reckoning.
+
+With ``--survey-sigma-m S`` each vineyard is instead localized once against its true trunks
+as a survey with that sigma would state them (`vitrude localize --prior-map truth/trunks.csv
+--prior-map-sigma-m S --start-pose` the true start; DIR/<name>/survey_<tag>): the ATE that
+counts is then the unaligned one, in the map's frame. Prints, per vineyard, that ATE, dead
+reckoning's, how often the pose was searched for and, with ``--particle-filter``, how often
+the filter's pose was taken.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import subprocess
 import sys
+import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from localize_draws import localize_draws
@@ -40,6 +52,72 @@ def prepare(name: str, out: Path, model: Path) -> tuple[Path, Path]:
     return run, det / "detections.csv"
 
 
+def against_survey(
+    run: Path,
+    detections: Path,
+    out: Path,
+    sigma_m: float,
+    particle_filter: bool = False,
+    bearings_from: str = "base_link",
+    settings_set: Sequence[str] = (),
+) -> dict:
+    """`vitrude localize` of one vineyard against its true trunks as a survey (``sigma_m``), from
+    the true start: the summary (its ``truth`` scores include ``ate_unaligned_rmse_m``) and the
+    seconds it took, ``wall_s``."""
+    from slam.io import read_tum
+    from vitrude.pipeline import PriorMapChoice, localize_to_folder
+
+    truth = read_tum(run / "truth" / "trajectory.tum")
+    x, y, yaw = (float(v) for v in truth.poses_xyyaw[0])
+    prior = PriorMapChoice(run / "truth" / "trunks.csv", sigma_m, (x, y, yaw), particle_filter)
+    t0 = time.perf_counter()
+    summary = localize_to_folder(
+        next(run.glob("*.mcap")),
+        out,
+        detections,
+        run / "truth",
+        settings_set=settings_set,
+        prior_map=prior,
+        bearings_from=bearings_from,
+    )
+    summary["wall_s"] = time.perf_counter() - t0
+    return summary
+
+
+def _survey_table(args: argparse.Namespace) -> None:
+    """The ``--survey-sigma-m`` mode (see the module)."""
+    tag = ("pf_" if args.particle_filter else "nopf_") + args.bearings_from
+    rows = []
+    for seed in args.seeds:
+        name = "default" if seed == "default" else f"seed_{int(seed)}"
+        run, detections = prepare(name, args.out, args.model)
+        summary = against_survey(
+            run, detections, args.out / name / f"survey_{tag}", args.survey_sigma_m, args.particle_filter,
+            args.bearings_from, args.set,
+        )  # fmt: skip
+        rows.append((name, summary))
+    print(
+        f"against the true trunks as a {args.survey_sigma_m:g} m survey, bearings from {args.bearings_from}"
+        + (", the particle filter beside the graph" if args.particle_filter else ", no particle filter")
+        + (f", {' '.join(args.set)}" if args.set else "")
+    )
+    print(
+        "| vineyard | ATE unaligned m | dead reckoning ATE SE(2) m | pose searches (fitted) | filter's pose taken | s |"
+    )
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, summary in rows:
+        t, a = summary["truth"], summary["diagnostics"]["association"]
+        taken = a["pose_hints_taken"] if args.particle_filter else "-"
+        print(
+            f"| {name} | {t['ate_unaligned_rmse_m']:.3f} | {t['dead_reckoning_ate_rmse_m']:.3f} | "
+            f"{a['pose_searches']} ({a['pose_searches_fitted']}) | {taken} | {summary['wall_s']:.0f} |"
+        )
+    errors = [summary["truth"]["ate_unaligned_rmse_m"] for _name, summary in rows]
+    print(
+        f"median {statistics.median(errors):.3f} m, max {max(errors):.3f} m, mean {math.fsum(errors) / len(errors):.3f} m"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, required=True, help="a `vitrude train` detector model")
@@ -49,7 +127,21 @@ def main() -> None:
     parser.add_argument(
         "--loop-closures", action="store_true", help="close loops after the run (slam.loop_closure; ranged trunks)"
     )
+    parser.add_argument(
+        "--survey-sigma-m", type=float, default=None, help="localize against the true trunks as a survey (see above)"
+    )
+    parser.add_argument(
+        "--particle-filter",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="with --survey-sigma-m: the particle filter beside the graph (the default) or not",
+    )
+    parser.add_argument("--bearings-from", choices=("base_link", "camera"), default="base_link")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="as `vitrude localize --set`")
     args = parser.parse_args()
+    if args.survey_sigma_m is not None:
+        _survey_table(args)
+        return
     rows = []
     for seed in args.seeds:
         name = "default" if seed == "default" else f"seed_{int(seed)}"

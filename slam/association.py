@@ -170,6 +170,10 @@ class AssociationSettings:
     # measured runs (docs/benchmarks.md, session 17), so both stay continuity's by default
     prior_width_narrow_cost_cap: float | None = None
     prior_width_wide_cost_cap: float | None = None
+    # a pose hint (observe's: a particle filter's) is taken where at least this many more
+    # detections fit a prior map's trunks unambiguously from it than from the graph's prediction
+    # (1: 0.53 m median over the detector's five vineyards, 2: 0.31; docs/benchmarks.md, session 18)
+    pose_hint_min_gain: int = 2
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -200,6 +204,7 @@ class AssociationSettings:
                 (self.prior_activation_margin_m >= 0, "prior_activation_margin_m must be >= 0"),
                 (self.prior_ambiguity_margin >= 0, "prior_ambiguity_margin must be >= 0"),
                 (self.prior_search_keyframes >= 1, "prior_search_keyframes must be >= 1"),
+                (self.pose_hint_min_gain >= 1, "pose_hint_min_gain must be >= 1"),
                 (
                     self.prior_fitted_ambiguity_margin is None or self.prior_fitted_ambiguity_margin >= 0,
                     "prior_fitted_ambiguity_margin must be >= 0 (or None)",
@@ -244,6 +249,9 @@ class AssociationDiagnostics:
     prior_trunks_activated: int = 0  # prior map trunks that came within reach (in the graph)
     pose_searches: int = 0  # correlative searches of the pose against a prior map (too few fit) ...
     pose_searches_fitted: int = 0  # ... and those after which enough fitted to fix the pose
+    # keyframes whose detections were assigned from the pose hint (a particle filter's) rather
+    # than the graph's prediction: more of them fitted there unambiguously
+    pose_hints_taken: int = 0
 
 
 # why a track never became a trunk (AssociationDiagnostics.dropped_detections_by_reason's keys),
@@ -688,6 +696,7 @@ class AssociatingSlam:
         self._search_window: deque[tuple[int, int, list[Measurement]]] = deque(maxlen=settings.prior_search_keyframes)
         self._failed_searches = 0  # in a row
         self._next_search = 0  # the keyframe the next search may be at
+        self._pose_hint: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None  # observe's
 
     @property
     def has_prior_map(self) -> bool:
@@ -779,9 +788,18 @@ class AssociatingSlam:
         self.associations[m.index] = trunk_id
 
     # ---- one keyframe ------------------------------------------------------------------------
-    def observe(self, measurements: list[Measurement]) -> None:
+    def observe(
+        self,
+        measurements: list[Measurement],
+        pose_hint: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+    ) -> None:
         """Associate the detections of the latest pose: continue recent objects, start tracks,
-        promote or merge tracks that have enough sightings."""
+        promote or merge tracks that have enough sightings. ``pose_hint``: the latest pose
+        (x, y, yaw) and its (3, 3) covariance from elsewhere (a particle filter against the
+        prior map, ``slam.particle_filter``): where ``pose_hint_min_gain`` more detections fit a
+        prior map's trunks unambiguously from it than from the graph's prediction, they are
+        assigned from it (the graph's estimate, once lost, does not come back by itself)."""
+        self._pose_hint = pose_hint
         if not measurements:
             return
         pose_id = self.slam.latest_pose_id
@@ -1090,6 +1108,11 @@ class AssociatingSlam:
             return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= by]
 
         first = unambiguous(measurements, pose, cov)
+        if self._pose_hint is not None:
+            hinted = unambiguous(measurements, *self._pose_hint)
+            if len(hinted) >= len(first) + self.settings.pose_hint_min_gain:
+                (pose, cov), first = self._pose_hint, hinted
+                self.diagnostics.pose_hints_taken += 1
         if len(first) >= _MIN_POSE_FIT:
             matches = [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
             pose, cov = fit_pose(pose, cov, matches)

@@ -38,6 +38,7 @@ from slam.keyframes import (
 )
 from slam.landmarks import DiameterSettings, trunk_diameters_m
 from slam.loop_closure import RegistrationSettings, TrunkSightings, closure_pairs, find_closures, merge_ids
+from slam.particle_filter import ParticleLocalizer, ParticleSettings
 from slam.smoother import LandmarkSlam, SlamSettings
 from slam.types import BearingObservation, Odometry, Trajectory2D, TrunkMap
 
@@ -61,6 +62,14 @@ class PriorMapSettings:
     # complete map's other tracks are false detections or its own trunks seen ambiguously
     # (against a survey, off localizes better: docs/benchmarks.md, session 15)
     new_trunks: bool = False
+    # a particle filter against the map runs beside the graph (slam.particle_filter): where
+    # association.pose_hint_min_gain more detections fit from its pose than from the graph's
+    # prediction, they are assigned from its pose (AssociatingSlam.observe's pose_hint): the
+    # graph, once lost in a turn, comes back (on the detector's five vineyards against a survey
+    # median 0.31 m against 0.76, the worst 1.02 against 2.13; on the simulator's truth bearings
+    # as good as without: docs/benchmarks.md, session 18); ``particles`` its settings
+    particle_filter: bool = True
+    particles: ParticleSettings = field(default_factory=ParticleSettings)
 
     def __post_init__(self) -> None:
         check_settings(
@@ -240,6 +249,7 @@ def _solve(
             prior_map.diameters_m,
             settings.prior_map.new_trunks,
         )
+    particles = _particle_filter(prior_map, settings.prior_map)
     kf_stamps: list[int] = []
     last_pose = last_cov = None
     skipped = 0
@@ -251,13 +261,24 @@ def _solve(
         n = len(kf_stamps)
         if last_pose is None:
             start = sensor_pose(np.asarray(start_pose_xyyaw, np.float64), sensor_xy_m)
-            front.add_first_pose(0, start, ad @ np.diag(first_sigmas**2) @ ad.T)
+            start_cov = ad @ np.diag(first_sigmas**2) @ ad.T
+            front.add_first_pose(0, start, start_cov)
+            if particles is not None:
+                particles.start(start, start_cov)
         else:
             assert last_cov is not None  # set with last_pose
             increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
-            front.add_odometry(n, *sensor_increment(increment, inc_cov * odometry_scale, sensor_xy_m))
+            sensor_inc = sensor_increment(increment, inc_cov * odometry_scale, sensor_xy_m)
+            front.add_odometry(n, *sensor_inc)
+            if particles is not None:
+                particles.predict(*sensor_inc)
         if known_ids is None:
-            front.observe([_measurement(k, observations[k]) for k in by_stamp[stamp]])
+            measurements = [_measurement(k, observations[k]) for k in by_stamp[stamp]]
+            hint = None
+            if particles is not None:
+                particles.correct(*_particle_inputs(measurements))
+                hint = particles.estimate()
+            front.observe(measurements, hint)
         else:
             for k in by_stamp[stamp]:
                 if known_ids[k] >= 0:
@@ -305,8 +326,27 @@ def _solve(
             "new_trunks": int(np.sum(~in_prior)),
             "observations_of_prior_trunks": int(np.sum(np.isin(trunk_ids, prior_map.ids))),
         }
+        if particles is not None:
+            diagnostics["prior_map"]["particle_resamples"] = particles.resamples
     trajectory = trajectory_at_odometry(track, kf.stamps_ns, kf.poses_xyyaw)
     return SlamResult(trajectory, kf, trunk_map, trunk_ids, diagnostics)
+
+
+def _particle_filter(prior_map: TrunkMap | None, settings: PriorMapSettings) -> ParticleLocalizer | None:
+    """The particle filter against the prior map beside the graph (None: off, or no map)."""
+    if prior_map is None or not settings.particle_filter:
+        return None
+    return ParticleLocalizer(prior_map.positions_xy_m, prior_map.diameters_m, settings.particles)
+
+
+def _particle_inputs(measurements: list[Measurement]):
+    """A keyframe's detections as ``ParticleLocalizer.correct`` takes them: (D,) bearings,
+    sigmas and widths (rad; NaN: none)."""
+    return (
+        np.array([m.bearing_rad for m in measurements], np.float64),
+        np.array([m.sigma_rad for m in measurements], np.float64),
+        np.array([np.nan if m.width_rad is None else m.width_rad for m in measurements], np.float64),
+    )
 
 
 def _trunk_diameters(

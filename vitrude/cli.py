@@ -480,6 +480,15 @@ def localize(
         str | None,
         typer.Option(metavar="X,Y,YAW_DEG", help="The run's start in the frame of --prior-map (default: 0,0,0)."),
     ] = None,
+    particle_filter: Annotated[
+        bool | None,
+        typer.Option(
+            "--particle-filter/--no-particle-filter",
+            help="With --prior-map: a particle filter against the map beside the graph, the detections assigned "
+            "from its pose where more of them fit there: the graph, once lost in a turn, comes back "
+            "(default: on, prior_map.particle_filter).",
+        ),
+    ] = None,
     settings_set: Annotated[
         list[str] | None,
         typer.Option(
@@ -507,7 +516,7 @@ def localize(
     if (model is None) == (detections is None):
         raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
     with_assignments(localize_settings(), settings_set or [])  # a wrong --set fails before detecting
-    prior = _prior_map_choice(prior_map, prior_map_sigma_m, start_pose, loop_closures)
+    prior = _prior_map_choice(prior_map, prior_map_sigma_m, start_pose, loop_closures, particle_filter)
     topics = TopicChoice(image=image_topic, odometry=odom_topic)
     if detections is None:
         assert model is not None  # exactly one of the two was given
@@ -575,6 +584,7 @@ def localize(
             f"against the prior map: {p['trunks_seen']} of its {p['trunks']} trunks seen "
             f"({p['observations_of_prior_trunks']} bearings), {p['new_trunks']} new trunks; "
             f"the pose searched for at {a['pose_searches']} keyframes, fixed after {a['pose_searches_fitted']}"
+            + (f"; the particle filter's pose taken at {a['pose_hints_taken']}" if "particle_resamples" in p else "")
         )
     if summary["diameters_camera_unread"]:
         _echo(
@@ -603,14 +613,20 @@ def localize(
             )
 
 
-def _prior_map_choice(path: Path | None, sigma_m: float | None, start_pose: str | None, loop_closures: bool):
+def _prior_map_choice(
+    path: Path | None,
+    sigma_m: float | None,
+    start_pose: str | None,
+    loop_closures: bool,
+    particle_filter: bool | None,
+):
     """`vitrude localize`'s prior-map options as a ``PriorMapChoice`` (None: no map), checked
     before anything runs."""
     from vitrude.pipeline import PriorMapChoice
 
     if path is None:
-        if sigma_m is not None or start_pose is not None:
-            raise VitrudeError("--prior-map-sigma-m and --start-pose need --prior-map")
+        if sigma_m is not None or start_pose is not None or particle_filter is not None:
+            raise VitrudeError("--prior-map-sigma-m, --start-pose and --particle-filter need --prior-map")
         return None
     if loop_closures:
         raise VitrudeError("--loop-closures with --prior-map: not supported (the map closes the loops)")
@@ -623,7 +639,7 @@ def _prior_map_choice(path: Path | None, sigma_m: float | None, start_pose: str 
         except ValueError:
             raise VitrudeError(f"--start-pose {start_pose!r}: expected X,Y,YAW_DEG (metres, metres, degrees)") from None
         start = (x, y, math.radians(yaw_deg))
-    return PriorMapChoice(path, sigma_m, start)
+    return PriorMapChoice(path, sigma_m, start, particle_filter)
 
 
 def main() -> None:

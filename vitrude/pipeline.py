@@ -256,11 +256,13 @@ class PriorMapChoice:
     """Localize against a prior trunk map (``slam.localize``): its CSV (``slam.io.
     read_trunk_map_csv``: a trunks.csv of ours, a survey with id, x_m, y_m), one position
     sigma (m) for all its trunks (None: the file's covariances), and the run's start pose in
-    the map's frame (x m, y m, yaw rad)."""
+    the map's frame (x m, y m, yaw rad); ``particle_filter``: a particle filter against the
+    map beside the graph or not (``PriorMapSettings.particle_filter``; None: as the settings say)."""
 
     path: Path
     sigma_m: float | None = None
     start_pose_xyyaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    particle_filter: bool | None = None
 
 
 LOCALIZE_FILES = (
@@ -474,6 +476,10 @@ def localize_to_folder(
         start = prior_map.start_pose_xyyaw
         if prior_map.sigma_m is not None:
             settings = replace(settings, prior_map=replace(settings.prior_map, sigma_m=prior_map.sigma_m))
+        if prior_map.particle_filter is not None:
+            settings = replace(
+                settings, prior_map=replace(settings.prior_map, particle_filter=prior_map.particle_filter)
+            )
     result = localize(odometry, observations, settings, start, prior_map=prior, sensor_xy_m=sensor_xy_m)
     dead = dead_reckoning(odometry)
     trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv

@@ -76,6 +76,8 @@ def _drive(
     slam_overrides=None,
     seen_within_m=6.0,
     narrow_fraction=0.0,
+    slip=None,
+    pose_hint=None,
     **assoc,
 ):
     """Drive down the alley; returns (AssociatingSlam, true ids per detection index, truth
@@ -85,8 +87,10 @@ def _drive(
     points, covariances)) is known before the run; the wheels read ``odometry_scale`` times
     the travel; the first pose is given ``start_offset`` off the truth (robot frame);
     trunks are seen within ``seen_within_m``; a ``narrow_fraction`` of the widths are 2-6
-    times too narrow (as a detector's, of a trunk partly hidden); ``slam_overrides`` and
-    ``assoc`` override slam and association settings."""
+    times too narrow (as a detector's, of a trunk partly hidden); ``slip`` ((step, metres)):
+    at that step the wheels read that much more; ``pose_hint(step, true pose)`` gives
+    ``observe`` its pose hint; ``slam_overrides`` and ``assoc`` override slam and association
+    settings."""
     rng = np.random.default_rng(seed)
     width_rng = np.random.default_rng([seed, 1])  # the same bearings with widths or without
     settings = SlamSettings(
@@ -113,6 +117,8 @@ def _drive(
             d = b[:2] - a[:2]
             inc = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], b[2] - a[2]]) + rng.normal(0, odo_sigma)
             inc[:2] *= odometry_scale
+            if slip is not None and i == slip[0]:
+                inc[0] += slip[1]
             front.add_odometry(i, inc, np.diag(odo_sigma**2))
         measurements = []
         x, y, yaw = poses[i]
@@ -144,7 +150,7 @@ def _drive(
             sigma = None if r is None else 0.05 if range_sigma_fraction is None else range_sigma_fraction * r
             width = None if diameters_m is None else math.exp(width_rng.uniform(math.log(0.01), math.log(0.1)))
             measurements.append(Measurement(len(truth_ids) - 1, bearing, sigma_b, r, sigma, width))
-        front.observe(measurements)
+        front.observe(measurements, None if pose_hint is None else pose_hint(i, poses[i]))
         front.update()
     front.finish()
     return front, np.array(truth_ids), poses
@@ -619,3 +625,34 @@ def test_fit_pose_recovers_the_pose_from_bearings_of_several_keyframes_with_thei
     jac = np.column_stack([(bearings_at(e * eps) - bearings_at(-e * eps)) / (2 * eps) for e in np.eye(3)])
     expected = np.linalg.inv(np.linalg.inv(loose) + jac.T @ jac / sigma**2)
     assert np.allclose(cov, expected, rtol=1e-5, atol=1e-12)
+
+
+def _irregular_rows(seed=1, length_m=32.0):
+    """Two rows of trunks 2.8 m apart, spaced 0.6-1.4 m at random (as a real row's, with its
+    gaps): no stretch looks like the next."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for y, start in ((1.4, -1.0), (-1.4, -0.7)):
+        xs = np.cumsum(rng.uniform(0.6, 1.4, 60)) + start
+        rows.append(np.column_stack([xs[xs < length_m], np.full(np.sum(xs < length_m), y)]))
+    return np.vstack(rows)
+
+
+def test_a_pose_hint_brings_the_graph_back_after_a_slip_and_a_wrong_one_does_not_lead_it_astray():
+    """Against a survey, the wheels slip 1 m at step 50: the graph alone is lost for good
+    (measured 0.85-1.01 m off from step 70 on); given the true pose as a hint (5 cm, 0.5 deg:
+    as a particle filter's once it has the pose) it takes the hint where two more detections
+    fit from there (9 keyframes) and is back within 10 cm from step 80 on (measured 3 cm at
+    most; with pose_hint_min_gain=1 from step 60; the steps about the slip stay up to 0.94 m
+    off: a metre's slip is no Gaussian odometry error). Without the slip a hint a metre off is
+    taken at one keyframe and harms nothing (4.1 cm, 4.0 without)."""
+    trunks = _irregular_rows()
+    cov = np.diag([0.05**2, 0.05**2, math.radians(0.5) ** 2])
+    drive = partial(_drive, trunks, False, prior_map=_survey(trunks), n_steps=120, seen_within_m=12.0, max_range_m=8.0)
+    lost, _truth, poses = drive(slip=(50, 1.0))
+    assert _pose_errors_m(lost, poses)[70:].min() > 0.5
+    back, _truth, poses = drive(slip=(50, 1.0), pose_hint=lambda _i, pose: (pose.copy(), cov))
+    assert _pose_errors_m(back, poses)[80:].max() < 0.1
+    assert back.diagnostics.pose_hints_taken > 0
+    misled, _truth, poses = drive(pose_hint=lambda _i, pose: (pose + [1.0, 0.0, 0.0], cov))
+    assert _pose_errors_m(misled, poses).max() < 0.1

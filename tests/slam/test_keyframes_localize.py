@@ -351,3 +351,19 @@ def test_localize_with_bearings_from_an_offset_camera_recovers_the_trunks_exactl
     np.testing.assert_allclose(known.keyframes.poses_xyyaw[0], truth[0], atol=1e-6)  # the base's, not the camera's
     wrong = localize(odometry, observations, settings, tuple(truth[0]), known_ids=ids)
     assert worst_trunk_error(wrong) > 0.3, worst_trunk_error(wrong)
+
+
+def test_localize_against_a_prior_map_with_the_particle_filter_beside_the_graph():
+    """prior_map.particle_filter: the filter runs beside the graph and its pose is taken where
+    more detections fit from it; on the alley run (bearings from base_link) the trajectory
+    stays within 10 cm of the truth, unaligned, as without it."""
+    from dataclasses import replace
+
+    odometry, observations, _obs_truth, truth, stamps, trunks, _d, settings = _alley_run()
+    survey = _survey_of(trunks, 0.02)
+    settings = replace(settings, prior_map=replace(settings.prior_map, particle_filter=True))
+    reference = Trajectory2D(stamps, truth)
+    result = localize(odometry, observations, settings, tuple(truth[0]), prior_map=survey)
+    assert ate(result.trajectory, reference, align=False).max_m < 0.1
+    assert result.diagnostics["prior_map"]["particle_resamples"] > 0
+    assert "pose_hints_taken" in result.diagnostics["association"]

@@ -361,7 +361,8 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     command = ("--quiet", "localize", str(bag), "--detections", str(csv), "--out")
     for bad, said in (
         (("--prior-map", str(tmp_path / "none.csv")), "no such trunk map (--prior-map)"),
-        (("--start-pose", "1,2,3"), "--prior-map-sigma-m and --start-pose need --prior-map"),
+        (("--start-pose", "1,2,3"), "--prior-map-sigma-m, --start-pose and --particle-filter need --prior-map"),
+        (("--particle-filter",), "--prior-map-sigma-m, --start-pose and --particle-filter need --prior-map"),
         (("--prior-map", str(survey), "--start-pose", "1,2"), "expected X,Y,YAW_DEG"),
         (
             ("--prior-map", str(survey)),
@@ -391,3 +392,16 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     assert searched["pose_searches"] >= searched["pose_searches_fitted"] >= 0
     said = f"searched for at {searched['pose_searches']} keyframes, fixed after {searched['pose_searches_fitted']}"
     assert said in done.stdout
+    assert summary["settings"]["prior_map"]["particle_filter"] is True  # the default
+    taken = searched["pose_hints_taken"]
+    assert f"the particle filter's pose taken at {taken}" in done.stdout
+    without = run(
+        *command, str(tmp_path / "nopf"), "--prior-map", str(survey), "--prior-map-sigma-m", "0.02",
+        "--start-pose", "-1,0.2,0", "--no-particle-filter",
+    )  # fmt: skip
+    assert without.returncode == 0, without.stderr
+    summary = json.loads((tmp_path / "nopf" / "summary.json").read_text())
+    assert summary["settings"]["prior_map"]["particle_filter"] is False
+    assert "particle filter" not in without.stdout and "particle_resamples" not in summary["diagnostics"]["prior_map"]
+    last = (tmp_path / "nopf" / "trajectory.tum").read_text().splitlines()[-1].split()
+    assert float(last[1]) == pytest.approx(start[0] + 19.9, abs=0.1)

@@ -1,0 +1,176 @@
+"""Monte Carlo localization against a prior map: particles carried by the odometry, weighted
+by how well each keyframe's bearings (and widths) fit the map's trunks (Thrun, Burgard, Fox,
+Probabilistic Robotics, ch. 8).
+
+A vineyard's rows alias: one keyframe's bearings fit the robot one trunk along the row, or
+one row over, nearly as well as where it is. A single Gaussian estimate (the graph's) that
+takes a wrong fit once is lost for good (docs/benchmarks.md, session 17: headland turns); a
+particle cloud keeps every place that still fits, and the odometry decides between them as
+the robot moves on.
+
+Each detection's likelihood at a particle is its best fit to one trunk within
+``max_range_m`` (bearing, and width where both have one), floored by the chance that it is
+a false detection or a trunk the map lacks: ``f + (1 - f) exp(-d2 / 2)``. Bearings are taken
+at least ``min_bearing_sigma_deg`` wide, as filters must be (a likelihood sharper than the
+particles' spacing empties the cloud).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam.errors import RecordError, check_settings
+from slam.types import wrap_angle_rad
+
+
+@dataclass(frozen=True)
+class ParticleSettings:
+    count: int = 1000  # particles
+    min_bearing_sigma_deg: float = 1.0  # each bearing's sigma at least this
+    false_probability: float = 0.3  # a detection fits no trunk of the map (the likelihood's floor)
+    max_range_m: float = 14.0  # trunks farther than this from a particle are not candidates
+    motion_noise_scale: float = 1.0  # the odometry's covariance times this spreads the cloud
+    # a detection's log width about its trunk's log(diameter / distance) (None: widths unused),
+    # and the most a width mismatch costs (d2: partly hidden trunks look narrow)
+    width_log_sigma: float | None = 0.3
+    width_cost_cap: float = 4.0
+    resample_fraction: float = 0.5  # resample when the effective number falls below this
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_settings(
+            "particle settings",
+            (
+                (self.count >= 10, "count (particles) must be >= 10"),
+                (self.min_bearing_sigma_deg > 0, "min_bearing_sigma_deg must be > 0"),
+                (0 < self.false_probability < 1, "false_probability must be in (0, 1)"),
+                (self.max_range_m > 0, "max_range_m must be > 0"),
+                (self.motion_noise_scale > 0, "motion_noise_scale must be > 0"),
+                (self.width_log_sigma is None or self.width_log_sigma > 0, "width_log_sigma must be > 0 (or None)"),
+                (self.width_cost_cap >= 0, "width_cost_cap must be >= 0"),
+                (0 < self.resample_fraction <= 1, "resample_fraction must be in (0, 1]"),
+            ),
+        )
+
+
+class ParticleLocalizer:
+    """A particle cloud over the pose (x m, y m, yaw rad) against known trunks.
+
+    ``points_xy_m`` (T, 2): the map's trunks; ``diameters_m`` (T,) or None: their diameters
+    (NaN: unknown; the width cue is then off for that trunk)."""
+
+    def __init__(
+        self,
+        points_xy_m: NDArray[np.float64],
+        diameters_m: NDArray[np.float64] | None = None,
+        settings: ParticleSettings = ParticleSettings(),
+    ) -> None:
+        self.points = np.asarray(points_xy_m, np.float64).reshape(-1, 2)
+        if not len(self.points):
+            raise RecordError("particle localization needs a map with trunks")
+        diameters = np.full(len(self.points), np.nan) if diameters_m is None else np.asarray(diameters_m, np.float64)
+        if diameters.shape != (len(self.points),):
+            raise RecordError(f"diameters_m: expected shape ({len(self.points)},), got {diameters.shape}")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.log_diameters = np.where(diameters > 0, np.log(diameters), np.nan)
+        self.settings = settings
+        self.rng = np.random.default_rng(settings.seed)
+        self.poses = np.zeros((settings.count, 3))
+        self.log_weights = np.zeros(settings.count)
+        self.resamples = 0
+
+    def start(self, pose_xyyaw: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
+        """Draw the cloud about ``pose_xyyaw`` (3,) with ``covariance`` (3, 3)."""
+        noise = self.rng.multivariate_normal(np.zeros(3), covariance, self.settings.count)
+        self.poses = np.asarray(pose_xyyaw, np.float64)[None, :] + noise
+        self.poses[:, 2] = wrap_angle_rad(self.poses[:, 2])
+        self.log_weights = np.zeros(self.settings.count)
+
+    def predict(self, increment_xyyaw: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
+        """Move every particle by the odometry's ``increment_xyyaw`` (3,) (in its own frame)
+        plus a draw of ``covariance`` (3, 3) times ``motion_noise_scale``."""
+        cov = np.asarray(covariance, np.float64) * self.settings.motion_noise_scale
+        inc = np.asarray(increment_xyyaw, np.float64)[None, :] + self.rng.multivariate_normal(
+            np.zeros(3), cov, len(self.poses)
+        )
+        c, s = np.cos(self.poses[:, 2]), np.sin(self.poses[:, 2])
+        self.poses[:, 0] += c * inc[:, 0] - s * inc[:, 1]
+        self.poses[:, 1] += s * inc[:, 0] + c * inc[:, 1]
+        self.poses[:, 2] = wrap_angle_rad(self.poses[:, 2] + inc[:, 2])
+
+    def correct(
+        self,
+        bearings_rad: NDArray[np.float64],
+        sigmas_rad: NDArray[np.float64],
+        widths_rad: NDArray[np.float64] | None = None,
+    ) -> None:
+        """Weigh the particles by the detections (D,) bearings and sigmas (rad), and their
+        apparent widths (rad; NaN or None: none), then resample if the weights have narrowed
+        (systematic resampling, below ``resample_fraction`` effective particles)."""
+        bearings = np.asarray(bearings_rad, np.float64)
+        if not len(bearings):
+            return
+        self.log_weights += self._log_likelihood(bearings, np.asarray(sigmas_rad, np.float64), widths_rad)
+        self.log_weights -= self.log_weights.max()
+        w = np.exp(self.log_weights)
+        w /= w.sum()
+        if 1.0 / np.sum(w**2) < self.settings.resample_fraction * len(w):
+            self._resample(w)
+
+    def _nearby(self) -> NDArray[np.intp]:
+        """The trunks within ``max_range_m`` of some particle (indices into ``points``)."""
+        lo, hi = self.poses[:, :2].min(axis=0), self.poses[:, :2].max(axis=0)
+        r = self.settings.max_range_m
+        inside = np.all((self.points >= lo - r) & (self.points <= hi + r), axis=1)
+        return np.flatnonzero(inside)
+
+    def _log_likelihood(
+        self, bearings: NDArray[np.float64], sigmas: NDArray[np.float64], widths: NDArray[np.float64] | None
+    ) -> NDArray[np.float64]:
+        """(P,) the log likelihood of the detections at each particle (see the module)."""
+        s = self.settings
+        floor = s.false_probability
+        trunks = self._nearby()
+        if not len(trunks):
+            return np.full(len(self.poses), len(bearings) * math.log(floor))
+        d = self.points[trunks][None, :, :] - self.poses[:, None, :2]  # (P, T, 2)
+        distance = np.hypot(d[..., 0], d[..., 1])
+        predicted = np.arctan2(d[..., 1], d[..., 0]) - self.poses[:, 2:3]  # (P, T)
+        reachable = distance <= s.max_range_m
+        sig = np.maximum(sigmas, math.radians(s.min_bearing_sigma_deg))
+        log_w = expected = None
+        if widths is not None and s.width_log_sigma is not None:
+            w = np.asarray(widths, np.float64)
+            log_w = np.log(np.where(w > 0, w, np.nan))  # NaN: no width
+            expected = self.log_diameters[trunks][None, :] - np.log(np.maximum(distance, 0.3))  # (P, T)
+        total = np.zeros(len(self.poses))
+        for i, b in enumerate(bearings):
+            d2 = (wrap_angle_rad(b - predicted) / sig[i]) ** 2
+            if log_w is not None and expected is not None and np.isfinite(log_w[i]):
+                excess = (log_w[i] - expected) / s.width_log_sigma
+                d2 = d2 + np.nan_to_num(np.minimum(excess**2, s.width_cost_cap), nan=0.0)
+            best = np.min(np.where(reachable, d2, np.inf), axis=1)
+            total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best))
+        return total
+
+    def _resample(self, weights: NDArray[np.float64]) -> None:
+        n = len(weights)
+        positions = (self.rng.random() + np.arange(n)) / n
+        index = np.minimum(np.searchsorted(np.cumsum(weights), positions), n - 1)
+        self.poses = self.poses[index]
+        self.log_weights = np.zeros(n)
+        self.resamples += 1
+
+    def estimate(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The cloud's weighted mean pose (3,) (yaw the circular mean) and its (3, 3) covariance."""
+        w = np.exp(self.log_weights - self.log_weights.max())
+        w /= w.sum()
+        yaw = math.atan2(float(w @ np.sin(self.poses[:, 2])), float(w @ np.cos(self.poses[:, 2])))
+        mean = np.array([float(w @ self.poses[:, 0]), float(w @ self.poses[:, 1]), yaw])
+        dev = self.poses - mean
+        dev[:, 2] = wrap_angle_rad(dev[:, 2])
+        return mean, (dev * w[:, None]).T @ dev

@@ -1,0 +1,117 @@
+import math
+
+import numpy as np
+import pytest
+
+from slam.errors import RecordError, SlamError
+from slam.particle_filter import ParticleLocalizer, ParticleSettings
+
+
+def _rows(seed=1):
+    """Two rows of trunks 2.8 m apart, spaced 0.6-1.4 m at random along 40 m (no two stretches
+    alike, as a real row): (T, 2) points and (T,) diameters (m)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for y in (1.4, -1.4):
+        xs = np.cumsum(rng.uniform(0.6, 1.4, 50)) - 5.0
+        rows.append(np.column_stack([xs[xs < 40.0], np.full(np.sum(xs < 40.0), y)]))
+    points = np.vstack(rows)
+    return points, rng.uniform(0.06, 0.14, len(points))
+
+
+def _detections(pose, points, diameters, rng, false_fraction=0.2, sigma_deg=0.5):
+    """Bearings (rad, noisy), sigmas and widths of the trunks within 10 m and +-40 deg of
+    ``pose``, and a share of false bearings anywhere in the view (no width)."""
+    sigma_rad = math.radians(sigma_deg)
+    d = points - pose[:2]
+    distance = np.hypot(d[:, 0], d[:, 1])
+    bearing = np.arctan2(d[:, 1], d[:, 0]) - pose[2]
+    bearing = np.arctan2(np.sin(bearing), np.cos(bearing))
+    seen = (distance < 10.0) & (np.abs(bearing) < math.radians(40))
+    b = bearing[seen] + rng.normal(0.0, sigma_rad, int(seen.sum()))
+    w = diameters[seen] / distance[seen]
+    n_false = rng.binomial(len(b) + 1, false_fraction)
+    b = np.concatenate([b, rng.uniform(-math.radians(40), math.radians(40), n_false)])
+    w = np.concatenate([w, np.full(n_false, np.nan)])
+    return b, np.full(len(b), sigma_rad), w
+
+
+def _drive(points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=True, seed=2):
+    """Drive along the alley (y = 0) 0.3 m a keyframe with exact odometry, the filter started
+    ``start_offset`` (3,) from the truth with a 0.3 m / 3 deg spread; at keyframe ``slip_at``
+    the odometry says ``slip_m`` more than was driven. The world is turned by 35 deg (the
+    heading matters). The filter's error (m, rad) at each keyframe."""
+    rng = np.random.default_rng(seed)
+    turn = math.radians(35.0)
+    c, s = math.cos(turn), math.sin(turn)
+    points = points @ np.array([[c, s], [-s, c]])  # each row turned by +turn
+    pf = ParticleLocalizer(points, diameters, ParticleSettings(count=1000, seed=seed))
+    truth = np.array([0.0, 0.0, turn])
+    pf.start(truth + start_offset, np.diag([0.3**2, 0.3**2, math.radians(3) ** 2]))
+    errors = []
+    step_cov = np.diag([0.03**2, 0.02**2, math.radians(0.5) ** 2])
+    for k in range(80):
+        if k:
+            truth = truth + [0.3 * c, 0.3 * s, 0.0]
+            said = 0.3 + (slip_m if k == slip_at else 0.0)
+            pf.predict(np.array([said, 0.0, 0.0]), step_cov)
+        if measure:
+            pf.correct(*_detections(truth, points, diameters, rng))
+        pose, _cov = pf.estimate()
+        errors.append((math.hypot(*(pose[:2] - truth[:2])), abs(math.remainder(pose[2] - truth[2], math.tau))))
+    return np.array(errors)
+
+
+def test_the_cloud_finds_the_pose_from_half_a_metre_off_among_false_bearings():
+    points, diameters = _rows()
+    offset = np.array([0.5, 0.2, math.radians(2.0)])
+    errors = _drive(points, diameters, offset)
+    assert np.all(errors[20:, 0] < 0.08), errors[20:, 0].max()
+    assert np.all(errors[20:, 1] < math.radians(1.0))
+    blind = _drive(points, diameters, offset, measure=False)
+    assert np.all(blind[20:, 0] > 0.3)  # without the trunks the start's offset stays
+
+
+def test_the_cloud_comes_back_after_the_wheels_slip_and_dead_reckoning_does_not():
+    points, diameters = _rows()
+    errors = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5)
+    assert np.all(errors[55:, 0] < 0.08), errors[55:, 0].max()
+    blind = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5, measure=False)
+    assert np.all(blind[45:, 0] > 0.3)  # without the trunks the slip stays
+
+
+def test_without_detections_the_cloud_spreads_with_the_odometry():
+    points, diameters = _rows()
+    pf = ParticleLocalizer(points, diameters, ParticleSettings(count=2000))
+    pf.start(np.zeros(3), np.diag([0.01, 0.01, 1e-4]))
+    _pose, before = pf.estimate()
+    for _ in range(10):
+        pf.predict(np.array([0.3, 0.0, 0.0]), np.diag([0.01, 0.01, 1e-4]))
+    pose, after = pf.estimate()
+    np.testing.assert_allclose(pose[:2], [3.0, 0.0], atol=0.05)
+    assert after[1, 1] > 5 * before[1, 1]  # the heading's spread swings the cloud sideways too
+    assert pf.resamples == 0
+
+
+def test_a_keyframe_without_detections_changes_no_weight():
+    points, diameters = _rows()
+    pf = ParticleLocalizer(points, diameters, ParticleSettings(count=100))
+    pf.start(np.zeros(3), np.eye(3) * 0.01)
+    before = pf.poses.copy()
+    pf.correct(np.zeros(0), np.zeros(0), np.zeros(0))
+    np.testing.assert_array_equal(pf.poses, before)
+    assert np.all(pf.log_weights == 0)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "says"),
+    [("count", 5, "count"), ("false_probability", 1.0, "false_probability"), ("min_bearing_sigma_deg", 0, "sigma")],
+)
+def test_bad_particle_settings_say_which(field, value, says):
+    with pytest.raises(SlamError, match=says):
+        ParticleSettings(**{field: value})
+
+
+def test_a_map_without_trunks_is_refused():
+    with pytest.raises(RecordError, match="needs a map with trunks"):
+        ParticleLocalizer(np.zeros((0, 2)))
