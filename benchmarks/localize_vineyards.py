@@ -87,6 +87,7 @@ def against_survey(
 def _survey_table(args: argparse.Namespace) -> None:
     """The ``--survey-sigma-m`` mode (see the module)."""
     tag = ("pf_" if args.particle_filter else "nopf_") + args.bearings_from
+    tag += "".join("_" + "".join(c if c.isalnum() or c in ".-" else "-" for c in kv) for kv in args.set)
     rows = []
     for seed in args.seeds:
         name = "default" if seed == "default" else f"seed_{int(seed)}"

@@ -172,7 +172,8 @@ class AssociationSettings:
     prior_width_wide_cost_cap: float | None = None
     # a pose hint (observe's: a particle filter's) is taken where at least this many more
     # detections fit a prior map's trunks unambiguously from it than from the graph's prediction
-    # (1: 0.53 m median over the detector's five vineyards, 2: 0.31; docs/benchmarks.md, session 18)
+    # (1: 0.53 m median over the detector's five vineyards, 2: 0.31, from the same start;
+    # docs/benchmarks.md, session 18)
     pose_hint_min_gain: int = 2
 
     def __post_init__(self) -> None:

@@ -10,7 +10,9 @@ which trunk; iSAM2 runs once per keyframe and a batch LM polish at the end.
 With a prior map (a surveyed map, or an earlier run's ``trunks.csv``, in the map frame of the
 start pose) its trunks enter the graph with their covariances as the robot comes near, and
 the detections are tested against them first: the map holds the scale and the drift that
-bearings alone cannot (``PriorMapSettings``).
+bearings alone cannot (``PriorMapSettings``); a particle filter against the map
+(``slam.particle_filter``) runs beside the graph, and its pose is taken where more detections
+fit from it (a graph lost in a turn comes back).
 """
 
 from __future__ import annotations
@@ -66,8 +68,8 @@ class PriorMapSettings:
     # association.pose_hint_min_gain more detections fit from its pose than from the graph's
     # prediction, they are assigned from its pose (AssociatingSlam.observe's pose_hint): the
     # graph, once lost in a turn, comes back (on the detector's five vineyards against a survey
-    # median 0.31 m against 0.76, the worst 1.02 against 2.13; on the simulator's truth bearings
-    # as good as without: docs/benchmarks.md, session 18); ``particles`` its settings
+    # median 0.55 m against 0.76, the worst 0.85-1.06 against 2.13; on the simulator's truth
+    # bearings about as good as without: docs/benchmarks.md, session 18); ``particles`` its settings
     particle_filter: bool = True
     particles: ParticleSettings = field(default_factory=ParticleSettings)
 
@@ -249,7 +251,7 @@ def _solve(
             prior_map.diameters_m,
             settings.prior_map.new_trunks,
         )
-    particles = _particle_filter(prior_map, settings.prior_map)
+    particles = None if known_ids is not None else _particle_filter(prior_map, settings.prior_map)  # ids: no use
     kf_stamps: list[int] = []
     last_pose = last_cov = None
     skipped = 0
