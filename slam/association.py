@@ -172,7 +172,7 @@ class AssociationSettings:
     prior_width_wide_cost_cap: float | None = None
     # a pose hint (observe's: a particle filter's) is taken where at least this many more
     # detections fit a prior map's trunks unambiguously from it than from the graph's prediction
-    # (1: 0.53 m median over the detector's five vineyards, 2: 0.31, from the same start;
+    # (over the detector's five vineyards from one start, 1: 0.53 m median, 2: 0.31;
     # docs/benchmarks.md, session 18)
     pose_hint_min_gain: int = 2
 
@@ -1109,8 +1109,8 @@ class AssociatingSlam:
             return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= by]
 
         first = unambiguous(measurements, pose, cov)
-        if self._pose_hint is not None:
-            hinted = unambiguous(measurements, *self._pose_hint)
+        if self._pose_hint is not None and len(first) + self.settings.pose_hint_min_gain <= len(measurements):
+            hinted = unambiguous(measurements, *self._pose_hint)  # (else it could not fit enough more)
             if len(hinted) >= len(first) + self.settings.pose_hint_min_gain:
                 (pose, cov), first = self._pose_hint, hinted
                 self.diagnostics.pose_hints_taken += 1

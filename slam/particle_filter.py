@@ -158,6 +158,8 @@ class ParticleLocalizer:
         return total
 
     def _resample(self, weights: NDArray[np.float64]) -> None:
+        """Draw the cloud again from its normalised ``weights`` (P,): systematic resampling, one
+        random offset for all (the least variance of the usual schemes); the weights even after."""
         n = len(weights)
         positions = (self.rng.random() + np.arange(n)) / n
         index = np.minimum(np.searchsorted(np.cumsum(weights), positions), n - 1)
