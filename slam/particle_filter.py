@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from slam.association import width_d2
 from slam.errors import RecordError, check_settings
 from slam.types import wrap_angle_rad
 
@@ -143,7 +144,9 @@ class ParticleLocalizer:
         reachable = distance <= s.max_range_m
         sig = np.maximum(sigmas, math.radians(s.min_bearing_sigma_deg))
         log_w = expected = None
+        inverse_variance = 0.0
         if widths is not None and s.width_log_sigma is not None:
+            inverse_variance = s.width_log_sigma**-2
             w = np.asarray(widths, np.float64)
             log_w = np.log(np.where(w > 0, w, np.nan))  # NaN: no width
             expected = self.log_diameters[trunks][None, :] - np.log(np.maximum(distance, 0.3))  # (P, T)
@@ -151,8 +154,8 @@ class ParticleLocalizer:
         for i, b in enumerate(bearings):
             d2 = (wrap_angle_rad(b - predicted) / sig[i]) ** 2
             if log_w is not None and expected is not None and np.isfinite(log_w[i]):
-                excess = (log_w[i] - expected) / s.width_log_sigma
-                d2 = d2 + np.nan_to_num(np.minimum(excess**2, s.width_cost_cap), nan=0.0)
+                cue = width_d2(log_w[i] - expected, inverse_variance, s.width_cost_cap, s.width_cost_cap)
+                d2 = d2 + np.nan_to_num(cue, nan=0.0)  # NaN: the trunk's diameter unknown
             best = np.min(np.where(reachable, d2, np.inf), axis=1)
             total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best))
         return total

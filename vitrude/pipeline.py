@@ -455,6 +455,8 @@ def localize_to_folder(
         odometry_topic = reader.odometry_topic()
         odometry = list(reader.odometry())
         camera, camera_unread = _diameters_camera(reader)
+    if len(odometry) < 2:
+        raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
     sensor_xy_m = (0.0, 0.0)
     if from_camera:
         if camera is None:

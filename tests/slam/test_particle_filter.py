@@ -5,6 +5,7 @@ import pytest
 
 from slam.errors import RecordError, SlamError
 from slam.particle_filter import ParticleLocalizer, ParticleSettings
+from slam.types import wrap_angle_rad
 
 
 def _rows(seed=1):
@@ -25,8 +26,7 @@ def _detections(pose, points, diameters, rng, false_fraction=0.2, sigma_deg=0.5)
     sigma_rad = math.radians(sigma_deg)
     d = points - pose[:2]
     distance = np.hypot(d[:, 0], d[:, 1])
-    bearing = np.arctan2(d[:, 1], d[:, 0]) - pose[2]
-    bearing = np.arctan2(np.sin(bearing), np.cos(bearing))
+    bearing = wrap_angle_rad(np.arctan2(d[:, 1], d[:, 0]) - pose[2])
     seen = (distance < 10.0) & (np.abs(bearing) < math.radians(40))
     b = bearing[seen] + rng.normal(0.0, sigma_rad, int(seen.sum()))
     w = diameters[seen] / distance[seen]

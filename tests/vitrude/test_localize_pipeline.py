@@ -162,3 +162,18 @@ def test_a_bag_whose_camera_cannot_be_read_localizes_with_the_diameters_from_eve
     assert camera is None and unread is not None and "several image topics fit" in unread
     assert "\n" not in unread  # one line, for `vitrude localize` to print
     assert localize_settings(camera=camera).diameters.min_width_rad == 0.0
+
+
+def test_a_bag_with_one_odometry_message_is_one_error_naming_the_bag(tmp_path):
+    import numpy as np
+
+    from vitrude.bags import BagWriter
+
+    bag = tmp_path / "short.mcap"
+    with BagWriter(bag, "mcap") as writer:
+        writer.write_odometry("/odom", 0, np.zeros(3), np.eye(3) * 1e-4, (0.0, 0.0), "odom")
+    csv = _write(tmp_path / "detections.csv", ["/cam,0,10.0,,1.0,0.1,0.008,,,,\n"])
+    out = tmp_path / "out"
+    with pytest.raises(VitrudeError, match=r"short\.mcap: 1 odometry message\(s\); localizing needs a run"):
+        localize_to_folder(bag, out, csv)
+    assert not out.exists()
