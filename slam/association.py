@@ -48,11 +48,12 @@ uncertainty (``correlative_pose``) finds where the bearings of the latest
 ``prior_search_keyframes`` keyframes, moved rigidly with the pose as the estimate has them,
 fit the map (one keyframe's few bearings alias along a row of look-alike trunks), and their
 unambiguous fits together fix the pose (``fit_pose``); a search in vain makes the next wait a
-keyframe longer each time, up to the window's length. Against the map the width cue may be
-one-sided (``prior_width_narrow_cost_cap`` 0, ``prior_width_wide_cost_cap`` large): a detection
-too wide for a trunk where it is costs (the trunk is too far for it), one too narrow does not
-(a partly hidden trunk looks far). The rest go on as above: tracks, and new trunks only if
-``add_prior_map(..., new_trunks=True)``.
+keyframe longer each time, up to the window's length. Against the map the width cue is
+one-sided by default (``prior_width_narrow_cost_cap`` 0, ``prior_width_wide_cost_cap`` None:
+uncapped): a detection too wide for a trunk where it is costs (the trunk is too far for it),
+one too narrow does not (a detector misses a side of a lit or partly hidden trunk: its widths
+halve where the sun is behind the robot). The rest go on as above: tracks, and new trunks
+only if ``add_prior_map(..., new_trunks=True)``.
 """
 
 from __future__ import annotations
@@ -93,6 +94,11 @@ class GridWidths(NamedTuple):
 def _log_widths(measurements: list[Measurement]) -> NDArray[np.float64]:
     """(N,) the detections' log apparent widths (NaN: none)."""
     return np.array([math.log(m.width_rad) if m.width_rad else np.nan for m in measurements], np.float64)
+
+
+def uncapped(cap: float | None) -> float:
+    """A cost cap as ``width_d2`` takes it: None (no cap) is inf."""
+    return math.inf if cap is None else float(cap)
 
 
 def width_d2(excess: NDArray[np.float64], inverse_variance, narrow_cap: float, wide_cap: float) -> NDArray[np.float64]:
@@ -163,12 +169,14 @@ class AssociationSettings:
     prior_fitted_ambiguity_margin: float | None = 4.0
     # against a prior map a detection narrower than its trunk would look from where it is costs
     # up to prior_width_narrow_cost_cap (d2), a wider one (the trunk too far for it) up to
-    # prior_width_wide_cost_cap (None: width_cost_cap, as continuity's; a large one: uncapped). A
-    # detector's widths are too narrow at times (partly hidden, a side edge missed: a fifth of
-    # its widths 2-6 times too narrow), seldom too wide (1 % over 2.6 times): one-sided (0 and
-    # large) fewer detections go to wrong trunks, but the localization was not better on the
-    # measured runs (docs/benchmarks.md, session 17), so both stay continuity's by default
-    prior_width_narrow_cost_cap: float | None = None
+    # prior_width_wide_cost_cap (None: uncapped). The detector's widths are often too narrow (a
+    # side edge missed: where the sun is behind the robot the trunks are lit, their shadow
+    # side is all it finds, and its widths halve; partly hidden trunks), seldom too wide (1 %
+    # over 2.6 times): one-sided, a narrow detection is no evidence against a near trunk, a wide
+    # one is against a far trunk (with the particle filter's the same: the detector's five
+    # vineyards against a survey median 0.18 m against 0.55 with both capped at 4, the
+    # simulator's seven draws 0.076 against 0.080; docs/benchmarks.md, session 19)
+    prior_width_narrow_cost_cap: float | None = 0.0
     prior_width_wide_cost_cap: float | None = None
     # a pose hint (observe's: a particle filter's) is taken where at least this many more
     # detections fit a prior map's trunks unambiguously from it than from the graph's prediction
@@ -1189,10 +1197,8 @@ class AssociatingSlam:
         return GridWidths(_log_widths(measurements), model[0], model[1], *self._prior_width_caps())
 
     def _prior_width_caps(self) -> tuple[float, float]:
-        """The prior map's width cue's caps (d2): narrower than predicted, and wider."""
-        narrow, wide = self.settings.prior_width_narrow_cost_cap, self.settings.prior_width_wide_cost_cap
-        cap = self.settings.width_cost_cap
-        return (cap if narrow is None else narrow), (cap if wide is None else wide)
+        """The prior map's width cue's caps (d2): narrower than predicted, and wider (inf: none)."""
+        return uncapped(self.settings.prior_width_narrow_cost_cap), uncapped(self.settings.prior_width_wide_cost_cap)
 
     def _width_model(self, trunks: list[int]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """The width cue's prediction per trunk: (T,) log diameters (NaN: none known) and (T,)

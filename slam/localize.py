@@ -68,8 +68,10 @@ class PriorMapSettings:
     # association.pose_hint_min_gain more detections fit from its pose than from the graph's
     # prediction, they are assigned from its pose (AssociatingSlam.observe's pose_hint): the
     # graph, once lost in a turn, comes back (on the detector's five vineyards against a survey
-    # median 0.55 m against 0.76, the worst 0.85-1.06 against 2.13; on the simulator's truth
-    # bearings about as good as without: docs/benchmarks.md, session 18); ``particles`` its settings
+    # median 0.55 m against 0.76, the worst 0.85-1.06 against 2.13, session 18; with the width
+    # cue one-sided 0.18-0.19 against 0.23, the worst 0.30-0.87 against 8.1, session 19; on the
+    # simulator's truth bearings about as good as without: docs/benchmarks.md); ``particles``
+    # its settings
     particle_filter: bool = True
     particles: ParticleSettings = field(default_factory=ParticleSettings)
 

@@ -9,7 +9,8 @@ particle cloud keeps every place that still fits, and the odometry decides betwe
 the robot moves on.
 
 Each detection's likelihood at a particle is its best fit to one trunk within
-``max_range_m`` (bearing, and width where both have one), floored by the chance that it is
+``max_range_m`` (bearing, and width where both have one: one-sided by default, a detection
+narrower than the trunk would look costs nothing, a wider one its d2), floored by the chance that it is
 a false detection or a trunk the map lacks: ``f + (1 - f) exp(-d2 / 2)``. Bearings are taken
 at least ``min_bearing_sigma_deg`` wide, as filters must be (a likelihood sharper than the
 particles' spacing empties the cloud).
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from slam.association import width_d2
+from slam.association import uncapped, width_d2
 from slam.errors import RecordError, check_settings
 from slam.types import wrap_angle_rad
 
@@ -36,9 +37,12 @@ class ParticleSettings:
     max_range_m: float = 14.0  # trunks farther than this from a particle are not candidates
     motion_noise_scale: float = 1.0  # the odometry's covariance times this spreads the cloud
     # a detection's log width about its trunk's log(diameter / distance) (None: widths unused),
-    # and the most a width mismatch costs (d2: partly hidden trunks look narrow)
+    # and the most a width mismatch costs (d2; None: uncapped), narrower than the trunk would
+    # look and wider: one-sided as the graph's against a map (AssociationSettings.
+    # prior_width_narrow_cost_cap): a detector misses a side of lit or partly hidden trunks
     width_log_sigma: float | None = 0.3
-    width_cost_cap: float = 4.0
+    width_narrow_cost_cap: float | None = 0.0
+    width_wide_cost_cap: float | None = None
     resample_fraction: float = 0.5  # resample when the effective number falls below this
     seed: int = 0
 
@@ -52,7 +56,10 @@ class ParticleSettings:
                 (self.max_range_m > 0, "max_range_m must be > 0"),
                 (self.motion_noise_scale > 0, "motion_noise_scale must be > 0"),
                 (self.width_log_sigma is None or self.width_log_sigma > 0, "width_log_sigma must be > 0 (or None)"),
-                (self.width_cost_cap >= 0, "width_cost_cap must be >= 0"),
+                (
+                    all(c is None or c >= 0 for c in (self.width_narrow_cost_cap, self.width_wide_cost_cap)),
+                    "width_narrow_cost_cap and width_wide_cost_cap must be >= 0 (or None)",
+                ),
                 (0 < self.resample_fraction <= 1, "resample_fraction must be in (0, 1]"),
             ),
         )
@@ -150,11 +157,12 @@ class ParticleLocalizer:
             w = np.asarray(widths, np.float64)
             log_w = np.log(np.where(w > 0, w, np.nan))  # NaN: no width
             expected = self.log_diameters[trunks][None, :] - np.log(np.maximum(distance, 0.3))  # (P, T)
+        caps = uncapped(s.width_narrow_cost_cap), uncapped(s.width_wide_cost_cap)
         total = np.zeros(len(self.poses))
         for i, b in enumerate(bearings):
             d2 = (wrap_angle_rad(b - predicted) / sig[i]) ** 2
             if log_w is not None and expected is not None and np.isfinite(log_w[i]):
-                cue = width_d2(log_w[i] - expected, inverse_variance, s.width_cost_cap, s.width_cost_cap)
+                cue = width_d2(log_w[i] - expected, inverse_variance, *caps)
                 d2 = d2 + np.nan_to_num(cue, nan=0.0)  # NaN: the trunk's diameter unknown
             best = np.min(np.where(reachable, d2, np.inf), axis=1)
             total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best))

@@ -36,16 +36,17 @@ def _detections(pose, points, diameters, rng, false_fraction=0.2, sigma_deg=0.5)
     return b, np.full(len(b), sigma_rad), w
 
 
-def _drive(points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=True, seed=2):
+def _drive(points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=True, seed=2, **settings):
     """Drive along the alley (y = 0) 0.3 m a keyframe with exact odometry, the filter started
     ``start_offset`` (3,) from the truth with a 0.3 m / 3 deg spread; at keyframe ``slip_at``
     the odometry says ``slip_m`` more than was driven. The world is turned by 35 deg (the
-    heading matters). The filter's error (m, rad) at each keyframe."""
+    heading matters); ``settings``: ParticleSettings' besides count and seed. The filter's
+    error (m, rad) at each keyframe."""
     rng = np.random.default_rng(seed)
     turn = math.radians(35.0)
     c, s = math.cos(turn), math.sin(turn)
     points = points @ np.array([[c, s], [-s, c]])  # each row turned by +turn
-    pf = ParticleLocalizer(points, diameters, ParticleSettings(count=1000, seed=seed))
+    pf = ParticleLocalizer(points, diameters, ParticleSettings(count=1000, seed=seed, **settings))
     truth = np.array([0.0, 0.0, turn])
     pf.start(truth + start_offset, np.diag([0.3**2, 0.3**2, math.radians(3) ** 2]))
     errors = []
@@ -73,9 +74,14 @@ def test_the_cloud_finds_the_pose_from_half_a_metre_off_among_false_bearings():
 
 
 def test_the_cloud_comes_back_after_the_wheels_slip_and_dead_reckoning_does_not():
+    """These widths are exact: the width cue both ways (capped at 4) brings the cloud back
+    within 15 keyframes of a 0.5 m slip; the default, one-sided (a narrow width is no evidence:
+    the detector's often are), within 30 (measured: 22-24, seeds 2 and 3)."""
     points, diameters = _rows()
     errors = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5)
-    assert np.all(errors[55:, 0] < 0.08), errors[55:, 0].max()
+    assert np.all(errors[70:, 0] < 0.08), errors[70:, 0].max()
+    both_ways = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5, width_narrow_cost_cap=4.0)
+    assert np.all(both_ways[55:, 0] < 0.08), both_ways[55:, 0].max()
     blind = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5, measure=False)
     assert np.all(blind[45:, 0] > 0.3)  # without the trunks the slip stays
 
@@ -103,9 +109,34 @@ def test_a_keyframe_without_detections_changes_no_weight():
     assert np.all(pf.log_weights == 0)
 
 
+def _weights_of_a_near_and_a_far_place(width_rad, **caps):
+    """Half the cloud 3 m from a trunk of 0.1 m, half 6 m from it on the same bearing (no
+    noise): the weight of the far half over the near half after one detection of the trunk at
+    that bearing, ``width_rad`` wide (0.1 / 3: as it looks from the near place)."""
+    pf = ParticleLocalizer(np.array([[3.0, 0.0]]), np.array([0.1]), ParticleSettings(count=10, **caps))
+    pf.poses = np.array([[0.0, 0.0, 0.0]] * 5 + [[-3.0, 0.0, 0.0]] * 5)
+    pf.correct(np.zeros(1), np.full(1, math.radians(0.5)), np.full(1, width_rad))
+    weights = np.exp(pf.log_weights)
+    return weights[5:].sum() / weights[:5].sum()
+
+
+def test_one_sided_a_narrow_width_is_no_evidence_against_a_near_trunk_and_a_wide_one_is_against_a_far_one():
+    near_width, far_width = 0.1 / 3.0, 0.1 / 6.0
+    one_sided = {"width_narrow_cost_cap": 0.0, "width_wide_cost_cap": None}
+    assert _weights_of_a_near_and_a_far_place(near_width, **one_sided) < 0.4  # too wide for the far place
+    assert _weights_of_a_near_and_a_far_place(far_width, **one_sided) == pytest.approx(1.0)  # narrow: either
+    capped = {"width_narrow_cost_cap": 4.0, "width_wide_cost_cap": 4.0}
+    assert _weights_of_a_near_and_a_far_place(far_width, **capped) > 2.0  # both ways: the far place
+
+
 @pytest.mark.parametrize(
     ("field", "value", "says"),
-    [("count", 5, "count"), ("false_probability", 1.0, "false_probability"), ("min_bearing_sigma_deg", 0, "sigma")],
+    [
+        ("count", 5, "count"),
+        ("false_probability", 1.0, "false_probability"),
+        ("min_bearing_sigma_deg", 0, "sigma"),
+        ("width_narrow_cost_cap", -1.0, "width_narrow_cost_cap"),
+    ],
 )
 def test_bad_particle_settings_say_which(field, value, says):
     with pytest.raises(SlamError, match=says):
