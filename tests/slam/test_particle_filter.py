@@ -74,7 +74,7 @@ def test_the_cloud_finds_the_pose_from_half_a_metre_off_among_false_bearings():
 
 
 def test_the_cloud_comes_back_after_the_wheels_slip_and_dead_reckoning_does_not():
-    """These widths are exact: the width cue both ways (capped at 4) brings the cloud back
+    """These widths are exact: a narrow width costing up to 4 (d2) brings the cloud back
     within 15 keyframes of a 0.5 m slip; the default, one-sided (a narrow width is no evidence:
     the detector's often are), within 30 (measured: 22-24, seeds 2 and 3)."""
     points, diameters = _rows()
@@ -125,6 +125,7 @@ def test_one_sided_a_narrow_width_is_no_evidence_against_a_near_trunk_and_a_wide
     one_sided = {"width_narrow_cost_cap": 0.0, "width_wide_cost_cap": None}
     assert _weights_of_a_near_and_a_far_place(near_width, **one_sided) < 0.4  # too wide for the far place
     assert _weights_of_a_near_and_a_far_place(far_width, **one_sided) == pytest.approx(1.0)  # narrow: either
+    assert _weights_of_a_near_and_a_far_place(far_width) == pytest.approx(1.0)  # one-sided is the default
     capped = {"width_narrow_cost_cap": 4.0, "width_wide_cost_cap": 4.0}
     assert _weights_of_a_near_and_a_far_place(far_width, **capped) > 2.0  # both ways: the far place
 
