@@ -18,7 +18,11 @@ as a survey with that sigma would state them (`vitrude localize --prior-map trut
 --prior-map-sigma-m S --start-pose` the true start; DIR/<name>/survey_<tag>): the ATE that
 counts is then the unaligned one, in the map's frame. Prints, per vineyard, that ATE, dead
 reckoning's, how often the pose was searched for and, with ``--particle-filter``, how often
-the filter's pose was taken.
+the filter's pose was taken. ``--oracle ids`` gives the back end each detection's true trunk
+(paired as `bearing_accuracy.py` pairs them) instead of its own association: the floor the
+detector's bearings allow; ``--oracle widths`` keeps the association but gives each paired
+detection its true width (truth/visible.csv's width_px; DIR/<name>/detections_true_widths.csv):
+what the detector's widths cost.
 """
 
 from __future__ import annotations
@@ -60,6 +64,7 @@ def against_survey(
     particle_filter: bool = False,
     bearings_from: str = "base_link",
     settings_set: Sequence[str] = (),
+    known_trunk_ids=None,
 ) -> dict:
     """`vitrude localize` of one vineyard against its true trunks as a survey (``sigma_m``), from
     the true start: the summary (its ``truth`` scores include ``ate_unaligned_rmse_m``) and the
@@ -79,6 +84,7 @@ def against_survey(
         settings_set=settings_set,
         prior_map=prior,
         bearings_from=bearings_from,
+        known_trunk_ids=known_trunk_ids,
     )
     summary["wall_s"] = time.perf_counter() - t0
     return summary
@@ -87,19 +93,27 @@ def against_survey(
 def _survey_table(args: argparse.Namespace) -> None:
     """The ``--survey-sigma-m`` mode (see the module)."""
     tag = ("pf_" if args.particle_filter else "nopf_") + args.bearings_from
+    tag += f"_true_{args.oracle}" if args.oracle else ""
     tag += "".join("_" + "".join(c if c.isalnum() or c in ".-" else "-" for c in kv) for kv in args.set)
     rows = []
     for seed in args.seeds:
         name = "default" if seed == "default" else f"seed_{int(seed)}"
         run, detections = prepare(name, args.out, args.model)
+        known = None
+        if args.oracle == "ids":
+            known = _true_ids(run, detections)
+        elif args.oracle == "widths":
+            detections = _with_true_widths(run, detections, args.out / name / "detections_true_widths.csv")
         summary = against_survey(
             run, detections, args.out / name / f"survey_{tag}", args.survey_sigma_m, args.particle_filter,
-            args.bearings_from, args.set,
+            args.bearings_from, args.set, known,
         )  # fmt: skip
         rows.append((name, summary))
     print(
         f"against the true trunks as a {args.survey_sigma_m:g} m survey, bearings from {args.bearings_from}"
-        + (", the particle filter beside the graph" if args.particle_filter else ", no particle filter")
+        + (f", the true {args.oracle} given" if args.oracle else "")
+        + (", the particle filter beside the graph" if args.particle_filter and args.oracle != "ids" else "")
+        + (", no particle filter" if not args.particle_filter or args.oracle == "ids" else "")
         + (f", {' '.join(args.set)}" if args.set else "")
     )
     print(
@@ -117,6 +131,48 @@ def _survey_table(args: argparse.Namespace) -> None:
     print(
         f"median {statistics.median(errors):.3f} m, max {max(errors):.3f} m, mean {math.fsum(errors) / len(errors):.3f} m"
     )
+
+
+def _truth_pairs(run: Path, detections: Path):
+    """detections.csv read as a structured array, and each row's true trunk id (-1: none) and
+    true width in px (NaN: none), from the run's truth."""
+    import numpy as np
+
+    from vitrude.evaluate import detection_rows_truth_ids
+    from vitrude.sim.simulate import read_visible_by_stamp
+
+    det = np.genfromtxt(detections, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    visible, empty = read_visible_by_stamp(run / "truth")
+    ids = detection_rows_truth_ids(det, visible, empty)
+    widths = np.full(len(det), np.nan)
+    for i in np.flatnonzero(ids >= 0):
+        rows = visible[int(det["stamp_ns"][i])]
+        widths[i] = float(rows["width_px"][rows["trunk_id"] == ids[i]][0])
+    return det, ids, widths
+
+
+def _true_ids(run: Path, detections: Path):
+    """Each detections.csv row's true trunk id (-1: a false detection)."""
+    return _truth_pairs(run, detections)[1]
+
+
+def _with_true_widths(run: Path, detections: Path, out: Path) -> Path:
+    """``detections`` written to ``out`` with each paired row's width_rad and width_px the
+    truth's (width_rad scaled by true / measured px, as the detector makes it from width_px)."""
+    import csv
+
+    _det, _ids, true_px = _truth_pairs(run, detections)
+    with open(detections, newline="") as f:
+        rows = list(csv.reader(f))
+    head = rows[0]
+    w_rad, w_px = head.index("width_rad"), head.index("width_px")
+    for row, px in zip(rows[1:], true_px, strict=True):
+        if px == px and row[w_px] and float(row[w_px]) > 0 and row[w_rad]:  # px == px: not NaN
+            row[w_rad] = repr(float(row[w_rad]) * (float(px) / float(row[w_px])))
+            row[w_px] = f"{px:.2f}"
+    with open(out, "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    return out
 
 
 def main() -> None:
@@ -138,6 +194,12 @@ def main() -> None:
         help="with --survey-sigma-m: the particle filter beside the graph (the default) or not",
     )
     parser.add_argument("--bearings-from", choices=("base_link", "camera"), default="base_link")
+    parser.add_argument(
+        "--oracle",
+        choices=("ids", "widths"),
+        default=None,
+        help="with --survey-sigma-m: the truth's ids or widths given",
+    )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="as `vitrude localize --set`")
     args = parser.parse_args()
     if args.survey_sigma_m is not None:

@@ -413,6 +413,7 @@ def localize_to_folder(
     topics: TopicChoice | None = None,
     prior_map: PriorMapChoice | None = None,
     bearings_from: str = "base_link",
+    known_trunk_ids: NDArray[np.int64] | None = None,
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
     writes the ``LOCALIZE_FILES`` into ``out`` (all of them or, on an error, none) and returns
@@ -426,7 +427,11 @@ def localize_to_folder(
     it (the trajectory and map in its frame; against the truth the ATE is then also taken
     without alignment). ``bearings_from``: "base_link" (detections.csv's bearing_rad, range_m)
     or "camera" (its camera_* columns, measured from the camera centre: the back end's poses
-    are then the camera's, ``slam.localize(..., sensor_xy_m=)`` the bag's mount)."""
+    are then the camera's, ``slam.localize(..., sensor_xy_m=)`` the bag's mount).
+    ``known_trunk_ids``: one trunk id per row of detections.csv (< 0: none), given to the back
+    end instead of its own association (``slam.localize(known_ids=)``; against a prior map,
+    its ids): what a right association would make of these detections, e.g. with a simulated
+    run's true ids (``vitrude.evaluate.detection_rows_truth_ids``)."""
     import json
     import shutil
 
@@ -451,6 +456,11 @@ def localize_to_folder(
         raise VitrudeError(f"bearings_from must be 'base_link' or 'camera', got {bearings_from!r}")
     from_camera = bearings_from == "camera"
     observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m, from_camera)
+    known = None
+    if known_trunk_ids is not None:
+        if len(known_trunk_ids) != n_rows:
+            raise VitrudeError(f"{detections}: {n_rows} rows, but {len(known_trunk_ids)} known trunk ids")
+        known = np.asarray(known_trunk_ids, np.int64)[rows]
     with BagReader(bag, topics) as reader:
         odometry_topic = reader.odometry_topic()
         odometry = list(reader.odometry())
@@ -482,7 +492,9 @@ def localize_to_folder(
             settings = replace(
                 settings, prior_map=replace(settings.prior_map, particle_filter=prior_map.particle_filter)
             )
-    result = localize(odometry, observations, settings, start, prior_map=prior, sensor_xy_m=sensor_xy_m)
+    result = localize(
+        odometry, observations, settings, start, known_ids=known, prior_map=prior, sensor_xy_m=sensor_xy_m
+    )
     dead = dead_reckoning(odometry)
     trunk_ids = np.full(n_rows, -1, np.int64)  # one per row of detections.csv
     trunk_ids[rows] = result.trunk_ids
@@ -493,6 +505,7 @@ def localize_to_folder(
         "bearings": len(observations),
         # where they are measured from: base_link, or the camera centre (at sensor_xy_m in base_link)
         "bearings_from": bearings_from,
+        "known_trunk_ids": known_trunk_ids is not None,  # given, not associated
         "sensor_xy_m": list(sensor_xy_m),
         "with_range": int(sum(o.range_m is not None for o in observations)),
         "with_width": int(sum(o.width_rad is not None for o in observations)),

@@ -177,3 +177,53 @@ def test_a_bag_with_one_odometry_message_is_one_error_naming_the_bag(tmp_path):
     with pytest.raises(VitrudeError, match=r"short\.mcap: 1 odometry message\(s\); localizing needs a run"):
         localize_to_folder(bag, out, csv)
     assert not out.exists()
+
+
+def _alley_run(tmp_path):
+    """An alley of trunks 1 m apart either side, driven 20 m along x with exact wheels, bearings
+    from base_link (0.008 rad noise): the bag, detections.csv, a survey of the trunks and each
+    row's trunk id."""
+    import numpy as np
+
+    from vitrude.bags import BagWriter
+
+    rng = np.random.default_rng(3)
+    xs = np.arange(0.0, 24.0, 1.0)
+    trunks = np.vstack([np.column_stack([xs, np.full(24, 1.4)]), np.column_stack([xs + 0.5, np.full(24, -1.4)])])
+    bag, rows, ids = tmp_path / "robot.mcap", [], []
+    with BagWriter(bag, "mcap") as writer:
+        for k in range(200):
+            stamp, x = k * 100_000_000, 0.1 * k
+            writer.write_odometry("/odom", stamp, np.array([x, 0.0, 0.0]), np.eye(3) * 1e-4, (1.0, 0.0), "odom")
+            for t, (tx, ty) in enumerate(trunks):
+                b = math.atan2(ty, tx - x)
+                if 1.0 < math.hypot(tx - x, ty) < 10.0 and abs(b) < 0.8:
+                    rows.append(f"/cam,{stamp},0.0,,1.0,{b + rng.normal(0, 0.008):.6f},0.008,,,,\n")
+                    ids.append(t)
+    survey = tmp_path / "survey.csv"
+    survey.write_text("id,x_m,y_m\n" + "".join(f"{k},{x:.3f},{y:.3f}\n" for k, (x, y) in enumerate(trunks)))
+    return bag, _write(tmp_path / "d.csv", rows), survey, np.array(ids, np.int64)
+
+
+def test_known_trunk_ids_are_given_to_the_back_end_instead_of_its_association(tmp_path):
+    """``known_trunk_ids`` (one per row): every row at a keyframe keeps the trunk it was given
+    (none where < 0), against a prior map in its ids; a list of another length is one error,
+    nothing written."""
+    import numpy as np
+
+    from vitrude.pipeline import PriorMapChoice
+
+    bag, csv, survey, ids = _alley_run(tmp_path)
+    given = ids.copy()
+    given[::7] = -1  # some rows given no trunk
+    prior = PriorMapChoice(survey, 0.02, (0.0, 0.0, 0.0), None)
+    summary = localize_to_folder(bag, tmp_path / "loc", csv, prior_map=prior, known_trunk_ids=given)
+    assert summary["known_trunk_ids"] is True
+    table = np.genfromtxt(tmp_path / "loc" / "associations.csv", delimiter=",", names=True, filling_values=-1)
+    assert list(table["measurement_index"]) == list(range(len(ids)))
+    kept = table["trunk_id"] >= 0  # the rows at keyframes (0.3 m apart) that were given one
+    np.testing.assert_array_equal(table["trunk_id"][kept], given[kept])
+    assert np.all(table["trunk_id"][given < 0] < 0) and kept.sum() > 0.2 * len(ids), kept.sum()
+    with pytest.raises(VitrudeError, match=f"{len(ids)} rows, but {len(ids) - 1} known trunk ids"):
+        localize_to_folder(bag, tmp_path / "no", csv, prior_map=prior, known_trunk_ids=given[1:])
+    assert not (tmp_path / "no").exists()
