@@ -35,8 +35,12 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from localize_draws import localize_draws
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def _vitrude(*args: str) -> None:
@@ -64,7 +68,7 @@ def against_survey(
     particle_filter: bool = False,
     bearings_from: str = "base_link",
     settings_set: Sequence[str] = (),
-    known_trunk_ids=None,
+    known_trunk_ids: np.ndarray | None = None,
 ) -> dict:
     """`vitrude localize` of one vineyard against its true trunks as a survey (``sigma_m``), from
     the true start: the summary (its ``truth`` scores include ``ate_unaligned_rmse_m``) and the
@@ -133,9 +137,9 @@ def _survey_table(args: argparse.Namespace) -> None:
     )
 
 
-def _truth_pairs(run: Path, detections: Path):
-    """detections.csv read as a structured array, and each row's true trunk id (-1: none) and
-    true width in px (NaN: none), from the run's truth."""
+def _truth_pairs(run: Path, detections: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Each detections.csv row's true trunk id (-1: none) and true width in px (NaN: none),
+    from the run's truth."""
     import numpy as np
 
     from vitrude.evaluate import detection_rows_truth_ids
@@ -148,12 +152,12 @@ def _truth_pairs(run: Path, detections: Path):
     for i in np.flatnonzero(ids >= 0):
         rows = visible[int(det["stamp_ns"][i])]
         widths[i] = float(rows["width_px"][rows["trunk_id"] == ids[i]][0])
-    return det, ids, widths
+    return ids, widths
 
 
-def _true_ids(run: Path, detections: Path):
+def _true_ids(run: Path, detections: Path) -> np.ndarray:
     """Each detections.csv row's true trunk id (-1: a false detection)."""
-    return _truth_pairs(run, detections)[1]
+    return _truth_pairs(run, detections)[0]
 
 
 def _with_true_widths(run: Path, detections: Path, out: Path) -> Path:
@@ -161,13 +165,13 @@ def _with_true_widths(run: Path, detections: Path, out: Path) -> Path:
     truth's (width_rad scaled by true / measured px, as the detector makes it from width_px)."""
     import csv
 
-    _det, _ids, true_px = _truth_pairs(run, detections)
+    _ids, true_px = _truth_pairs(run, detections)
     with open(detections, newline="") as f:
         rows = list(csv.reader(f))
     head = rows[0]
     w_rad, w_px = head.index("width_rad"), head.index("width_px")
     for row, px in zip(rows[1:], true_px, strict=True):
-        if px == px and row[w_px] and float(row[w_px]) > 0 and row[w_rad]:  # px == px: not NaN
+        if not math.isnan(px) and row[w_px] and float(row[w_px]) > 0 and row[w_rad]:
             row[w_rad] = repr(float(row[w_rad]) * (float(px) / float(row[w_px])))
             row[w_px] = f"{px:.2f}"
     with open(out, "w", newline="") as f:
@@ -202,6 +206,8 @@ def main() -> None:
     )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="as `vitrude localize --set`")
     args = parser.parse_args()
+    if args.oracle and args.survey_sigma_m is None:
+        parser.error("--oracle needs --survey-sigma-m")
     if args.survey_sigma_m is not None:
         _survey_table(args)
         return
