@@ -8,8 +8,9 @@ the detection's row is nearest its column, within half the trunk's width; its tr
 range are from the true base pose at the frame's stamp (truth/trajectory.tum, interpolated) to
 the trunk's base (truth/trunks.csv). Prints medians, robust sigmas (1.4826 MAD) and tails, and
 the errors in units of the sigma written to detections.csv; the bearings also by the trunk's
-true distance. Where detections.csv has them, the same for the bearings and ranges from the
-camera centre (camera_bearing_rad, camera_range_m: the bag's mount).
+true distance, and bearings and widths by the robot's heading (the light turns with it).
+Where detections.csv has them, the same for the bearings and ranges from the camera centre
+(camera_bearing_rad, camera_range_m: the bag's mount).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ def main() -> None:
     true_ids = detection_rows_truth_ids(det, visible, empty)
     print(f"{args.detections}: {len(det)} detections")
     _table("from base_link (bearing_rad, range_m)", det, poses, true_ids, trunk_xy, (0.0, 0.0), "")
+    _by_heading(det, poses, true_ids, trunk_xy, visible)
     if "camera_bearing_rad" in (det.dtype.names or ()):
         camera = camera_of_bag(next(args.run.glob("*.mcap")), None)
         mount = (float(camera.mount.x_m), float(camera.mount.y_m))
@@ -107,6 +109,44 @@ def _table(title, det, poses, true_ids, trunk_xy, origin_xy, prefix: str) -> Non
                 f"{np.quantile(np.abs(r_err[sel]), 0.9):.2f} | {np.median(np.abs(r_norm[sel])):.2f}, "
                 f"{np.quantile(np.abs(r_norm[sel]), 0.9):.2f} |"
             )
+
+
+def _by_heading(det, poses, true_ids, trunk_xy, visible) -> None:
+    """The base_link bearings' errors and the widths' (log measured / true width in px, from
+    visible.csv) by the robot's true heading in the world (within 45 deg of east, north, west,
+    south): the light on the trunks turns with it (lit trunks look narrow, their axes move)."""
+    heading = np.full(len(det), "", dtype=object)
+    for name, centre in (("east", 0.0), ("north", 90.0), ("west", 180.0), ("south", -90.0)):
+        off = np.abs(np.remainder(np.degrees(poses[:, 2]) - centre + 180.0, 360.0) - 180.0)
+        heading[off <= 45.0] = name
+    b_err, dist, log_w = np.full(len(det), np.nan), np.full(len(det), np.nan), np.full(len(det), np.nan)
+    for k in np.flatnonzero((true_ids >= 0) & np.isfinite(det["bearing_rad"])):
+        x, y, yaw = poses[k]
+        tx, ty = trunk_xy[int(true_ids[k])]
+        b_err[k] = math.remainder(det["bearing_rad"][k] - (math.atan2(ty - y, tx - x) - yaw), 2 * math.pi)
+        dist[k] = math.hypot(tx - x, ty - y)
+        rows = visible[int(det["stamp_ns"][k])]
+        true_px = rows["width_px"][rows["trunk_id"] == true_ids[k]]
+        if len(true_px) and det["width_px"][k] > 0:
+            log_w[k] = math.log(det["width_px"][k] / float(true_px[0]))
+    print()
+    print(
+        "by the robot's true heading: bearing robust sigma (median) in deg by the true range; width log(measured / true)"
+    )
+    print()
+    print("| heading | n | 0-4 m | 4-8 m | >= 8 m | width: median | 5 %, 95 % |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name in ("east", "north", "west", "south"):
+        sel = (heading == name) & np.isfinite(b_err)
+        if not np.any(sel):
+            continue
+        cells = []
+        for lo, hi in ((0.0, 4.0), (4.0, 8.0), (8.0, 1e9)):
+            e = b_err[sel & (dist >= lo) & (dist < hi)]
+            cells.append(f"{math.degrees(_robust_sigma(e)):.2f} ({math.degrees(np.median(e)):+.2f})" if len(e) else "-")
+        w = log_w[sel & np.isfinite(log_w)]
+        width = f"{np.median(w):+.2f} | {np.quantile(w, 0.05):+.2f}, {np.quantile(w, 0.95):+.2f}" if len(w) else "- | -"
+        print(f"| {name} | {int(sel.sum())} | {' | '.join(cells)} | {width} |")
 
 
 def _robust_sigma(x: np.ndarray) -> float:
