@@ -60,27 +60,15 @@ def main() -> None:
 def _table(title, det, poses, true_ids, trunk_xy, origin_xy, prefix: str) -> None:
     """The errors of the ``prefix`` columns against the true bearing and range from
     ``origin_xy`` (base frame) at the true pose, by the trunk's true distance from there."""
-    bearings, ranges = det[f"{prefix}bearing_rad"], det[f"{prefix}range_m"]
-    range_sigmas = det[f"{prefix}range_sigma_m"]
-    b_err, b_norm, b_range, r_err, r_norm, r_true = [], [], [], [], [], []
-    for k in range(len(det)):
-        if not np.isfinite(bearings[k]) or true_ids[k] < 0:
-            continue
-        x, y, yaw = poses[k]
-        ox = x + math.cos(yaw) * origin_xy[0] - math.sin(yaw) * origin_xy[1]
-        oy = y + math.sin(yaw) * origin_xy[0] + math.cos(yaw) * origin_xy[1]
-        tx, ty = trunk_xy[int(true_ids[k])]
-        err = math.remainder(bearings[k] - (math.atan2(ty - oy, tx - ox) - yaw), 2 * math.pi)
-        true_range = math.hypot(tx - ox, ty - oy)
-        b_err.append(err)
-        b_norm.append(err / det["sigma_rad"][k])
-        b_range.append(true_range)
-        if np.isfinite(ranges[k]):
-            r_err.append(ranges[k] - true_range)
-            r_norm.append(r_err[-1] / range_sigmas[k])
-            r_true.append(true_range)
-    b_err, b_norm, b_range = np.array(b_err), np.array(b_norm), np.array(b_range)
-    r_err, r_norm, r_true = np.array(r_err), np.array(r_norm), np.array(r_true)
+    ranges, range_sigmas = det[f"{prefix}range_m"], det[f"{prefix}range_sigma_m"]
+    every_err, every_range = _bearing_errors(det, poses, true_ids, trunk_xy, origin_xy, prefix)
+    paired = np.isfinite(every_err)
+    b_err, b_range = every_err[paired], every_range[paired]
+    b_norm = b_err / det["sigma_rad"][paired]
+    ranged = paired & np.isfinite(ranges)
+    r_true = every_range[ranged]
+    r_err = ranges[ranged] - r_true
+    r_norm = r_err / range_sigmas[ranged]
     print()
     print(f"{title}: {len(b_err)} matched to a seen trunk, {len(r_err)} with a range")
     print()
@@ -111,24 +99,36 @@ def _table(title, det, poses, true_ids, trunk_xy, origin_xy, prefix: str) -> Non
             )
 
 
+def _bearing_errors(det, poses, true_ids, trunk_xy, origin_xy, prefix: str) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) each row's ``prefix`` bearing error (rad) against the true bearing from ``origin_xy``
+    (base frame) at the true pose, and the trunk's true distance from there (m); NaN where the
+    row has no bearing or no true trunk."""
+    bearings = det[f"{prefix}bearing_rad"]
+    err, distance = np.full(len(det), np.nan), np.full(len(det), np.nan)
+    for k in np.flatnonzero(np.isfinite(bearings) & (true_ids >= 0)):
+        x, y, yaw = poses[k]
+        ox = x + math.cos(yaw) * origin_xy[0] - math.sin(yaw) * origin_xy[1]
+        oy = y + math.sin(yaw) * origin_xy[0] + math.cos(yaw) * origin_xy[1]
+        tx, ty = trunk_xy[int(true_ids[k])]
+        err[k] = math.remainder(bearings[k] - (math.atan2(ty - oy, tx - ox) - yaw), 2 * math.pi)
+        distance[k] = math.hypot(tx - ox, ty - oy)
+    return err, distance
+
+
 def _by_heading(det, poses, true_ids, trunk_xy, visible) -> None:
     """The base_link bearings' errors and the widths' (log measured / true width in px, from
     visible.csv) by the robot's true heading in the world (within 45 deg of east, north, west,
     south): the light on the trunks turns with it (lit trunks look narrow, their axes move)."""
+    from vitrude.evaluate import truth_widths_px
+
     heading = np.full(len(det), "", dtype=object)
     for name, centre in (("east", 0.0), ("north", 90.0), ("west", 180.0), ("south", -90.0)):
         off = np.abs(np.remainder(np.degrees(poses[:, 2]) - centre + 180.0, 360.0) - 180.0)
         heading[off <= 45.0] = name
-    b_err, dist, log_w = np.full(len(det), np.nan), np.full(len(det), np.nan), np.full(len(det), np.nan)
-    for k in np.flatnonzero((true_ids >= 0) & np.isfinite(det["bearing_rad"])):
-        x, y, yaw = poses[k]
-        tx, ty = trunk_xy[int(true_ids[k])]
-        b_err[k] = math.remainder(det["bearing_rad"][k] - (math.atan2(ty - y, tx - x) - yaw), 2 * math.pi)
-        dist[k] = math.hypot(tx - x, ty - y)
-        rows = visible[int(det["stamp_ns"][k])]
-        true_px = rows["width_px"][rows["trunk_id"] == true_ids[k]]
-        if len(true_px) and det["width_px"][k] > 0:
-            log_w[k] = math.log(det["width_px"][k] / float(true_px[0]))
+    b_err, dist = _bearing_errors(det, poses, true_ids, trunk_xy, (0.0, 0.0), "")
+    true_px = truth_widths_px(det["stamp_ns"].astype(np.int64), true_ids, visible)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_w = np.where(det["width_px"] > 0, np.log(det["width_px"] / true_px), np.nan)
     print()
     print(
         "by the robot's true heading: bearing robust sigma (median) in deg by the true range; width log(measured / true)"

@@ -105,7 +105,7 @@ def _survey_table(args: argparse.Namespace) -> None:
         run, detections = prepare(name, args.out, args.model)
         known = None
         if args.oracle == "ids":
-            known = _true_ids(run, detections)
+            known = _true_ids(run, detections)[0]
         elif args.oracle == "widths":
             detections = _with_true_widths(run, detections, args.out / name / "detections_true_widths.csv")
         summary = against_survey(
@@ -137,9 +137,9 @@ def _survey_table(args: argparse.Namespace) -> None:
     )
 
 
-def _truth_pairs(run: Path, detections: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Each detections.csv row's true trunk id (-1: none) and true width in px (NaN: none),
-    from the run's truth."""
+def _true_ids(run: Path, detections: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Each detections.csv row's true trunk id (-1: a false detection), with the file's stamps
+    and the run's visible.csv by stamp."""
     import numpy as np
 
     from vitrude.evaluate import detection_rows_truth_ids
@@ -147,17 +147,7 @@ def _truth_pairs(run: Path, detections: Path) -> tuple[np.ndarray, np.ndarray]:
 
     det = np.genfromtxt(detections, delimiter=",", names=True, dtype=None, encoding="utf-8")
     visible, empty = read_visible_by_stamp(run / "truth")
-    ids = detection_rows_truth_ids(det, visible, empty)
-    widths = np.full(len(det), np.nan)
-    for i in np.flatnonzero(ids >= 0):
-        rows = visible[int(det["stamp_ns"][i])]
-        widths[i] = float(rows["width_px"][rows["trunk_id"] == ids[i]][0])
-    return ids, widths
-
-
-def _true_ids(run: Path, detections: Path) -> np.ndarray:
-    """Each detections.csv row's true trunk id (-1: a false detection)."""
-    return _truth_pairs(run, detections)[0]
+    return detection_rows_truth_ids(det, visible, empty), det["stamp_ns"].astype(np.int64), visible
 
 
 def _with_true_widths(run: Path, detections: Path, out: Path) -> Path:
@@ -165,7 +155,10 @@ def _with_true_widths(run: Path, detections: Path, out: Path) -> Path:
     truth's (width_rad scaled by true / measured px, as the detector makes it from width_px)."""
     import csv
 
-    _ids, true_px = _truth_pairs(run, detections)
+    from vitrude.evaluate import truth_widths_px
+
+    ids, stamps, visible = _true_ids(run, detections)
+    true_px = truth_widths_px(stamps, ids, visible)
     with open(detections, newline="") as f:
         rows = list(csv.reader(f))
     head = rows[0]

@@ -183,6 +183,18 @@ def detection_rows_truth_ids(detections, visible_by_stamp: dict[int, NDArray], e
     )
 
 
+def truth_widths_px(
+    stamps_ns: NDArray[np.int64], truth_ids: NDArray[np.int64], visible_by_stamp: dict[int, NDArray]
+) -> NDArray[np.float64]:
+    """(n,) the true width in px (visible.csv's width_px) of each detection's true trunk in its
+    frame (``truth_ids`` as ``detection_truth_ids`` gives them), NaN where it has none."""
+    out = np.full(len(truth_ids), np.nan)
+    for i in np.flatnonzero(np.asarray(truth_ids) >= 0):
+        rows = visible_by_stamp[int(stamps_ns[i])]
+        out[i] = float(rows["width_px"][rows["trunk_id"] == truth_ids[i]][0])
+    return out
+
+
 def seen_trunks(visible_rows, max_occluded: float = 0.9) -> NDArray[np.bool_]:
     """Which rows of a frame's visibility truth can explain a detection: at least
     1 - ``max_occluded`` of the trunk's pixels are in the image."""

@@ -6,6 +6,7 @@ from vitrude.evaluate import (
     detection_truth_ids,
     seen_trunks,
     truth_axis_columns,
+    truth_widths_px,
 )
 
 _COLUMNS = ("u_px", "v_base_px", "v_top_px", "width_px", "occluded_fraction", "u_base_px", "u_top_px")
@@ -88,3 +89,16 @@ def test_a_detections_files_rows_are_paired_by_their_columns_and_without_v_px_at
     without_v = np.array([(20, 91.0), (20, 110.0)], [("stamp_ns", int), ("u_px", float)])
     assert detection_rows_truth_ids(with_v, visible, empty).tolist() == [9, -1]
     assert detection_rows_truth_ids(without_v, visible, empty).tolist() == [-1, 9]
+
+
+def test_a_detections_true_width_is_its_true_trunks_in_its_own_frame():
+    def frame(*trunks):  # (trunk id, width px)
+        rows = np.zeros(len(trunks), [(n, float) for n in ("trunk_id", *_COLUMNS)])
+        for i, (tid, w) in enumerate(trunks):
+            rows[i] = (tid, 100, 400, 100, w, 0.0, 100, 100)
+        return rows
+
+    visible = {10: frame((7, 20.0), (8, 6.0)), 20: frame((7, 25.0))}  # trunk 7 nearer in frame 20
+    widths = truth_widths_px(np.array([10, 10, 20, 20]), np.array([8, 7, 7, -1]), visible)
+    np.testing.assert_array_equal(widths[:3], [6.0, 20.0, 25.0])
+    assert np.isnan(widths[3])  # no true trunk
