@@ -211,7 +211,7 @@ def main() -> None:
         draws, dead = localize_draws(
             run, detections, args.out / name / "localize", args.draws, loop_closures=args.loop_closures
         )
-        rows.append((name, dead, [d.ate_m for d in draws]))
+        rows.append((name, dead["ate_m"], [d.ate_m for d in draws]))
     print("| vineyard | dead reckoning ATE m | draws: ATE SE(2) m | median m | draws better than dead reckoning |")
     print("|---|---:|---:|---:|---:|")
     for name, dead, errors in rows:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vitrude.sim.scene import SceneConfig, load_scene
@@ -11,6 +12,19 @@ from vitrude.sim.simulate import Simulation, SimulationOutputs, plan_simulation,
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_REAL = REPO.parent / "shared" / "data" / "real"
+
+
+def side_lit_trunk_scene(h=240, w=160, lit=(150, 112, 82), shadow=(52, 40, 30), seed=0):
+    """(h, w, 3) RGB uint8: a smooth grey-green bank (noise 3) behind a 16 px trunk at columns 72..88 lit from
+    its right: a dark strip 4 px wide on its left (``shadow``), then 12 px of spotted bark
+    (``lit``, spots +- 35 grey levels) about as bright as the bank."""
+    rng = np.random.default_rng(seed)
+    img = np.empty((h, w, 3), np.float64)
+    img[:] = (118, 126, 108)
+    img += rng.normal(0, 3, (h, w, 1))
+    img[:, 72:76] = shadow
+    img[:, 76:88] = np.asarray(lit, np.float64) + np.repeat(rng.normal(0, 35, (h, 6)), 2, axis=1)[:, :, None]
+    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def tiny_scene(**overrides) -> SceneConfig:

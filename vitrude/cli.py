@@ -397,13 +397,22 @@ def detect(
     ground_slope_deg: Annotated[
         float, typer.Option(min=0.0, max=30.0, help="Local ground slope the ranges' sigmas allow for (0: flat).")
     ] = 3.0,
+    settings_set: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            metavar="KEY=VALUE",
+            help="Change how windows become trunk instances (a dotted path into the model's "
+            "GroupingSettings, e.g. grouping.extent_from_texture=false); repeatable.",
+        ),
+    ] = None,
 ) -> None:
     """Detect trunks: detections.csv (one row per trunk instance) and annotated images (Fig. 7)."""
     from vitrude.pipeline import detect_to_folder
 
     n_images, n_detections, scores = detect_to_folder(
         source, model, out, image_topic, annotate_every, progress=_progress, truth_dir=truth,
-        ground_slope_deg=ground_slope_deg,
+        ground_slope_deg=ground_slope_deg, grouping_set=settings_set or [],
     )  # fmt: skip
     _echo(f"detections: {out / 'detections.csv'}  ({n_detections} trunks in {n_images} images)")
     if scores is not None:

@@ -212,3 +212,64 @@ def required_trunks(
         & (visible_rows["width_px"] >= min_width_px)
         & ((v1 - v0) >= min_span_px)
     )
+
+
+@dataclass(frozen=True)
+class MaskTrunk:
+    """One trunk of a segmentation mask, row by row where the mask is a single run of pixels:
+    ``rows`` (R,), the run's middle ``centres_px`` (R,) and its width ``widths_px`` (R,)."""
+
+    rows: NDArray[np.int64]
+    centres_px: NDArray[np.float64]
+    widths_px: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, mask: NDArray[np.bool_], min_rows: int = 60, max_slope: float = 0.25) -> MaskTrunk | None:
+        """The trunk of an (H, W) boolean mask, or None when fewer than ``min_rows`` rows hold a
+        single run or its middle leans more than ``max_slope`` px per px (a line fit)."""
+        rows, centres, widths = [], [], []
+        for v, line in enumerate(np.asarray(mask, bool)):
+            on = np.flatnonzero(line)
+            if len(on) and on[-1] - on[0] + 1 == len(on):
+                rows.append(v)
+                centres.append(0.5 * (on[0] + on[-1]))
+                widths.append(float(len(on)))
+        if len(rows) < min_rows or abs(np.polyfit(rows, centres, 1)[0]) > max_slope:
+            return None
+        return cls(np.array(rows, np.int64), np.array(centres), np.array(widths))
+
+    def against(self, u_px: float, v_px: float, v_top_px: float, width_px: float) -> tuple[bool, float, float]:
+        """An axis measured at column ``u_px`` of row ``v_px``, spanning rows ``v_top_px``..``v_px``,
+        ``width_px`` wide, against the mask: (on the trunk: its column within half the mask's
+        width at that row; log(width / the mask's median width over the rows it spans); column
+        error in mask widths). The mask's row nearest ``v_px`` gives the column and width there."""
+        k = int(np.argmin(np.abs(self.rows - v_px)))
+        spanned = (self.rows >= v_top_px) & (self.rows <= v_px)
+        true_width = float(np.median(self.widths_px[spanned] if spanned.any() else self.widths_px))
+        error = (u_px - self.centres_px[k]) / self.widths_px[k]
+        return bool(abs(error) <= 0.5), float(np.log(width_px / true_width)), float(error)
+
+
+def mask_trunk_images(
+    root: Path, min_width_px: float = 5.0, max_width_px: float = 38.0
+) -> list[tuple[Path, NDArray[np.uint8], MaskTrunk]]:
+    """(image path, (H, W, 3) RGB image, its mask's trunk) of each ``*.jpg`` in the folders of
+    ``root`` (vine-trunk-thumbnails' layout: ``<split>/<name>.jpg`` beside ``<name>_mask.png``)
+    whose mask is one near-vertical trunk (``MaskTrunk.of``) of median width
+    ``min_width_px``..``max_width_px``, sorted by path."""
+    import cv2
+
+    from vitrude.cvarrays import u8
+    from vitrude.errors import VitrudeError
+
+    out = []
+    for path in sorted(Path(root).glob("*/*.jpg")):
+        mask = cv2.imread(str(path.with_name(path.stem + "_mask.png")), cv2.IMREAD_GRAYSCALE)
+        trunk = MaskTrunk.of(mask > 0) if mask is not None else None
+        if trunk is None or not min_width_px <= float(np.median(trunk.widths_px)) <= max_width_px:
+            continue
+        bgr = cv2.imread(str(path))
+        if bgr is None:
+            raise VitrudeError(f"{path}: not a readable image (its mask is)")
+        out.append((path, u8(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)), trunk))
+    return out

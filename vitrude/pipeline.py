@@ -142,11 +142,14 @@ def detect_to_folder(
     progress: Callable[..., Any] | None = None,
     truth_dir: Path | None = None,
     ground_slope_deg: float = 3.0,
+    grouping_set: Sequence[str] = (),
 ):
     """Run the detector; returns (images, trunk instances, InstanceScores or None). With
     ``truth_dir`` (a simulated run's truth/), detections are scored against visible.csv. The
-    ranges' sigmas allow for a local ground slope of ``ground_slope_deg`` (0: flat terraces)."""
-    from vitrude.detect.detector import TrunkDetector
+    ranges' sigmas allow for a local ground slope of ``ground_slope_deg`` (0: flat terraces).
+    ``grouping_set``: ``grouping.KEY=VALUE`` changes to the model's instance settings
+    (``vitrude.detect.detector.with_grouping_assignments``)."""
+    from vitrude.detect.detector import TrunkDetector, with_grouping_assignments
     from vitrude.evaluate import InstanceScores, required_trunks, seen_trunks, truth_axis_columns
     from vitrude.plot import annotate_windows, save_image
 
@@ -154,6 +157,7 @@ def detect_to_folder(
     if not source.exists():
         raise VitrudeError(f"{source}: no such bag, image or folder")
     detector = TrunkDetector.load(model)
+    detector.settings = with_grouping_assignments(detector.settings, grouping_set)
     camera = camera_of_bag(source, image_topic)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "detections.csv"

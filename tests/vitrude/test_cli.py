@@ -138,6 +138,17 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     if len(lines) > 1:  # the bag has CameraInfo and /tf_static: every detection has a bearing
         assert all(row.split(",")[5] != "" for row in lines[1:])
     assert len(list(out.glob("*_detections.png"))) == 3  # frames 0, 5, 10 of 15
+    # the model's instance settings can change when detecting, nothing else of it
+    plain = tmp_path / "det_plain"
+    args = ("--quiet", "detect", str(outputs.bag), "--model", str(model), "--annotate-every", "0")
+    result = run(*args, "--out", str(plain), "--set", "grouping.extent_from_texture=false")
+    assert result.returncode == 0, result.stderr
+    assert len((plain / "detections.csv").read_text().splitlines()) == len(lines)  # the same instances
+    wrong = tmp_path / "det_wrong"
+    for bad, says in (("svm.c=5", "only grouping.* settings"), ("grouping.no_such=1", "no_such")):
+        result = run(*args, "--out", str(wrong), "--set", bad)
+        assert result.returncode != 0 and says in result.stderr and "Traceback" not in result.stderr
+        assert not wrong.exists()
     # localize the run from these detections: every file, scored against the truth
     loc = tmp_path / "loc"
     result = run(

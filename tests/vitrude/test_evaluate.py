@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from vitrude.evaluate import (
     InstanceScores,
@@ -102,3 +103,56 @@ def test_a_detections_true_width_is_its_true_trunks_in_its_own_frame():
     widths = truth_widths_px(np.array([10, 10, 20, 20]), np.array([8, 7, 7, -1]), visible)
     np.testing.assert_array_equal(widths[:3], [6.0, 20.0, 25.0])
     assert np.isnan(widths[3])  # no true trunk
+
+
+def _mask(h=100, w=60, left=20, width=10, slope=0.0):
+    mask = np.zeros((h, w), bool)
+    for v in range(h):
+        a = int(round(left + slope * v))
+        mask[v, a : a + width] = True
+    return mask
+
+
+def test_a_masks_trunk_is_read_row_by_row_where_it_is_one_run():
+    from vitrude.evaluate import MaskTrunk
+
+    mask = _mask()
+    mask[10, 40:45] = True  # a second run in row 10: that row is left out
+    trunk = MaskTrunk.of(mask)
+    assert trunk is not None and len(trunk.rows) == 99 and 10 not in trunk.rows
+    assert np.all(trunk.centres_px == 24.5) and np.all(trunk.widths_px == 10)
+    assert MaskTrunk.of(_mask(slope=0.3)) is None  # leans too far
+    assert MaskTrunk.of(_mask(h=50)) is None  # too few rows
+
+
+def test_an_axis_is_scored_against_the_masks_width_and_column():
+    from vitrude.evaluate import MaskTrunk
+
+    trunk = MaskTrunk.of(_mask())
+    on, log_ratio, error = trunk.against(26.5, 80.0, 20.0, 5.0)
+    assert on and log_ratio == pytest.approx(np.log(0.5)) and error == pytest.approx(0.2)
+    assert not trunk.against(30.5, 80.0, 20.0, 10.0)[0]  # 6 px off a 10 px trunk: another object
+
+
+def test_the_axis_finds_the_real_trunks_of_the_thumbnail_masks():
+    """Real trunks (vine-trunk-thumbnails, CC BY 4.0): the detector's axis searched about each
+    mask's column lands on the trunk and measures its width (benchmarks/real_axis_widths.py,
+    the default settings: 93 of 100 found, 73 on the trunk, widths -0.19 in log median,
+    columns 0.09 widths off; the bounds fail with 'bright' pairs, without the blur or without
+    the width tolerance)."""
+    from tests.conftest import SHARED_REAL
+    from vitrude.detect.detector import GroupingSettings, axis_images, trunk_axis_at
+    from vitrude.evaluate import mask_trunk_images
+
+    thumbnails = mask_trunk_images(SHARED_REAL / "vine-trunk-thumbnails")
+    assert len(thumbnails) == 100
+    grouping = GroupingSettings()
+    scored = []
+    for _path, rgb, trunk in thumbnails:
+        axis = trunk_axis_at(axis_images(rgb, grouping), float(np.median(trunk.centres_px)), 0, rgb.shape[0])
+        if axis is not None:
+            scored.append(trunk.against(axis.u_px, axis.v_px, axis.v_top_px, axis.width_px))
+    on = [(r, e) for hit, r, e in scored if hit]
+    assert len(scored) >= 88 and len(on) >= 68
+    assert np.median([r for r, _ in on]) >= -0.3
+    assert np.median([abs(e) for _, e in on]) <= 0.12

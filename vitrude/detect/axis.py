@@ -6,10 +6,15 @@ each band of ``band_px`` rows votes for the middle of its strongest pair of oppo
 edges (the two sides of the trunk, darker or brighter than what is behind it); a line through
 the votes, found by exhaustive RANSAC over pairs of bands (trunks lean: at most ``max_slope``
 px per px) and refined by a weighted least-squares fit to its inliers, is the axis.
+
+A trunk lit from the camera's side has no such pair: its lit side is as bright as what is behind
+it. ``texture_extent`` widens the axis from the pair (then its shadow strip) over the columns
+beside it whose bark texture and colour say they are the same trunk.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -218,3 +223,93 @@ def base_row(
         if weak[i : i + run_px].all():
             return float(rows[i])
     return None
+
+
+@dataclass(frozen=True)
+class ExtentSettings:
+    """How far a trunk reaches beyond its grey edge pair (``texture_extent``). A trunk lit from
+    the camera's side is as bright as what is behind it on its lit side: its grey edge pair is
+    only the dark strip on its shadow side (3-5 px of a 10-20 px trunk in the simulator). Its lit
+    side is told by its bark: more textured than the bank behind, and the strip's colour."""
+
+    search_px: int = 20  # the lit side is looked for this far beyond the edge pair
+    outside_px: int = 5  # the background's texture is measured over this many columns
+    min_ratio: float = 1.5  # the lit side's texture is this many times the background's, both sides
+    colour_margin: float = 1.0  # its colour is this many times nearer the shadow strip's than the background's
+    min_rows_px: int = 0  # axes shorter than this (lowest to highest band) are left as they are
+
+
+def aligned_profile(image: NDArray[np.float32], axis: TrunkAxis, band_px: int, offsets: NDArray[np.int64]):
+    """(len(offsets), C) the mean over the axis's rows (its bands' span) of an (H, W, C) image
+    at each column offset from the axis (nearest pixel), NaN where no row is inside the image."""
+    h, w = image.shape[:2]
+    v0 = max(0, int(np.floor(axis.v_top_px - band_px / 2)))
+    v1 = min(h, int(np.ceil(axis.v_px + band_px / 2)))
+    rows = np.arange(v0, v1)
+    out = np.full((len(offsets), image.shape[2]), np.nan)
+    if len(rows) == 0:
+        return out
+    cols = np.round(np.asarray(axis.u_at(rows))[:, None] + offsets[None, :]).astype(np.int64)
+    inside = (cols >= 0) & (cols < w)
+    values = image[rows[:, None], np.clip(cols, 0, w - 1)]  # (R, n, C)
+    count = inside.sum(axis=0)
+    total = np.einsum("rn,rnc->nc", inside.astype(np.float32), values, dtype=np.float64)
+    np.divide(total, count[:, None], out=out, where=count[:, None] > 0)
+    return out
+
+
+def texture_extent(
+    bark_images: NDArray[np.float32],
+    axis: TrunkAxis,
+    band_px: int,
+    settings: ExtentSettings = ExtentSettings(),
+) -> TrunkAxis:
+    """``axis`` widened over a lit side. ``bark_images`` (H, W, 3): the texture (|vertical
+    difference| of the grey frame) and a*, b* of the blurred frame, each averaged over the axis's
+    rows at every column offset from it. Beyond one side of the edge pair, the run of columns up
+    to the one where the texture falls most against the next ``outside_px``, kept when it is bark:
+    its mean texture ``min_ratio`` times the background's beyond it and beyond the pair's other
+    side, and its colour nearer the pair's inside (the same bark in shadow) than the
+    background's beyond it (by ``colour_margin``). The axis unchanged when no side is, when
+    it spans fewer than ``min_rows_px`` rows or the search leaves the image."""
+    s, m = settings.search_px, settings.outside_px
+    if axis.v_px - axis.v_top_px < settings.min_rows_px:
+        return axis
+    half = axis.width_px / 2.0
+    reach = int(np.ceil(half)) + s + m
+    offsets = np.arange(-reach, reach + 1)
+    profile = aligned_profile(bark_images, axis, band_px, offsets)
+    if np.isnan(profile).any():
+        return axis  # the search reaches out of the image
+    tex, ab = profile[:, 0], profile[:, 1:]
+
+    centre = reach  # index of offset 0
+    inner_half = max(int(np.floor(half)) - 1, 0)
+    shadow = ab[centre - inner_half : centre + inner_half + 1].mean(axis=0)  # the pair's inside
+    tex_sum = np.concatenate([[0.0], np.cumsum(tex)])
+    ab_sum = np.concatenate([np.zeros((1, 2)), np.cumsum(ab, axis=0)])
+    lengths = np.arange(2, s + 1)
+    best_score, best_far, best_side = -np.inf, 0, 0
+    for side in (1, -1):
+        edge = centre + side * int(round(half))  # the pair's edge on this side
+        other = centre - side * int(round(half))
+        beyond = (other - m, other) if side > 0 else (other + 1, other + m + 1)  # the other side's background
+        far = edge + side * lengths
+        lo, hi = (edge + 1, far + 1) if side > 0 else (far, edge)  # the run: the pair's edge to far
+        out_lo, out_hi = (far + 1, far + m + 1) if side > 0 else (far - m, far)  # the m columns beyond it
+        level = (tex_sum[hi] - tex_sum[lo]) / lengths
+        outside = (tex_sum[out_hi] - tex_sum[out_lo]) / m
+        background = (tex_sum[beyond[1]] - tex_sum[beyond[0]]) / m
+        bark = (ab_sum[hi] - ab_sum[lo]) / lengths[:, None]
+        ground = (ab_sum[out_hi] - ab_sum[out_lo]) / m
+        ok = level >= settings.min_ratio * np.maximum(outside, background)
+        ok &= np.linalg.norm(bark - shadow, axis=1) < settings.colour_margin * np.linalg.norm(bark - ground, axis=1)
+        score = np.where(ok, level - outside, -np.inf)
+        k = int(np.argmax(score))
+        if score[k] > best_score:
+            best_score, best_far, best_side = float(score[k]), int(far[k]), side
+    if not np.isfinite(best_score):
+        return axis
+    near_edge = -best_side * half
+    far_edge = float(offsets[best_far]) + 0.5 * best_side
+    return dataclasses.replace(axis, u_px=axis.u_px + 0.5 * (near_edge + far_edge), width_px=abs(far_edge - near_edge))

@@ -16,16 +16,25 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from vitrude.cvarrays import f32, u8
-from vitrude.detect.axis import AxisSettings, TrunkAxis, band_votes, base_row, fit_axis
+from vitrude.detect.axis import (
+    AxisSettings,
+    ExtentSettings,
+    TrunkAxis,
+    band_votes,
+    base_row,
+    fit_axis,
+    texture_extent,
+)
 from vitrude.detect.colour import excess_green
 from vitrude.detect.descriptors import CodeMaps, DescriptorSettings, code_maps, patch_descriptors, window_descriptors
 from vitrude.detect.keypoints import KeypointSettings, edge_mask, lattice_keypoints
@@ -60,6 +69,8 @@ class GroupingSettings:
     extra_search_px: int = 25  # ... searched this far either side of the group's lattice column
     extra_max_rise_px: float = 40.0  # ... whose lowest band is at most this far above the first axis's
     base_agree_px: float = 30.0  # the edges' base row is kept when within this of the windows' estimate
+    extent_from_texture: bool = True  # widen each axis over a lit side (trunks lit from the camera's side)
+    extent: ExtentSettings = field(default_factory=ExtentSettings)
 
 
 @dataclass(frozen=True)
@@ -204,13 +215,15 @@ class TrunkDetector:
         )
         edges = axis_images(rgb, self.settings.grouping, frame.gray) if self.settings.grouping.refine_axis else None
         args = (rgb, self.trunk_index, self.settings, stamp_ns, self.classes, scan, edges)
-        found = group_trunk_windows(windows, *args)
+        merge_px = self.settings.grouping.merge_px
+        found = _suppressed(_axis_instances(windows, *args), merge_px)
         if self.settings.grouping.half_lattice:
             # a trunk between two lattice columns fills half of each window and is often missed:
             # the lattice shifted by half a spacing sees it whole
             shifted, _ = self._classify(frame, self.settings.keypoints.spacing_px // 2, maps)
-            found = _suppress_duplicates(found + group_trunk_windows(shifted, *args), self.settings.grouping.merge_px)
-        return found, windows
+            found = _suppressed(found + _suppressed(_axis_instances(shifted, *args), merge_px), merge_px)
+        # widened only now: a lit side reaching over a neighbour must not suppress it
+        return _widened(found, edges, self.settings.grouping), windows
 
     def _fine_scan(
         self, maps, shape_hw: tuple[int, int], groups: list[NDArray[np.int64]]
@@ -343,6 +356,22 @@ class TrunkDetector:
         return cls(settings, classes, model, header.get("training", {}))
 
 
+def with_grouping_assignments(settings: DetectorSettings, assignments: Sequence[str]) -> DetectorSettings:
+    """``settings`` with ``grouping.KEY=VALUE`` assignments applied (``vitrude.config.
+    with_assignments``): how trunk windows become instances may change at detection time; the
+    descriptor, keypoints and SVM are the model's (ConfigError: retrain to change them)."""
+    from vitrude.config import with_assignments
+    from vitrude.errors import ConfigError
+
+    for text in assignments:
+        if not text.strip().startswith("grouping."):
+            raise ConfigError(
+                f"{text!r}: only grouping.* settings can be set when detecting (e.g. "
+                "grouping.extent_from_texture=false); the descriptor, keypoints and SVM are the model's: retrain"
+            )
+    return with_assignments(settings, assignments)
+
+
 def _settings_from_dict(data: dict, path: Path) -> DetectorSettings:
     from vitrude.config import from_mapping
     from vitrude.errors import ConfigError
@@ -363,15 +392,33 @@ def group_trunk_windows(
     scan=None,
     edges: AxisImages | None = None,
 ) -> list[TrunkDetection]:
-    """Trunk windows -> trunk instances: windows whose centre columns lie within
-    ``column_gap_px`` of each other form one trunk; its column is the score-weighted mean centre,
-    refined by ``scan`` (the detector's fine horizontal scan) when given, then (``refine_axis``)
-    by the edge-pair axis fit of :mod:`vitrude.detect.axis` over the group's rows, which also
-    confirms it (``require_axis``); further axes in the group's columns are trunks too
-    (``extra_axis_support``). The base is mid-way down the group's lowest window when the window
-    below it is floor (4 classes) or not a trunk. The column is given at the lowest row of the
-    fitted axis (``TrunkDetection.v_px``), near the base. ``edges``: the frame's axis images
-    when already computed."""
+    """Trunk windows -> trunk instances, left to right (``_axis_instances``, duplicates
+    suppressed, then ``extent_from_texture``: each widened over a lit side)."""
+    if settings.grouping.refine_axis and edges is None:
+        edges = axis_images(rgb, settings.grouping)
+    found = _axis_instances(windows, rgb, trunk_index, settings, stamp_ns, classes, scan, edges)
+    return _widened(_suppressed(found, settings.grouping.merge_px), edges, settings.grouping)
+
+
+def _axis_instances(
+    windows: WindowResult,
+    rgb: NDArray[np.uint8],
+    trunk_index: int,
+    settings: DetectorSettings,
+    stamp_ns: int,
+    classes: tuple[str, ...],
+    scan=None,
+    edges: AxisImages | None = None,
+) -> list[_Instance]:
+    """Trunk windows -> trunk instances with the axes they were measured on: windows whose
+    centre columns lie within ``column_gap_px`` of each other form one trunk; its column is the
+    score-weighted mean centre, refined by ``scan`` (the detector's fine horizontal scan) when
+    given, then (``refine_axis``) by the edge-pair axis fit of :mod:`vitrude.detect.axis` over
+    the group's rows, which also confirms it (``require_axis``); further axes in the group's
+    columns are trunks too (``extra_axis_support``). The base is mid-way down the group's lowest
+    window when the window below it is floor (4 classes) or not a trunk. The column is given at
+    the lowest row of the fitted axis (``TrunkDetection.v_px``), near the base, and its width is
+    the axis's edge pair's. ``edges``: the frame's axis images (None: no axis fit)."""
     kp = settings.keypoints
     grouping = settings.grouping
     is_trunk = windows.classes == trunk_index
@@ -381,8 +428,6 @@ def group_trunk_windows(
     scores = windows.trunk_score[is_trunk]
     centres_u = corners[:, 1] + kp.window_width_px / 2.0
     groups = _column_groups(centres_u, grouping.column_gap_px)
-    if grouping.refine_axis and edges is None:
-        edges = axis_images(rgb, grouping)
     floor_index = classes.index("floor") if "floor" in classes else None
     scanned = scan([corners[g] for g in groups]) if scan is not None else [None] * len(groups)
     out = []
@@ -398,7 +443,7 @@ def group_trunk_windows(
             u, score = refined
         v_base = _base_row(windows, corners[g], bottom, trunk_index, floor_index, kp, rgb.shape[0])
         if edges is None:
-            out.append(TrunkDetection(stamp_ns, u, v_base, score))
+            out.append(_Instance(TrunkDetection(stamp_ns, u, v_base, score), None))
             continue
         axis = fit_axis(
             band_votes(edges.gx, u, top, bottom, grouping.axis_search_px, grouping.axis, foliage=edges.foliage),
@@ -406,15 +451,55 @@ def group_trunk_windows(
         )
         if axis is None:
             if not grouping.require_axis:
-                out.append(TrunkDetection(stamp_ns, u, v_base, score))
+                out.append(_Instance(TrunkDetection(stamp_ns, u, v_base, score), None))
             continue
         # the column at the lowest band of the axis (extrapolating to the base row costs 4
         # points of precision); the base where the trunk's edges end, when the windows agree
         for a in [axis, *_extra_axes(edges, axis, float(np.mean(centres_u[g])), top, bottom, grouping)]:
             base = _edge_base_row(edges, a, v_base, grouping.base_agree_px)
             u_base = None if base is None else float(a.u_at(base))
-            out.append(TrunkDetection(stamp_ns, a.u_px, base, score, "trunk", a.v_px, a.width_px, u_base))
-    return _suppress_duplicates(out, grouping.merge_px)
+            out.append(_Instance(TrunkDetection(stamp_ns, a.u_px, base, score, "trunk", a.v_px, a.width_px, u_base), a))
+    return out
+
+
+class _Instance(NamedTuple):
+    """A trunk instance and the axis it was measured on (None: no axis fit)."""
+
+    detection: TrunkDetection
+    axis: TrunkAxis | None
+
+
+def _widened(instances: list[_Instance], edges: AxisImages | None, grouping: GroupingSettings) -> list[TrunkDetection]:
+    """The instances' detections, each widened over a lit side of its axis
+    (``vitrude.detect.axis.texture_extent``) when the frame's ``edges`` carry the images for it
+    (``extent_from_texture``): its column at the same row, width and base column."""
+    if edges is None or edges.bark is None:
+        return [i.detection for i in instances]
+    out = []
+    for d, axis in instances:
+        if axis is not None:
+            wide = texture_extent(edges.bark, axis, grouping.axis.band_px, grouping.extent)
+            if wide is not axis:
+                u_base = None if d.v_base_px is None else float(wide.u_at(d.v_base_px))
+                d = dataclasses.replace(d, u_px=wide.u_px, width_px=wide.width_px, u_base_px=u_base)
+        out.append(d)
+    return out
+
+
+def trunk_axis_at(
+    edges: AxisImages, u_px: float, top: int, bottom: int, grouping: GroupingSettings = GroupingSettings()
+) -> TrunkAxis | None:
+    """The axis of the trunk near column ``u_px`` over rows ``top``..``bottom`` as the detector
+    measures it (the edge-pair fit searched ``axis_search_px`` either side, then widened over a
+    lit side when ``edges`` carry the images for it); None when no axis is confirmed. For a
+    column known otherwise (a mask, a click) in place of the classifier's windows."""
+    axis = fit_axis(
+        band_votes(edges.gx, u_px, top, bottom, grouping.axis_search_px, grouping.axis, foliage=edges.foliage),
+        grouping.axis,
+    )
+    if axis is None or edges.bark is None:
+        return axis
+    return texture_extent(edges.bark, axis, grouping.axis.band_px, grouping.extent)
 
 
 def _edge_base_row(edges: AxisImages, axis: TrunkAxis, window_base: float | None, agree_px: float) -> float | None:
@@ -475,29 +560,30 @@ def _extra_axes(
     return found[1:]
 
 
-def _suppress_duplicates(
-    detections: list[TrunkDetection], merge_px: float, overlap_px: float = 2.0
-) -> list[TrunkDetection]:
+def _suppressed(instances: list[_Instance], merge_px: float, overlap_px: float = 2.0) -> list[_Instance]:
     """Neighbouring lattice columns (and the shifted lattice) often refine onto the same trunk:
     of instances closer than ``merge_px`` to each other, or whose measured extents (``width_px``
     about ``u_px``) overlap by more than ``overlap_px``, keep the strongest; left to right."""
-    kept: list[TrunkDetection] = []
-    for d in sorted(detections, key=lambda d: -d.score):
+    kept: list[_Instance] = []
+    for i in sorted(instances, key=lambda i: -i.detection.score):
+        d = i.detection
         if all(
             abs(d.u_px - k.u_px) >= max(merge_px, 0.5 * ((d.width_px or 0.0) + (k.width_px or 0.0)) - overlap_px)
-            for k in kept
+            for k in (j.detection for j in kept)
         ):
-            kept.append(d)
-    return sorted(kept, key=lambda d: d.u_px)
+            kept.append(i)
+    return sorted(kept, key=lambda i: i.detection.u_px)
 
 
 @dataclass(frozen=True)
 class AxisImages:
     """What the axis fit reads of a frame: (H, W) horizontal gradient of the (slightly
-    blurred) grey image and (H, W) excess green (None when the foliage test is off)."""
+    blurred) grey image, (H, W) excess green (None when the foliage test is off) and the
+    (H, W, 3) ``_bark_images`` a lit side is found on (None unless ``extent_from_texture``)."""
 
     gx: NDArray[np.float32]
     foliage: NDArray[np.float32] | None
+    bark: NDArray[np.float32] | None = None
 
 
 def axis_images(
@@ -506,7 +592,20 @@ def axis_images(
     """The frame's ``AxisImages`` for the grouping's blur and foliage test (``gray``: the
     frame's grey image when already computed)."""
     foliage = excess_green(rgb) if grouping.axis.max_foliage < 1.0 else None
-    return AxisImages(_horizontal_gradient(rgb, grouping.edge_blur_px, gray), foliage)
+    bark = _bark_images(rgb, grouping.edge_blur_px, gray) if grouping.extent_from_texture else None
+    return AxisImages(_horizontal_gradient(rgb, grouping.edge_blur_px, gray), foliage, bark)
+
+
+def _bark_images(rgb: NDArray[np.uint8], blur_px: float, gray: NDArray[np.uint8] | None = None) -> NDArray[np.float32]:
+    """(H, W, 3) what tells a lit side's bark (``texture_extent``): the |vertical central
+    difference| of the grey image (no blur, no smoothing across columns: bark's spots and
+    fissures, which a trunk's vertical sides do not add to), then CIELAB a*, b* (OpenCV's 8-bit
+    scale: a*, b* units, offset 128) after a Gaussian blur of ``blur_px`` sigma."""
+    grey = (cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if gray is None else gray).astype(np.float32)
+    blurred = cv2.GaussianBlur(rgb, (0, 0), blur_px) if blur_px > 0 else rgb
+    out = cv2.cvtColor(blurred, cv2.COLOR_RGB2LAB).astype(np.float32)
+    out[:, :, 0] = np.abs(cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=1))  # in place of L*
+    return out
 
 
 def _horizontal_gradient(

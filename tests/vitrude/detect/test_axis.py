@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from tests.conftest import side_lit_trunk_scene
 from vitrude.detect.axis import AxisSettings, band_votes, fit_axis
 from vitrude.detect.detector import _horizontal_gradient
 
@@ -120,3 +121,52 @@ def test_a_trunk_that_runs_out_of_the_image_has_no_base():
     gx = _horizontal_gradient(img)
     axis = fit_axis(band_votes(gx, 80.0, 20, 240, 20))
     assert axis is not None and base_row(gx, axis) is None
+
+
+def _shadow_strip_axis(img):
+    """The grey edge-pair axis near column 74 of ``img`` and the frame's axis images."""
+    from vitrude.detect.detector import GroupingSettings, axis_images
+
+    images = axis_images(img, GroupingSettings(extent_from_texture=True))
+    axis = fit_axis(band_votes(images.gx, 74.0, 20, 220, 20))
+    assert axis is not None
+    return axis, images
+
+
+def test_a_side_lit_trunk_is_widened_from_its_shadow_strip_over_its_lit_bark():
+    from vitrude.detect.axis import texture_extent
+
+    axis, images = _shadow_strip_axis(side_lit_trunk_scene())
+    assert axis.width_px < 6 and abs(axis.u_px - 74) < 1.0  # the grey edge pair: the shadow strip
+    wide = texture_extent(images.bark, axis, 20)
+    assert wide.width_px == pytest.approx(16, abs=2)
+    assert wide.u_px == pytest.approx(80, abs=1.0)
+    assert wide.slope == axis.slope and wide.v_px == axis.v_px
+
+
+def test_spotted_leaves_beside_a_dark_strip_are_not_its_lit_side():
+    """The same scene with the spotted strip green, not bark-coloured: colour is what tells."""
+    from vitrude.detect.axis import texture_extent
+
+    axis, images = _shadow_strip_axis(side_lit_trunk_scene(lit=(96, 150, 84)))
+    assert axis.width_px < 6
+    assert texture_extent(images.bark, axis, 20) is axis
+
+
+def test_a_dark_trunk_on_a_smooth_background_keeps_its_edge_pair():
+    from vitrude.detect.axis import texture_extent
+    from vitrude.detect.detector import GroupingSettings, axis_images
+
+    img = _scene([(80.3, 0.1, 12, 60)])
+    images = axis_images(img, GroupingSettings(extent_from_texture=True))
+    axis = fit_axis(band_votes(images.gx, 84.0, 20, 220, 20))
+    assert axis is not None and texture_extent(images.bark, axis, 20) is axis
+
+
+def test_a_lit_side_searched_beyond_the_image_or_on_a_short_axis_is_not_widened():
+    from vitrude.detect.axis import ExtentSettings, texture_extent
+
+    axis, images = _shadow_strip_axis(side_lit_trunk_scene())
+    assert texture_extent(images.bark, axis, 20, ExtentSettings(search_px=90)) is axis
+    short = ExtentSettings(min_rows_px=int(axis.v_px - axis.v_top_px) + 1)
+    assert texture_extent(images.bark, axis, 20, short) is axis

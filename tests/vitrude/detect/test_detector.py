@@ -131,9 +131,10 @@ def test_two_trunks_in_one_lattice_column_are_two_instances(extra_support, expec
     assert all(d.stamp_ns == 5 and d.v_px is not None and d.width_px > 6 for d in found)
     # the same trunk found twice (both lattices) is one instance
     again = group_trunk_windows(windows, rgb, 0, dataclasses.replace(settings), 5, ("trunk", "others"))
-    from vitrude.detect.detector import _suppress_duplicates
+    from vitrude.detect.detector import _Instance, _suppressed
 
-    assert len(_suppress_duplicates(found + again, settings.grouping.merge_px)) == 2
+    both = [_Instance(d, None) for d in found + again]
+    assert len(_suppressed(both, settings.grouping.merge_px)) == 2
 
 
 def test_the_shifted_lattice_sits_half_a_spacing_to_the_right():
@@ -147,3 +148,24 @@ def test_the_shifted_lattice_sits_half_a_spacing_to_the_right():
     # shifted back inside the image)
     assert np.array_equal(np.unique(paper[:, 0]), np.unique(shifted[:, 0]))
     assert np.array_equal(np.unique(shifted[:, 1]), np.minimum(np.unique(paper[:, 1]) + 15, 640 - 30))
+
+
+@pytest.mark.parametrize("extent", [True, False])
+def test_a_side_lit_trunk_is_one_instance_as_wide_as_the_trunk(extent):
+    """The side-lit trunk of tests.conftest (a 4 px shadow strip at 72..76, spotted bark to 88):
+    with ``extent_from_texture`` its instance is the whole trunk, column and base column
+    moved together; without, the shadow strip."""
+    from tests.conftest import side_lit_trunk_scene
+    from vitrude.detect.detector import GroupingSettings, WindowResult, group_trunk_windows
+
+    rgb = side_lit_trunk_scene()
+    tops = np.arange(20, 201, 30)
+    corners = np.stack([tops, np.full(len(tops), 62)], axis=1).astype(np.int64)
+    windows = WindowResult(corners, np.zeros(len(tops), np.int64), np.full(len(tops), 1.0))
+    settings = DetectorSettings(grouping=GroupingSettings(extent_from_texture=extent))
+    (found,) = group_trunk_windows(windows, rgb, 0, settings, 5, ("trunk", "others"))
+    if extent:
+        assert found.width_px == pytest.approx(16, abs=2) and found.u_px == pytest.approx(80, abs=1)
+    else:
+        assert found.width_px < 6 and found.u_px == pytest.approx(74, abs=1)
+    assert found.u_base_px is None or found.u_base_px == pytest.approx(found.u_px, abs=1)
