@@ -5,9 +5,9 @@ see ../shared/data/real/README.md) as the truth.
 
 Every thumbnail (all splits) whose mask is one near-vertical trunk 5-38 px wide
 (``vitrude.evaluate.mask_trunk_images``: at least 60 rows of a single run, leaning at most
-0.25 px per px; the search of +- 20 px takes pairs up to 40 px) is measured as the detector measures a trunk
-(``trunk_axis_at``: the edge-pair axis searched +- 20 px about the mask's median column, over
-all rows), once per setting. An axis is on the trunk when its column is within half the mask's
+0.25 px per px; the search of +- 20 px takes pairs up to 40 px) is measured as the detector
+measures a trunk (``trunk_axis_at``: the edge-pair axis searched +- 20 px about the mask's
+median column, over all rows), once per setting. An axis is on the trunk when its column is within half the mask's
 width at its lowest band's row; off it, the fit found another object in the search (a stake, a
 wire, the next trunk). On the trunk: log(width / mask width) and the column error in mask
 widths. No classifier is involved: the column comes from the mask.
