@@ -14,10 +14,16 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_REAL = REPO.parent / "shared" / "data" / "real"
 
 
-def side_lit_trunk_scene(h=240, w=160, lit=(150, 112, 82), shadow=(52, 40, 30), seed=0):
-    """(h, w, 3) RGB uint8: a smooth grey-green bank (noise 3) behind a 16 px trunk at columns 72..88 lit from
-    its right: a dark strip 4 px wide on its left (``shadow``), then 12 px of spotted bark
-    (``lit``, spots +- 35 grey levels) about as bright as the bank."""
+def side_lit_trunk_scene(
+    h: int = 240,
+    w: int = 160,
+    lit: tuple[int, int, int] = (150, 112, 82),
+    shadow: tuple[int, int, int] = (52, 40, 30),
+    seed: int = 0,
+) -> np.ndarray:
+    """(h, w, 3) RGB uint8: a smooth grey-green bank (noise 3) behind a 16 px trunk at columns
+    72..88 lit from its right: a dark strip 4 px wide on its left (``shadow``), then 12 px of
+    spotted bark (``lit``, spots +- 35 grey levels, 2 px wide) about as bright as the bank."""
     rng = np.random.default_rng(seed)
     img = np.empty((h, w, 3), np.float64)
     img[:] = (118, 126, 108)
