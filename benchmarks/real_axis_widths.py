@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vitrude.detect.detector import GroupingSettings, axis_images, trunk_axis_at
-from vitrude.evaluate import mask_trunk_images
+from vitrude.detect.detector import GroupingSettings
+from vitrude.evaluate import axes_against_masks, mask_trunk_images
 
 THUMBS = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vine-trunk-thumbnails"
 
@@ -30,24 +30,15 @@ THUMBS = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vin
 def measure(thumbnails, grouping: GroupingSettings) -> dict[str, float]:
     """The table's row for one setting: counts, and the width and column statistics of the axes
     on their trunks."""
-    found = on = 0
-    log_ratios, errors = [], []
-    for _path, rgb, trunk in thumbnails:
-        axis = trunk_axis_at(axis_images(rgb, grouping), float(np.median(trunk.centres_px)), 0, rgb.shape[0], grouping)
-        if axis is None:
-            continue
-        found += 1
-        hit, log_ratio, error = trunk.against(axis.u_px, axis.v_px, axis.v_top_px, axis.width_px)
-        if hit:
-            on += 1
-            log_ratios.append(log_ratio)
-            errors.append(error)
+    found = [a for a in axes_against_masks(thumbnails, grouping) if a is not None]
+    on = [(log_ratio, error) for hit, log_ratio, error in found if hit]
+    log_ratios, errors = [r for r, _ in on], [e for _, e in on]
     r, e = np.array(log_ratios), np.abs(np.array(errors))
     q1, q2, q3 = np.percentile(r, [25, 50, 75])
     return {
         "thumbnails": len(thumbnails),
-        "found": found,
-        "on": on,
+        "found": len(found),
+        "on": len(on),
         "median": q2,
         "q1": q1,
         "q3": q3,

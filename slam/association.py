@@ -51,8 +51,8 @@ unambiguous fits together fix the pose (``fit_pose``); a search in vain makes th
 keyframe longer each time, up to the window's length. Against the map the width cue is
 one-sided by default (``prior_width_narrow_cost_cap`` 0, ``prior_width_wide_cost_cap`` None:
 uncapped): a detection too wide for a trunk where it is costs (the trunk is too far for it),
-one too narrow does not (a detector misses a side of a lit or partly hidden trunk: its widths
-halve where the sun is behind the robot). The rest go on as above: tracks, and new trunks
+one too narrow does not (a detector misses a side of a partly hidden trunk, and of a lit one
+where it does not find the lit side). The rest go on as above: tracks, and new trunks
 only if ``add_prior_map(..., new_trunks=True)``.
 """
 
@@ -169,10 +169,9 @@ class AssociationSettings:
     prior_fitted_ambiguity_margin: float | None = 4.0
     # against a prior map a detection narrower than its trunk would look from where it is costs
     # up to prior_width_narrow_cost_cap (d2), a wider one (the trunk too far for it) up to
-    # prior_width_wide_cost_cap (None: uncapped). The detector's widths are often too narrow (a
-    # side edge missed: where the sun is behind the robot the trunks are lit, their shadow
-    # side is all it finds, and its widths halve; partly hidden trunks), seldom too wide (1 %
-    # over 2.6 times): one-sided, a narrow detection is no evidence against a near trunk, a wide
+    # prior_width_wide_cost_cap (None: uncapped). The detector's widths are more often too
+    # narrow (a side edge missed: partly hidden trunks; lit trunks whose lit side it does not
+    # find, all of them before session 20) than too wide (1 % over 2.6 times): one-sided, a narrow detection is no evidence against a near trunk, a wide
     # one is against a far trunk (with the particle filter's the same: the detector's five
     # vineyards against a survey median 0.18 m against 0.55 with both capped at 4, the
     # simulator's seven draws 0.076 against 0.080; docs/benchmarks.md, session 19)

@@ -384,6 +384,11 @@ def tables(
     _echo(f"tables: {md}  {csv_path}")
 
 
+def _set_option(help_text: str) -> Any:
+    """The repeatable ``--set KEY=VALUE`` option of a command (``vitrude.config.with_assignments``)."""
+    return typer.Option("--set", metavar="KEY=VALUE", help=help_text)
+
+
 @app.command()
 def detect(
     source: Annotated[Path, typer.Argument(help="A bag, an image, or a folder of images.")],
@@ -399,11 +404,9 @@ def detect(
     ] = 3.0,
     settings_set: Annotated[
         list[str] | None,
-        typer.Option(
-            "--set",
-            metavar="KEY=VALUE",
-            help="Change how windows become trunk instances (a dotted path into the model's "
-            "GroupingSettings, e.g. grouping.extent_from_texture=false); repeatable.",
+        _set_option(
+            "Change how windows become trunk instances (a dotted path into the model's "
+            "GroupingSettings, e.g. grouping.extent_from_texture=false); repeatable."
         ),
     ] = None,
 ) -> None:
@@ -500,11 +503,9 @@ def localize(
     ] = None,
     settings_set: Annotated[
         list[str] | None,
-        typer.Option(
-            "--set",
-            metavar="KEY=VALUE",
-            help="Change a back-end setting (a dotted path into slam.localize.LocalizeSettings, "
-            "e.g. association.gate_probability=0.99; a loop_closure.* one turns loop closures on); repeatable.",
+        _set_option(
+            "Change a back-end setting (a dotted path into slam.localize.LocalizeSettings, "
+            "e.g. association.gate_probability=0.99; a loop_closure.* one turns loop closures on); repeatable."
         ),
     ] = None,
 ) -> None:

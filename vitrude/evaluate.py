@@ -273,3 +273,21 @@ def mask_trunk_images(
             raise VitrudeError(f"{path}: not a readable image (its mask is)")
         out.append((path, u8(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)), trunk))
     return out
+
+
+def axes_against_masks(
+    thumbnails: list[tuple[Path, NDArray[np.uint8], MaskTrunk]], grouping=None
+) -> list[tuple[bool, float, float] | None]:
+    """For each of ``mask_trunk_images``'s thumbnails, the detector's axis near its mask's
+    median column over all rows (``vitrude.detect.detector.trunk_axis_at`` with ``grouping``,
+    default settings when None) against the mask (``MaskTrunk.against``); None where no axis
+    is found."""
+    from vitrude.detect.detector import GroupingSettings, axis_images, trunk_axis_at
+
+    grouping = GroupingSettings() if grouping is None else grouping
+    out: list[tuple[bool, float, float] | None] = []
+    for _path, rgb, trunk in thumbnails:
+        column = float(np.median(trunk.centres_px))
+        axis = trunk_axis_at(axis_images(rgb, grouping), column, 0, rgb.shape[0], grouping)
+        out.append(None if axis is None else trunk.against(axis.u_px, axis.v_px, axis.v_top_px, axis.width_px))
+    return out

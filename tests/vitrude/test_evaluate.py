@@ -141,17 +141,11 @@ def test_the_axis_finds_the_real_trunks_of_the_thumbnail_masks():
     columns 0.09 widths off; the bounds fail with 'bright' pairs, without the blur or without
     the width tolerance)."""
     from tests.conftest import SHARED_REAL
-    from vitrude.detect.detector import GroupingSettings, axis_images, trunk_axis_at
-    from vitrude.evaluate import mask_trunk_images
+    from vitrude.evaluate import axes_against_masks, mask_trunk_images
 
     thumbnails = mask_trunk_images(SHARED_REAL / "vine-trunk-thumbnails")
     assert len(thumbnails) == 100
-    grouping = GroupingSettings()
-    scored = []
-    for _path, rgb, trunk in thumbnails:
-        axis = trunk_axis_at(axis_images(rgb, grouping), float(np.median(trunk.centres_px)), 0, rgb.shape[0])
-        if axis is not None:
-            scored.append(trunk.against(axis.u_px, axis.v_px, axis.v_top_px, axis.width_px))
+    scored = [a for a in axes_against_masks(thumbnails) if a is not None]
     on = [(r, e) for hit, r, e in scored if hit]
     assert len(scored) >= 88 and len(on) >= 68
     assert np.median([r for r, _ in on]) >= -0.3

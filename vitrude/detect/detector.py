@@ -214,14 +214,14 @@ class TrunkDetector:
             else None
         )
         edges = axis_images(rgb, self.settings.grouping, frame.gray) if self.settings.grouping.refine_axis else None
-        args = (rgb, self.trunk_index, self.settings, stamp_ns, self.classes, scan, edges)
+        inputs = _FrameInputs(rgb, self.trunk_index, self.settings, stamp_ns, self.classes, scan, edges)
         merge_px = self.settings.grouping.merge_px
-        found = _suppressed(_axis_instances(windows, *args), merge_px)
+        found = _suppressed(_axis_instances(windows, inputs), merge_px)
         if self.settings.grouping.half_lattice:
             # a trunk between two lattice columns fills half of each window and is often missed:
             # the lattice shifted by half a spacing sees it whole
             shifted, _ = self._classify(frame, self.settings.keypoints.spacing_px // 2, maps)
-            found = _suppressed(found + _suppressed(_axis_instances(shifted, *args), merge_px), merge_px)
+            found = _suppressed(found + _suppressed(_axis_instances(shifted, inputs), merge_px), merge_px)
         # widened only now: a lit side reaching over a neighbour must not suppress it
         return _widened(found, edges, self.settings.grouping), windows
 
@@ -396,20 +396,24 @@ def group_trunk_windows(
     suppressed, then ``extent_from_texture``: each widened over a lit side)."""
     if settings.grouping.refine_axis and edges is None:
         edges = axis_images(rgb, settings.grouping)
-    found = _axis_instances(windows, rgb, trunk_index, settings, stamp_ns, classes, scan, edges)
+    found = _axis_instances(windows, _FrameInputs(rgb, trunk_index, settings, stamp_ns, classes, scan, edges))
     return _widened(_suppressed(found, settings.grouping.merge_px), edges, settings.grouping)
 
 
-def _axis_instances(
-    windows: WindowResult,
-    rgb: NDArray[np.uint8],
-    trunk_index: int,
-    settings: DetectorSettings,
-    stamp_ns: int,
-    classes: tuple[str, ...],
-    scan=None,
-    edges: AxisImages | None = None,
-) -> list[_Instance]:
+class _FrameInputs(NamedTuple):
+    """What grouping a frame's trunk windows reads besides the windows (``group_trunk_windows``'s
+    arguments)."""
+
+    rgb: NDArray[np.uint8]
+    trunk_index: int
+    settings: DetectorSettings
+    stamp_ns: int
+    classes: tuple[str, ...]
+    scan: Any = None
+    edges: AxisImages | None = None
+
+
+def _axis_instances(windows: WindowResult, frame: _FrameInputs) -> list[_Instance]:
     """Trunk windows -> trunk instances with the axes they were measured on: windows whose
     centre columns lie within ``column_gap_px`` of each other form one trunk; its column is the
     score-weighted mean centre, refined by ``scan`` (the detector's fine horizontal scan) when
@@ -419,6 +423,7 @@ def _axis_instances(
     window when the window below it is floor (4 classes) or not a trunk. The column is given at
     the lowest row of the fitted axis (``TrunkDetection.v_px``), near the base, and its width is
     the axis's edge pair's. ``edges``: the frame's axis images (None: no axis fit)."""
+    rgb, trunk_index, settings, stamp_ns, classes, scan, edges = frame
     kp = settings.keypoints
     grouping = settings.grouping
     is_trunk = windows.classes == trunk_index
