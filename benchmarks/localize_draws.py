@@ -23,6 +23,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from vitrude.pipeline import BEARINGS_FROM
+
 
 def draw_scales(n: int, step: float = 0.001) -> list[float]:
     """1, 1 + step, 1 - step, 1 + 2 step, ... (n of them)."""
@@ -60,10 +62,11 @@ def localize_draws(
     robust_kernel: str = "huber",
     loop_closures: bool = False,
     settings_set: Sequence[str] = (),
+    bearings_from: str = "auto",
 ) -> tuple[list[Draw], dict[str, float]]:
     """`vitrude localize` over ``draws`` draws of one simulated run (results in out/draw_K):
     the draws and dead reckoning's scores (``ate_m``, ``rpe_rot_deg``). ``settings_set``: as
-    `vitrude localize --set`."""
+    `vitrude localize --set`; ``bearings_from``: as `--bearings-from`."""
     from vitrude.pipeline import DEFAULT_ODOMETRY_COVARIANCE_SCALE, localize_to_folder
 
     base = DEFAULT_ODOMETRY_COVARIANCE_SCALE if odometry_scale is None else odometry_scale
@@ -84,6 +87,7 @@ def localize_draws(
             robust_kernel,
             loop_closures,
             settings_set,
+            bearings_from=bearings_from,
         )
         scores = summary["truth"]
         dead = {"ate_m": scores["dead_reckoning_ate_rmse_m"], "rpe_rot_deg": scores["dead_reckoning_rpe_rot_deg"]}
@@ -110,7 +114,8 @@ def known_ids_draw(
     settings_set: Sequence[str] = (),
 ) -> Draw:
     """The back end of `vitrude localize` with the options given, each detection's true trunk
-    as its id (``vitrude.evaluate.detection_rows_truth_ids``; unmatched detections left out)."""
+    as its id (``vitrude.evaluate.detection_rows_truth_ids``; unmatched detections left out),
+    the bearings from base_link whatever ``--bearings-from`` says."""
     import numpy as np
 
     from slam.io import read_tum
@@ -164,6 +169,9 @@ def main() -> None:
     )
     parser.add_argument("--known-ids", action="store_true", help="also the back end given each detection's true trunk")
     parser.add_argument(
+        "--bearings-from", choices=BEARINGS_FROM, default="auto", help="as `vitrude localize --bearings-from`"
+    )
+    parser.add_argument(
         "--set",
         action="append",
         default=[],
@@ -182,6 +190,7 @@ def main() -> None:
         args.robust_kernel,
         args.loop_closures,
         args.set,
+        args.bearings_from,
     )
     print(
         "| draw | odometry covariance x | ATE SE(2) m | ATE Sim(2) m | heading error over 5 m, deg | associated | s |"

@@ -3,7 +3,7 @@
     vitrude train build/datasets/RGB_4.npz --descriptor plus-colour --kernel linear --out MODEL
     python benchmarks/localize_vineyards.py --model MODEL --out DIR [--seeds default 11 12]
     python benchmarks/localize_vineyards.py --model MODEL --out DIR --survey-sigma-m 0.05 \
-        --seeds default 11 12 13 14 [--no-particle-filter] [--bearings-from camera] [--set KEY=VALUE]
+        --seeds default 11 12 13 14 [--no-particle-filter] [--bearings-from base_link] [--set KEY=VALUE]
 
 For each vineyard (the default scene, or the default scene with `--seed N`) this runs what a
 user would: `vitrude simulate` (DIR/<name>/run), `vitrude detect` on its bag with the truth
@@ -39,6 +39,8 @@ from typing import TYPE_CHECKING
 
 from localize_draws import localize_draws
 
+from vitrude.pipeline import BEARINGS_FROM
+
 if TYPE_CHECKING:
     import numpy as np
 
@@ -66,7 +68,7 @@ def against_survey(
     out: Path,
     sigma_m: float,
     particle_filter: bool = False,
-    bearings_from: str = "base_link",
+    bearings_from: str = "auto",
     settings_set: Sequence[str] = (),
     known_trunk_ids: np.ndarray | None = None,
 ) -> dict:
@@ -94,11 +96,16 @@ def against_survey(
     return summary
 
 
+def _sets_tag(settings_set: Sequence[str]) -> str:
+    """The ``--set`` changes as a folder-name suffix ("" without any)."""
+    return "".join("_" + "".join(c if c.isalnum() or c in ".-" else "-" for c in kv) for kv in settings_set)
+
+
 def _survey_table(args: argparse.Namespace) -> None:
     """The ``--survey-sigma-m`` mode (see the module)."""
     tag = ("pf_" if args.particle_filter else "nopf_") + args.bearings_from
     tag += f"_true_{args.oracle}" if args.oracle else ""
-    tag += "".join("_" + "".join(c if c.isalnum() or c in ".-" else "-" for c in kv) for kv in args.set)
+    tag += _sets_tag(args.set)
     rows = []
     for seed in args.seeds:
         name = "default" if seed == "default" else f"seed_{int(seed)}"
@@ -190,7 +197,9 @@ def main() -> None:
         default=True,
         help="with --survey-sigma-m: the particle filter beside the graph (the default) or not",
     )
-    parser.add_argument("--bearings-from", choices=("base_link", "camera"), default="base_link")
+    parser.add_argument(
+        "--bearings-from", choices=BEARINGS_FROM, default="auto", help="as `vitrude localize --bearings-from`"
+    )
     parser.add_argument(
         "--oracle",
         choices=("ids", "widths"),
@@ -209,8 +218,9 @@ def main() -> None:
         name = "default" if seed == "default" else f"seed_{int(seed)}"
         run, detections = prepare(name, args.out, args.model)
         draws, dead = localize_draws(
-            run, detections, args.out / name / "localize", args.draws, loop_closures=args.loop_closures
-        )
+            run, detections, args.out / name / f"localize_{args.bearings_from}{_sets_tag(args.set)}", args.draws, loop_closures=args.loop_closures,
+            settings_set=args.set, bearings_from=args.bearings_from,
+        )  # fmt: skip
         rows.append((name, dead["ate_m"], [d.ate_m for d in draws]))
     print("| vineyard | dead reckoning ATE m | draws: ATE SE(2) m | median m | draws better than dead reckoning |")
     print("|---|---:|---:|---:|---:|")

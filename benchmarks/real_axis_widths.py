@@ -52,11 +52,19 @@ def main() -> None:
     argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
     thumbnails = mask_trunk_images(THUMBS)
     default = GroupingSettings()
+    plain = dataclasses.replace(default, extent_from_texture=False, stake_width_ratio=0.0)
     settings = {
-        "edge pair (extent_from_texture off)": dataclasses.replace(default, extent_from_texture=False),
+        "edge pair (extent_from_texture off, stake_width_ratio 0)": plain,
         "+ lit side from texture and colour (extent_from_texture)": dataclasses.replace(
-            default, extent_from_texture=True
+            plain, extent_from_texture=True
         ),
+        "+ a stake beside a trunk 2 times as wide on the same ground is passed over (stake_width_ratio 2)": (
+            dataclasses.replace(plain, stake_width_ratio=2.0)
+        ),
+        "... the two lowest bands level only (stake_base_gap_px 0)": dataclasses.replace(
+            plain, stake_width_ratio=2.0, stake_base_gap_px=0.0
+        ),
+        "both (the default)": default,
     }
     print(
         "| axis | thumbnails | axis found | on the trunk | log(width / mask) median [quartiles] "

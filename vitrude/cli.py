@@ -59,6 +59,7 @@ class RobustKernelOpt(StrEnum):
 
 
 class BearingsFromOpt(StrEnum):
+    auto = "auto"
     base_link = "base_link"
     camera = "camera"
 
@@ -466,10 +467,11 @@ def localize(
     bearings_from: Annotated[
         BearingsFromOpt,
         typer.Option(
-            help="Where the bearings are measured from: base_link (moved there at a nominal trunk's distance) or "
-            "the camera centre (detections.csv's camera_* columns; the graph then knows the mount).",
+            help="Where the bearings are measured from: the camera centre (detections.csv's camera_* columns; "
+            "the graph then knows the mount), base_link (moved there at the distance the width gives), or auto: "
+            "the camera's where the file has them and the bag its camera mount, else base_link's.",
         ),
-    ] = BearingsFromOpt.base_link,
+    ] = BearingsFromOpt.auto,
     truth: Annotated[Path | None, typer.Option(help="truth/ folder of a simulated run: score the result.")] = None,
     image_topic: Annotated[
         str | None,
@@ -558,6 +560,8 @@ def localize(
         )
     elif summary["odometry_scale"] is not None:
         _echo(f"odometry scale: {summary['odometry_scale']:.4f} (estimated from the ranges)")
+    if summary["bearings_from_why"]:
+        _echo(f"bearings from base_link, not the camera centre: {summary['bearings_from_why']}")
     if summary["with_width"] == 0 and summary["settings"]["association"]["width_log_sigma"] is not None:
         _echo(
             f"widths: none in {detections} (a file written before vitrude detect wrote width_rad has none): "

@@ -291,12 +291,22 @@ def read_detection_bearings(
     bearings and ranges from the camera centre (``camera_bearing_rad``, ``camera_range_m``,
     ``camera_range_sigma_m``; a file without them, written before them, says so), else from
     base_link."""
-    from slam.errors import RecordError
-    from slam.types import BearingObservation
-
     path = Path(path)
     if not path.is_file():
         raise VitrudeError(f"{path}: no such detections file (write one with `vitrude detect BAG`)")
+    try:
+        return _read_detection_bearings(path, ranges_within_m, from_camera)
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise VitrudeError(f"{path}: not a vitrude detections.csv (not a text CSV: {err})") from None
+
+
+def _read_detection_bearings(
+    path: Path, ranges_within_m: float | None, from_camera: bool
+) -> tuple[list, NDArray[np.int64], int]:
+    """``read_detection_bearings`` of a file that exists."""
+    from slam.errors import RecordError
+    from slam.types import BearingObservation
+
     observations, rows = [], []
     n_rows = 0
     with path.open(newline="", encoding="utf-8") as fh:
@@ -337,6 +347,33 @@ def read_detection_bearings(
 
 def _has_camera_bearings(fieldnames) -> bool:
     return {"camera_bearing_rad", "camera_range_m", "camera_range_sigma_m"} <= set(fieldnames or ())
+
+
+# where `vitrude localize` takes the bearings from; "auto": the camera centre where it can
+BEARINGS_FROM = ("auto", "base_link", "camera")
+
+
+def _bearings_origin(asked: str, detections: Path, camera_unread: str | None) -> tuple[str, str | None]:
+    """Where the bearings are taken from ("base_link" or "camera") for ``asked`` (one of
+    ``BEARINGS_FROM``), and for "auto" falling back to base_link, why: the camera's need
+    detections.csv's camera_* columns and the bag's camera mount (``camera_unread``: why the
+    bag's camera was not read, None when it was). "camera" asked without the mount: one error."""
+    if asked == "base_link":
+        return asked, None
+    if camera_unread is not None:
+        if asked == "camera":
+            raise VitrudeError(f"--bearings-from camera: {camera_unread}; the mount is where they are measured from")
+        return "base_link", f"no camera mount from the bag ({camera_unread})"
+    if asked == "auto":
+        path = Path(detections)
+        try:
+            with path.open(newline="", encoding="utf-8") as fh:
+                fieldnames = next(csv.reader(fh), [])
+        except (OSError, ValueError, csv.Error):
+            return "camera", None  # read_detection_bearings says what is wrong with the file
+        if not _has_camera_bearings(fieldnames):
+            return "base_link", f"{path} has no camera_bearing_rad column (written by an older vitrude detect)"
+    return "camera", None
 
 
 def localize_settings(
@@ -416,7 +453,7 @@ def localize_to_folder(
     settings_set: Sequence[str] = (),
     topics: TopicChoice | None = None,
     prior_map: PriorMapChoice | None = None,
-    bearings_from: str = "base_link",
+    bearings_from: str = "auto",
     known_trunk_ids: NDArray[np.int64] | None = None,
 ) -> dict:
     """Localize a recorded run from its wheel odometry and the trunk bearings of its detections:
@@ -429,9 +466,11 @@ def localize_to_folder(
     (``vitrude.config.with_assignments`` on ``localize_settings``'s). ``topics``: the bag's
     odometry and image topics by name (None: found by type). ``prior_map``: localize against
     it (the trajectory and map in its frame; against the truth the ATE is then also taken
-    without alignment). ``bearings_from``: "base_link" (detections.csv's bearing_rad, range_m)
-    or "camera" (its camera_* columns, measured from the camera centre: the back end's poses
-    are then the camera's, ``slam.localize(..., sensor_xy_m=)`` the bag's mount).
+    without alignment). ``bearings_from``: "base_link" (detections.csv's bearing_rad, range_m),
+    "camera" (its camera_* columns, measured from the camera centre: the back end's poses are
+    then the camera's, ``slam.localize(..., sensor_xy_m=)`` the bag's mount) or "auto" (the
+    camera's where the file has its columns and the bag its mount, else base_link's; the
+    summary's ``bearings_from`` says which, ``bearings_from_why`` why not the camera's).
     ``known_trunk_ids``: one trunk id per row of detections.csv (< 0: none), given to the back
     end instead of its own association (``slam.localize(known_ids=)``; against a prior map,
     its ids): what a right association would make of these detections, e.g. with a simulated
@@ -456,8 +495,15 @@ def localize_to_folder(
     if estimate_scale is None:
         estimate_scale = ranges_within_m is not None
     prior = None if prior_map is None else read_trunk_map_csv(prior_map.path)
-    if bearings_from not in ("base_link", "camera"):
-        raise VitrudeError(f"bearings_from must be 'base_link' or 'camera', got {bearings_from!r}")
+    if bearings_from not in BEARINGS_FROM:
+        raise VitrudeError(f"bearings_from must be one of {', '.join(BEARINGS_FROM)}, got {bearings_from!r}")
+    with BagReader(bag, topics) as reader:
+        odometry_topic = reader.odometry_topic()
+        odometry = list(reader.odometry())
+        camera, camera_unread = _diameters_camera(reader)
+    if len(odometry) < 2:
+        raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
+    bearings_from, bearings_from_why = _bearings_origin(bearings_from, detections, camera_unread)
     from_camera = bearings_from == "camera"
     observations, rows, n_rows = read_detection_bearings(detections, ranges_within_m, from_camera)
     known = None
@@ -465,16 +511,9 @@ def localize_to_folder(
         if len(known_trunk_ids) != n_rows:
             raise VitrudeError(f"{detections}: {n_rows} rows, but {len(known_trunk_ids)} known trunk ids")
         known = np.asarray(known_trunk_ids, np.int64)[rows]
-    with BagReader(bag, topics) as reader:
-        odometry_topic = reader.odometry_topic()
-        odometry = list(reader.odometry())
-        camera, camera_unread = _diameters_camera(reader)
-    if len(odometry) < 2:
-        raise VitrudeError(f"{bag}: {len(odometry)} odometry message(s); localizing needs a run")
     sensor_xy_m = (0.0, 0.0)
     if from_camera:
-        if camera is None:
-            raise VitrudeError(f"--bearings-from camera: {camera_unread}; the mount is where they are measured from")
+        assert camera is not None  # _bearings_origin chose the camera's only with its mount
         sensor_xy_m = (float(camera.mount.x_m), float(camera.mount.y_m))
     settings = with_assignments(  # a wrong --set: `vitrude localize` has said so before reading
         localize_settings(
@@ -509,6 +548,7 @@ def localize_to_folder(
         "bearings": len(observations),
         # where they are measured from: base_link, or the camera centre (at sensor_xy_m in base_link)
         "bearings_from": bearings_from,
+        "bearings_from_why": bearings_from_why,  # auto, and not the camera's: why (else None)
         "known_trunk_ids": known_trunk_ids is not None,  # given, not associated
         "sensor_xy_m": list(sensor_xy_m),
         "with_range": int(sum(o.range_m is not None for o in observations)),

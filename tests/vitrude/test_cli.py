@@ -199,21 +199,32 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     diameters = summary["settings"]["diameters"]
     assert diameters["min_width_rad"] == pytest.approx(MIN_DIAMETER_WIDTH_PX / camera.intrinsics.fx_px)
     assert diameters["viewpoint_xy_m"] == pytest.approx(list(camera.mount.translation_base_m[:2]))
-    # the bearings from base_link by default; from the camera centre on request, the graph's
-    # poses then the camera's (the results the base's)
-    assert summary["bearings_from"] == "base_link" and summary["sensor_xy_m"] == [0.0, 0.0]
-    cam = run(
+    # the bearings from the camera centre by default (the file has its columns, the bag its
+    # mount), the graph's poses then the camera's (the results the base's); from base_link on
+    # request
+    assert summary["bearings_from"] == "camera" and summary["bearings_from_why"] is None
+    assert summary["sensor_xy_m"] == pytest.approx(list(camera.mount.translation_base_m[:2]))
+    assert "bearings from base_link" not in result.stdout
+    base = run(
         "--quiet", "localize", str(outputs.bag), "--detections", str(out / "detections.csv"), "--out",
-        str(tmp_path / "loc1"), "--bearings-from", "camera", "--truth", str(outputs.truth_dir),
+        str(tmp_path / "loc1"), "--bearings-from", "base_link", "--truth", str(outputs.truth_dir),
     )  # fmt: skip
-    assert cam.returncode == 0, cam.stderr
+    assert base.returncode == 0, base.stderr
     summary1 = json.loads((tmp_path / "loc1" / "summary.json").read_text())
-    assert summary1["bearings_from"] == "camera"
-    assert summary1["sensor_xy_m"] == pytest.approx(list(camera.mount.translation_base_m[:2]))
+    assert summary1["bearings_from"] == "base_link" and summary1["sensor_xy_m"] == [0.0, 0.0]
     assert summary1["bearings"] == summary["bearings"] and 0 <= summary1["truth"]["ate_rmse_m"] < 1.0
-    # a detections.csv written before the camera columns: one line saying so, nothing written
+    assert (tmp_path / "loc1" / "trajectory.tum").read_text() != (loc / "trajectory.tum").read_text()
+    # a detections.csv written before the camera columns: from base_link by default, and said;
+    # asked for the camera's, one line saying why not, nothing written
     older = tmp_path / "older.csv"
     older.write_text("".join(",".join(r.split(",")[:13]) + "\n" for r in lines))
+    fallback = run(
+        "--quiet", "localize", str(outputs.bag), "--detections", str(older), "--out", str(tmp_path / "loc4"),
+    )  # fmt: skip
+    assert fallback.returncode == 0, fallback.stderr
+    summary4 = json.loads((tmp_path / "loc4" / "summary.json").read_text())
+    assert summary4["bearings_from"] == "base_link" and "no camera_bearing_rad column" in summary4["bearings_from_why"]
+    assert "bearings from base_link, not the camera centre: " in fallback.stdout
     refused = run(
         "--quiet", "localize", str(outputs.bag), "--detections", str(older), "--out", str(tmp_path / "loc3"),
         "--bearings-from", "camera",
@@ -317,6 +328,9 @@ def test_localize_takes_the_bags_topics_by_name_and_says_where_the_diameters_com
     assert summary["settings"]["diameters"] == {"min_width_rad": 0.0, "viewpoint_xy_m": [0.0, 0.0]}
     said = [line for line in result.stdout.splitlines() if "trunk diameters from every width" in line]
     assert len(said) == 1 and "several image topics fit" in said[0], result.stdout
+    # ... and the bearings from base_link (auto: no mount to take the camera's from), said once
+    assert summary["bearings_from"] == "base_link" and "several image topics fit" in summary["bearings_from_why"]
+    assert result.stdout.count("bearings from base_link, not the camera centre: no camera mount") == 1
     # the camera named: it has no CameraInfo (nor a mount), said so
     named = run(*command, str(tmp_path / "loc2"), "--odom-topic", "/odom", "--image-topic", "/left/image/compressed")
     assert named.returncode == 0, named.stderr

@@ -137,9 +137,9 @@ def test_an_axis_is_scored_against_the_masks_width_and_column():
 def test_the_axis_finds_the_real_trunks_of_the_thumbnail_masks():
     """Real trunks (vine-trunk-thumbnails, CC BY 4.0): the detector's axis searched about each
     mask's column lands on the trunk and measures its width (benchmarks/real_axis_widths.py,
-    the default settings: 93 of 100 found, 73 on the trunk, widths -0.19 in log median,
-    columns 0.09 widths off; the bounds fail with 'bright' pairs, without the blur or without
-    the width tolerance)."""
+    the default settings: 93 of 100 found, 79 on the trunk, widths -0.19 in log median,
+    columns 0.09 widths off; the bounds fail with 'bright' pairs, without the blur, without
+    the width tolerance or without the stake test, 73 on the trunk)."""
     from tests.conftest import SHARED_REAL
     from vitrude.evaluate import axes_against_masks, mask_trunk_images
 
@@ -147,6 +147,6 @@ def test_the_axis_finds_the_real_trunks_of_the_thumbnail_masks():
     assert len(thumbnails) == 100
     scored = [a for a in axes_against_masks(thumbnails) if a is not None]
     on = [(r, e) for hit, r, e in scored if hit]
-    assert len(scored) >= 88 and len(on) >= 68
+    assert len(scored) >= 88 and len(on) >= 77
     assert np.median([r for r, _ in on]) >= -0.3
     assert np.median([abs(e) for _, e in on]) <= 0.12

@@ -81,6 +81,13 @@ def test_bad_detections_files_say_what_is_wrong(tmp_path, text, message):
         read_detection_bearings(tmp_path / "missing.csv")
 
 
+def test_a_binary_file_given_as_detections_says_so(tmp_path):
+    path = tmp_path / "d.csv"
+    path.write_bytes(b"\xff\xfe\x00\x01 not text")
+    with pytest.raises(VitrudeError, match="not a vitrude detections.csv .not a text CSV"):
+        read_detection_bearings(path)
+
+
 def test_a_failed_localization_writes_nothing(tiny_run, tmp_path):
     _sim, outputs = tiny_run
     # stamps long after the run: no observation falls inside the odometry

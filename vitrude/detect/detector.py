@@ -71,6 +71,15 @@ class GroupingSettings:
     base_agree_px: float = 30.0  # the edges' base row is kept when within this of the windows' estimate
     extent_from_texture: bool = True  # widen each axis over a lit side (trunks lit from the camera's side)
     extent: ExtentSettings = field(default_factory=ExtentSettings)
+    # a vine's stake beside its trunk (thin, dark, straight: its edge pair often the strongest):
+    # an axis with one at least this many times as wide beside it, whose lowest band is level
+    # with its own or at most stake_base_gap_px below (on the same ground: a narrow trunk of a
+    # row behind stands higher) and which is on at least stake_support_fraction of its bands,
+    # is a stake (docs/detection.md, session 21); 0: no test
+    stake_width_ratio: float = 2.0
+    stake_base_gap_px: float = 20.0
+    stake_support_fraction: float = 0.5
+    stake_extras: bool = True  # ... the further axes too (else only the first axis of a group)
 
 
 @dataclass(frozen=True)
@@ -458,9 +467,13 @@ def _axis_instances(windows: WindowResult, frame: _FrameInputs) -> list[_Instanc
             if not grouping.require_axis:
                 out.append(_Instance(TrunkDetection(stamp_ns, u, v_base, score), None))
             continue
+        axis, stakes = trunk_beside_stake(edges, axis, u, top, bottom, grouping)
+        extras = _extra_axes(edges, axis, float(np.mean(centres_u[g])), top, bottom, grouping, stakes)
+        if grouping.stake_extras:
+            extras = [e for e in extras if not is_stake_beside(e, axis, grouping)]
         # the column at the lowest band of the axis (extrapolating to the base row costs 4
         # points of precision); the base where the trunk's edges end, when the windows agree
-        for a in [axis, *_extra_axes(edges, axis, float(np.mean(centres_u[g])), top, bottom, grouping)]:
+        for a in [axis, *extras]:
             base = _edge_base_row(edges, a, v_base, grouping.base_agree_px)
             u_base = None if base is None else float(a.u_at(base))
             out.append(_Instance(TrunkDetection(stamp_ns, a.u_px, base, score, "trunk", a.v_px, a.width_px, u_base), a))
@@ -502,7 +515,10 @@ def trunk_axis_at(
         band_votes(edges.gx, u_px, top, bottom, grouping.axis_search_px, grouping.axis, foliage=edges.foliage),
         grouping.axis,
     )
-    if axis is None or edges.bark is None:
+    if axis is None:
+        return None
+    axis, _stakes = trunk_beside_stake(edges, axis, u_px, top, bottom, grouping)
+    if edges.bark is None:
         return axis
     return texture_extent(edges.bark, axis, grouping.axis.band_px, grouping.extent)
 
@@ -531,20 +547,57 @@ def _column_groups(centres_u: NDArray[np.float64], gap_px: float) -> list[list[i
     return groups
 
 
+def is_stake_beside(axis: TrunkAxis, other: TrunkAxis, grouping: GroupingSettings) -> bool:
+    """Whether ``axis`` is a stake beside the trunk ``other``: ``other`` at least
+    ``stake_width_ratio`` times as wide, its lowest band level with ``axis``'s or at most
+    ``stake_base_gap_px`` below it (the two on the same ground; a narrow trunk of a row behind
+    stands higher) and on at least ``stake_support_fraction`` of ``axis``'s bands."""
+    r = grouping.stake_width_ratio
+    return (
+        r > 0
+        and other.width_px >= r * axis.width_px
+        and 0.0 <= other.v_px - axis.v_px <= grouping.stake_base_gap_px
+        and other.support >= grouping.stake_support_fraction * axis.support
+    )
+
+
+def trunk_beside_stake(
+    edges: AxisImages, axis: TrunkAxis, u_px: float, top: int, bottom: int, grouping: GroupingSettings
+) -> tuple[TrunkAxis, tuple[TrunkAxis, ...]]:
+    """The trunk for a first ``axis`` fitted about column ``u_px``: the next axis of the same
+    search (clear of ``axis``) when ``axis`` is a stake beside it (``is_stake_beside``), with
+    the stake (for the further axes to keep clear of); else ``axis`` and no stake."""
+    if grouping.stake_width_ratio <= 0:
+        return axis, ()
+    votes = band_votes(
+        edges.gx, u_px, top, bottom, grouping.axis_search_px, grouping.axis, exclude=(axis,), foliage=edges.foliage
+    )
+    other = fit_axis(votes, grouping.axis)
+    if other is not None and is_stake_beside(axis, other, grouping):
+        return other, (axis,)
+    return axis, ()
+
+
 def _extra_axes(
-    edges: AxisImages, first: TrunkAxis, u_lattice: float, top: int, bottom: int, grouping: GroupingSettings
+    edges: AxisImages,
+    first: TrunkAxis,
+    u_lattice: float,
+    top: int,
+    bottom: int,
+    grouping: GroupingSettings,
+    stakes: tuple[TrunkAxis, ...] = (),
 ) -> list[TrunkAxis]:
     """Further trunks in the same windows (trunks closer than a window width): axes within
-    ``extra_search_px`` of the group's lattice column, each clear of the ones found, on at least
-    ``extra_axis_support`` bands of stronger edges, reaching down to within
-    ``extra_max_rise_px`` of the first axis's lowest band (an axis that stops higher is
+    ``extra_search_px`` of the group's lattice column, each clear of the ones found (and of
+    ``stakes``), on at least ``extra_axis_support`` bands of stronger edges, reaching down to
+    within ``extra_max_rise_px`` of the first axis's lowest band (an axis that stops higher is
     texture above the trunks: canopy, bank)."""
     if grouping.extra_axis_support <= 0:
         return []
     wide = dataclasses.replace(
         grouping.axis, max_shift_px=float(grouping.extra_search_px), min_edge=grouping.extra_min_edge
     )
-    found = [first]
+    found = [first, *stakes]
     for _ in range(grouping.max_extra_axes):
         votes = band_votes(
             edges.gx,
@@ -562,7 +615,7 @@ def _extra_axes(
         if extra.v_px < first.v_px - grouping.extra_max_rise_px:
             break
         found.append(extra)
-    return found[1:]
+    return found[1 + len(stakes) :]
 
 
 def _suppressed(instances: list[_Instance], merge_px: float, overlap_px: float = 2.0) -> list[_Instance]:

@@ -169,3 +169,63 @@ def test_a_side_lit_trunk_is_one_instance_as_wide_as_the_trunk(extent):
     else:
         assert found.width_px < 6 and found.u_px == pytest.approx(74, abs=1)
     assert found.u_base_px is None or found.u_base_px == pytest.approx(found.u_px, abs=1)
+
+
+def _trunk_and_stake_scene(gnarled: bool, seed: int = 0) -> np.ndarray:
+    """(240, 160, 3) RGB: bright stones (175 +- 6) behind a 16 px dark trunk at columns 56..72
+    (rows 20 down) and a vine stake 3 px wide at 84..87 standing on the same ground. ``gnarled``:
+    the trunk's sides wander +- 3 px and its bark is rough (its edge pair weaker than the
+    stake's, as on real vines), else straight and darker than the stake."""
+    rng = np.random.default_rng(seed)
+    img = rng.normal(175, 6, (240, 160))
+    if gnarled:
+        wobble = np.round(3 * np.sin(np.arange(240) / 3.0)).astype(int)
+        for v in range(20, 240):
+            left, right = 56 + wobble[v], 72 + wobble[(v + 7) % 240]
+            img[v, left:right] = 80 + rng.normal(0, 25, right - left)
+        img[20:, 84:87] = 45
+    else:
+        img[20:, 56:72] = 40 + rng.normal(0, 5, (220, 16))
+        img[20:, 84:87] = 70
+    return np.repeat(np.clip(img, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+
+@pytest.mark.parametrize("gnarled", [True, False])
+@pytest.mark.parametrize("stake_test", [True, False])
+def test_a_stake_beside_a_trunk_is_passed_over(gnarled, stake_test):
+    """A vine's stake beside its trunk (thin, dark, on the same ground): the trunk is the
+    instance and the axis found at its column, whether the stake's edge pair is the stronger
+    (gnarled trunk: the first axis, replaced) or not (then a further axis, dropped); without
+    the test the stake is a trunk too, and at the trunk's column the gnarled trunk's axis is
+    the stake's."""
+    from vitrude.detect.detector import GroupingSettings, WindowResult, axis_images, group_trunk_windows, trunk_axis_at
+
+    rgb = _trunk_and_stake_scene(gnarled)
+    grouping = GroupingSettings(stake_width_ratio=2.0 if stake_test else 0.0)
+    tops = np.arange(20, 201, 30)
+    corners = np.stack([tops, np.full(len(tops), 55)], axis=1).astype(np.int64)
+    windows = WindowResult(corners, np.zeros(len(tops), np.int64), np.full(len(tops), 1.0))
+    found = group_trunk_windows(windows, rgb, 0, DetectorSettings(grouping=grouping), 5, ("trunk", "others"))
+    axis = trunk_axis_at(axis_images(rgb, grouping), 70.0, 20, 240, grouping)
+    assert axis is not None and found[0].u_px == pytest.approx(64, abs=1) and found[0].width_px >= 10
+    if stake_test:
+        assert len(found) == 1 and axis.u_px == pytest.approx(64, abs=1) and axis.width_px >= 10
+    else:
+        assert [round(d.u_px) for d in found] == [64, 85] and found[1].width_px < 5
+        assert axis.u_px == pytest.approx(85 if gnarled else 64, abs=1)
+
+
+def test_a_narrow_axis_is_a_stake_only_beside_a_wider_one_on_the_same_ground():
+    from vitrude.detect.axis import TrunkAxis
+    from vitrude.detect.detector import GroupingSettings, is_stake_beside
+
+    grouping = GroupingSettings()  # 2 times as wide, lowest bands within 20 px, half the bands
+    stake = TrunkAxis(85.0, 229.5, 0.0, 10, 29.5, 3.0)
+    assert is_stake_beside(stake, TrunkAxis(64.0, 229.5, 0.0, 6, 29.5, 12.0), grouping)
+    assert is_stake_beside(stake, TrunkAxis(64.0, 249.5, 0.0, 6, 29.5, 12.0), grouping)  # one band lower
+    # a trunk of a row behind: narrower, standing higher (its lowest band above the near one's)
+    assert not is_stake_beside(stake, TrunkAxis(64.0, 209.5, 0.0, 6, 29.5, 12.0), grouping)
+    assert not is_stake_beside(stake, TrunkAxis(64.0, 269.5, 0.0, 6, 29.5, 12.0), grouping)  # far below it
+    assert not is_stake_beside(stake, TrunkAxis(64.0, 229.5, 0.0, 6, 29.5, 5.5), grouping)  # not 2x as wide
+    assert not is_stake_beside(stake, TrunkAxis(64.0, 229.5, 0.0, 4, 29.5, 12.0), grouping)  # on 4 of 10 bands
+    assert not is_stake_beside(stake, TrunkAxis(64.0, 229.5, 0.0, 6, 29.5, 12.0), GroupingSettings(stake_width_ratio=0))
