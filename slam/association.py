@@ -48,12 +48,11 @@ uncertainty (``correlative_pose``) finds where the bearings of the latest
 ``prior_search_keyframes`` keyframes, moved rigidly with the pose as the estimate has them,
 fit the map (one keyframe's few bearings alias along a row of look-alike trunks), and their
 unambiguous fits together fix the pose (``fit_pose``); a search in vain makes the next wait a
-keyframe longer each time, up to the window's length. Against the map the width cue costs
-more one way than the other by default (``prior_width_narrow_cost_cap`` 4,
-``prior_width_wide_cost_cap`` None: uncapped): a detection too wide for a trunk where it is
-costs its whole d2 (the trunk is too far for it), one too narrow at most 4 (a detector misses
-a side of a partly hidden trunk, and of a lit one where it does not find the lit side; 0 makes
-it no evidence at all). The rest go on as above: tracks, and new trunks
+keyframe longer each time, up to the window's length. Against the map the width cue is
+one-sided by default (``prior_width_narrow_cost_cap`` 0, ``prior_width_wide_cost_cap`` None:
+uncapped): a detection too wide for a trunk where it is costs (the trunk is too far for it),
+one too narrow does not (a detector misses a side of a partly hidden trunk, and of a lit one
+where it does not find the lit side). The rest go on as above: tracks, and new trunks
 only if ``add_prior_map(..., new_trunks=True)``.
 """
 
@@ -172,13 +171,15 @@ class AssociationSettings:
     # up to prior_width_narrow_cost_cap (d2), a wider one (the trunk too far for it) up to
     # prior_width_wide_cost_cap (None: uncapped). The detector's widths are more often too
     # narrow (a side edge missed: partly hidden trunks; lit trunks whose lit side it does not
-    # find) than too wide (1 % over 2.6 times): a narrow detection is weak evidence against a
-    # near trunk, a wide one strong against a far trunk (with the particle filter's the same).
-    # One-sided (0) while the detector halved lit trunks (session 19); with them whole, capped
-    # at 4: the detector's five vineyards against a survey median 0.057 m against 0.055-0.061
-    # one-sided, the worst 0.078-0.082 against 0.071-0.102 (camera bearings), the simulator's
-    # seven draws median 0.055 against 0.076 (docs/benchmarks.md, session 21)
-    prior_width_narrow_cost_cap: float | None = 4.0
+    # find, all of them before session 20) than too wide (1 % over 2.6 times): one-sided, a narrow detection is no evidence against a near trunk, a wide
+    # one is against a far trunk (with the particle filter's the same: the detector's five
+    # vineyards against a survey median 0.18 m against 0.55 with both capped at 4, the
+    # simulator's seven draws 0.076 against 0.080; docs/benchmarks.md, session 19). With lit
+    # trunks whole (session 20) a cap of 4 on the narrow side was measured again, and kept
+    # off: the simulator's truth bearings median 0.055 m against 0.076 but one draw of seven
+    # over 10 cm, the detector's five vineyards from the camera centre no better (median
+    # 0.058-0.063 against 0.055-0.062, the worst 0.080-0.227 against 0.072-0.097; session 21)
+    prior_width_narrow_cost_cap: float | None = 0.0
     prior_width_wide_cost_cap: float | None = None
     # a pose hint (observe's: a particle filter's) is taken where at least this many more
     # detections fit a prior map's trunks unambiguously from it than from the graph's prediction

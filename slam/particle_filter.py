@@ -9,8 +9,8 @@ particle cloud keeps every place that still fits, and the odometry decides betwe
 the robot moves on.
 
 Each detection's likelihood at a particle is its best fit to one trunk within
-``max_range_m`` (bearing, and width where both have one: a detection narrower than the
-trunk would look costs at most 4 by default, a wider one its whole d2), floored by the chance that it is
+``max_range_m`` (bearing, and width where both have one: one-sided by default, a detection
+narrower than the trunk would look costs nothing, a wider one its d2), floored by the chance that it is
 a false detection or a trunk the map lacks: ``f + (1 - f) exp(-d2 / 2)``. Bearings are taken
 at least ``min_bearing_sigma_deg`` wide, as filters must be (a likelihood sharper than the
 particles' spacing empties the cloud).
@@ -38,10 +38,10 @@ class ParticleSettings:
     motion_noise_scale: float = 1.0  # the odometry's covariance times this spreads the cloud
     # a detection's log width about its trunk's log(diameter / distance) (None: widths unused),
     # and the most a width mismatch costs (d2; None: uncapped), narrower than the trunk would
-    # look and wider: as the graph's against a map (AssociationSettings.
+    # look and wider: one-sided as the graph's against a map (AssociationSettings.
     # prior_width_narrow_cost_cap): a detector misses a side of lit or partly hidden trunks
     width_log_sigma: float | None = 0.3
-    width_narrow_cost_cap: float | None = 4.0
+    width_narrow_cost_cap: float | None = 0.0
     width_wide_cost_cap: float | None = None
     resample_fraction: float = 0.5  # resample when the effective number falls below this
     seed: int = 0

@@ -462,12 +462,11 @@ def test_from_the_fitted_pose_a_smaller_margin_assigns_more_detections_as_purely
 
 def test_against_a_prior_map_a_narrow_width_is_no_evidence_against_a_near_trunk():
     """A fifth of the widths 2-6 times too narrow (as the detector's: partly hidden trunks),
-    trunks seen to 14 m: the one-sided width cue against a map (only a detection wider than its
-    trunk would look costs, uncapped) gives fewer detections to the wrong trunk than one capped
-    at 4 both ways (continuity's cap in vitrude localize) at about as many assigned (measured,
-    seeds 0 and 2: 21 and 16 wrong of 1747 and 1763 against 46 and 43 of 1765 and 1810; capped
-    at 4 on the narrow side only, the default since the detector measures lit trunks whole, 75
-    and 15 of 1839 and 1819: so narrow a tail is what one-sided is for)."""
+    trunks seen to 14 m: the one-sided width cue against a map (the default: only a detection
+    wider than its trunk would look costs, uncapped) gives fewer detections to the wrong trunk
+    than one capped at 4 both ways (continuity's cap in vitrude localize) at about as many
+    assigned (measured, seeds 0 and 2: 21 and 16 wrong of 1747 and 1763 against 46 and 43 of
+    1765 and 1810; capped at 4 on the narrow side only, 75 and 15 of 1839 and 1819)."""
     trunks = _rows_world()
     diameters = 0.06 + 0.02 * (np.arange(len(trunks)) % 5)
     prior = (*_survey(trunks), diameters)
@@ -486,7 +485,7 @@ def test_against_a_prior_map_a_narrow_width_is_no_evidence_against_a_near_trunk(
     )
     wrong, assigned = {}, {}
     for one_sided in (True, False):
-        caps = {"prior_width_narrow_cost_cap": 0.0} if one_sided else {"prior_width_wide_cost_cap": 4.0}
+        caps = {} if one_sided else {"prior_width_narrow_cost_cap": 4.0, "prior_width_wide_cost_cap": 4.0}
         for seed in (0, 2):
             front, truth, _poses = drive(seed=seed, width_cost_cap=4.0, **caps)
             purity, n = _prior_purity(front, truth)

@@ -74,15 +74,14 @@ def test_the_cloud_finds_the_pose_from_half_a_metre_off_among_false_bearings():
 
 
 def test_the_cloud_comes_back_after_the_wheels_slip_and_dead_reckoning_does_not():
-    """These widths are exact: the default, a narrow width costing up to 4 (d2), brings the
-    cloud back within 15 keyframes of a 0.5 m slip; one-sided (a narrow width no evidence: the
-    detector's were, halved on lit trunks, before session 20), within 30 (measured: 22-24,
-    seeds 2 and 3)."""
+    """These widths are exact: a narrow width costing up to 4 (d2) brings the cloud back
+    within 15 keyframes of a 0.5 m slip; the default, one-sided (a narrow width is no evidence:
+    the detector's often are), within 30 (measured: 22-24, seeds 2 and 3)."""
     points, diameters = _rows()
     errors = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5)
-    assert np.all(errors[55:, 0] < 0.08), errors[55:, 0].max()
-    one_sided = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5, width_narrow_cost_cap=0.0)
-    assert np.all(one_sided[70:, 0] < 0.08), one_sided[70:, 0].max()
+    assert np.all(errors[70:, 0] < 0.08), errors[70:, 0].max()
+    both_ways = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5, width_narrow_cost_cap=4.0)
+    assert np.all(both_ways[55:, 0] < 0.08), both_ways[55:, 0].max()
     blind = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5, measure=False)
     assert np.all(blind[45:, 0] > 0.3)  # without the trunks the slip stays
 
@@ -126,15 +125,9 @@ def test_one_sided_a_narrow_width_is_no_evidence_against_a_near_trunk_and_a_wide
     one_sided = {"width_narrow_cost_cap": 0.0, "width_wide_cost_cap": None}
     assert _weights_of_a_near_and_a_far_place(near_width, **one_sided) < 0.4  # too wide for the far place
     assert _weights_of_a_near_and_a_far_place(far_width, **one_sided) == pytest.approx(1.0)  # narrow: either
+    assert _weights_of_a_near_and_a_far_place(far_width) == pytest.approx(1.0)  # one-sided is the default
     capped = {"width_narrow_cost_cap": 4.0, "width_wide_cost_cap": 4.0}
     assert _weights_of_a_near_and_a_far_place(far_width, **capped) > 2.0  # both ways: the far place
-    # the default: a narrow width costs up to 4, a wide one all its d2 (here (log 2 / 0.3)^2 =
-    # 5.3 either way): for the narrow width the far place as both ways, for the wide one the
-    # near place, more surely than both ways
-    assert _weights_of_a_near_and_a_far_place(far_width) == pytest.approx(
-        _weights_of_a_near_and_a_far_place(far_width, **capped)
-    )
-    assert _weights_of_a_near_and_a_far_place(near_width) < _weights_of_a_near_and_a_far_place(near_width, **capped)
 
 
 @pytest.mark.parametrize(
