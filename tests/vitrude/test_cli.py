@@ -145,7 +145,13 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     assert result.returncode == 0, result.stderr
     assert len((plain / "detections.csv").read_text().splitlines()) == len(lines)  # the same instances
     wrong = tmp_path / "det_wrong"
-    for bad, says in (("svm.c=5", "only grouping.* settings"), ("grouping.no_such=1", "no_such")):
+    for bad, says in (
+        ("svm.c=5", "only grouping.* settings"),
+        ("grouping.no_such=1", "no_such"),
+        ("grouping.axis_search_px=-5", "grouping: scan_step_px and axis_search_px must be >= 1"),
+        ("grouping.axis.polarity=dim", "grouping.axis: polarity must be"),
+        ("grouping.stake_width_ratio=0.5", "stake_width_ratio must be 0 (no stake test) or >= 1"),
+    ):
         result = run(*args, "--out", str(wrong), "--set", bad)
         assert result.returncode != 0 and says in result.stderr and "Traceback" not in result.stderr
         assert not wrong.exists()

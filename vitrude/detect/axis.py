@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.config import require
+
 
 @dataclass(frozen=True)
 class AxisSettings:
@@ -36,6 +38,13 @@ class AxisSettings:
     width_tolerance: float = 0.4  # > 0: bands on one axis are this fraction (or 2 px) as wide as each other
     max_gap_bands: int = 1  # an axis's bands follow each other but for gaps of this many bands
     polarity: str = "dark"  # trunks darker than what is behind them ('dark'), brighter, or 'either'
+
+    def __post_init__(self) -> None:
+        require(self.band_px >= 1 and self.min_width_px >= 1, "band_px and min_width_px must be >= 1")
+        require(self.min_support >= 1, "min_support must be >= 1 (bands on an axis)")
+        require(self.max_slope >= 0 and self.inlier_px > 0, "max_slope must be >= 0 and inlier_px > 0")
+        require(self.max_shift_px >= 0 and self.max_gap_bands >= 0, "max_shift_px and max_gap_bands must be >= 0")
+        require(self.polarity in ("dark", "bright", "either"), "polarity must be 'dark', 'bright' or 'either'")
 
 
 @dataclass(frozen=True)
@@ -237,6 +246,10 @@ class ExtentSettings:
     min_ratio: float = 1.5  # the lit side's texture is this many times the background's, both sides
     colour_margin: float = 1.0  # its colour is this many times nearer the shadow strip's than the background's
     min_rows_px: int = 0  # axes shorter than this (lowest to highest band) are left as they are
+
+    def __post_init__(self) -> None:
+        require(self.search_px >= 2 and self.outside_px >= 1, "search_px must be >= 2 and outside_px >= 1")
+        require(self.min_ratio > 0 and self.colour_margin > 0, "min_ratio and colour_margin must be > 0")
 
 
 def aligned_profile(image: NDArray[np.float32], axis: TrunkAxis, band_px: int, offsets: NDArray[np.int64]):

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.config import require
 from vitrude.cvarrays import f32, u8
 from vitrude.detect.axis import (
     AxisSettings,
@@ -80,6 +81,26 @@ class GroupingSettings:
     stake_base_gap_px: float = 20.0
     stake_support_fraction: float = 0.5
     stake_extras: bool = True  # ... the further axes too (else only the first axis of a group)
+
+    def __post_init__(self) -> None:
+        require(self.column_gap_px >= 0 and self.merge_px >= 0, "column_gap_px and merge_px must be >= 0")
+        require(
+            self.scan_step_px >= 1 and self.axis_search_px >= 1,
+            "scan_step_px and axis_search_px must be >= 1",
+        )
+        require(self.edge_blur_px >= 0, "edge_blur_px must be >= 0")
+        require(
+            self.extra_axis_support >= 0 and self.max_extra_axes >= 0 and self.extra_search_px >= 1,
+            "extra_axis_support and max_extra_axes must be >= 0, extra_search_px >= 1",
+        )
+        require(
+            self.stake_width_ratio == 0 or self.stake_width_ratio >= 1,
+            "stake_width_ratio must be 0 (no stake test) or >= 1",
+        )
+        require(
+            self.stake_base_gap_px >= 0 and self.stake_support_fraction >= 0,
+            "stake_base_gap_px and stake_support_fraction must be >= 0",
+        )
 
 
 @dataclass(frozen=True)

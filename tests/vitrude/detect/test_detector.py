@@ -229,3 +229,22 @@ def test_a_narrow_axis_is_a_stake_only_beside_a_wider_one_on_the_same_ground():
     assert not is_stake_beside(stake, TrunkAxis(64.0, 229.5, 0.0, 6, 29.5, 5.5), grouping)  # not 2x as wide
     assert not is_stake_beside(stake, TrunkAxis(64.0, 229.5, 0.0, 4, 29.5, 12.0), grouping)  # on 4 of 10 bands
     assert not is_stake_beside(stake, TrunkAxis(64.0, 229.5, 0.0, 6, 29.5, 12.0), GroupingSettings(stake_width_ratio=0))
+
+
+@pytest.mark.parametrize(
+    "cls, changes, says",
+    [
+        ("GroupingSettings", {"axis_search_px": 0}, "axis_search_px"),
+        ("GroupingSettings", {"stake_width_ratio": 0.5}, "stake_width_ratio"),
+        ("AxisSettings", {"band_px": 0}, "band_px"),
+        ("ExtentSettings", {"min_ratio": 0.0}, "min_ratio"),
+    ],
+)
+def test_instance_settings_out_of_range_are_one_config_error(cls, changes, says):
+    from vitrude.detect import axis, detector
+    from vitrude.errors import ConfigError
+
+    settings_class = getattr(detector, cls, None) or getattr(axis, cls)
+    settings_class()  # the defaults are in range
+    with pytest.raises(ConfigError, match=says):
+        settings_class(**changes)
