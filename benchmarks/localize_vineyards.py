@@ -9,7 +9,8 @@ For each vineyard (the default scene, or the default scene with `--seed N`) this
 user would: `vitrude simulate` (DIR/<name>/run), `vitrude detect` on its bag with the truth
 (DIR/<name>/detections), then `vitrude localize` over near-identical draws
 (`localize_draws.py`: the default odometry covariance factor times 1, 1.001, 0.999 ...;
-DIR/<name>/localize/draw_K).
+DIR/<name>/localize_<bearings-from>[_<set>]/draw_K; `--bearings-from` and `--set` as
+`vitrude localize`'s).
 A vineyard already simulated or detected in DIR is reused. Prints, per vineyard, dead
 reckoning's ATE, each draw's and how many draws beat dead reckoning.
 
@@ -217,10 +218,16 @@ def main() -> None:
     for seed in args.seeds:
         name = "default" if seed == "default" else f"seed_{int(seed)}"
         run, detections = prepare(name, args.out, args.model)
+        out = args.out / name / f"localize_{args.bearings_from}{_sets_tag(args.set)}"
         draws, dead = localize_draws(
-            run, detections, args.out / name / f"localize_{args.bearings_from}{_sets_tag(args.set)}", args.draws, loop_closures=args.loop_closures,
-            settings_set=args.set, bearings_from=args.bearings_from,
-        )  # fmt: skip
+            run,
+            detections,
+            out,
+            args.draws,
+            loop_closures=args.loop_closures,
+            settings_set=args.set,
+            bearings_from=args.bearings_from,
+        )
         rows.append((name, dead["ate_m"], [d.ate_m for d in draws]))
     print("| vineyard | dead reckoning ATE m | draws: ATE SE(2) m | median m | draws better than dead reckoning |")
     print("|---|---:|---:|---:|---:|")
