@@ -1,0 +1,70 @@
+"""The benchmark that prints the docs' localization tables runs end to end (its no-map table
+failed to print for ten sessions unnoticed: docs/benchmarks.md, session 20)."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+HEADER = "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,width_rad,v_px,width_px\n"
+
+
+def _benchmark(name: str):
+    """A benchmarks/ script as a module (they import each other by file name)."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    return importlib.import_module(name)
+
+
+def _truth_detections(truth_dir: Path, path: Path, diameter_m: float = 0.1) -> int:
+    """A detections.csv (base_link columns only, as written before the camera's) of the true
+    trunks 1-8 m ahead within +- 0.6 rad, from the true poses: the rows written."""
+    from slam.io import read_tum
+    from vitrude.sim.simulate import read_truth_trunks
+
+    truth = read_tum(truth_dir / "trajectory.tum")
+    _ids, trunks = read_truth_trunks(truth_dir)
+    rows = []
+    for stamp, (x, y, yaw) in zip(truth.stamps_ns[::2], truth.poses_xyyaw[::2], strict=True):
+        d = np.hypot(trunks[:, 0] - x, trunks[:, 1] - y)
+        bearing = np.arctan2(trunks[:, 1] - y, trunks[:, 0] - x) - yaw
+        bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+        ahead = (d > 1) & (d < 8) & (np.abs(bearing) < 0.6)
+        for b, r in zip(bearing[ahead], d[ahead], strict=True):
+            rows.append(f"/cam,{int(stamp)},0.0,,1.0,{b:.6f},0.01,,,{diameter_m / r:.6f},,\n")
+    path.write_text(HEADER + "".join(rows))
+    return len(rows)
+
+
+def test_localize_vineyards_prints_its_no_map_and_survey_tables(tiny_run, tmp_path, monkeypatch, capsys):
+    _sim, outputs = tiny_run
+    out = tmp_path / "lv"
+    shutil.copytree(Path(outputs.bag).parent, out / "default" / "run")  # reused: not simulated again
+    (out / "default" / "detections").mkdir(parents=True)
+    assert _truth_detections(outputs.truth_dir, out / "default" / "detections" / "detections.csv") > 20
+    bench = _benchmark("localize_vineyards")
+    args = ["localize_vineyards.py", "--model", str(tmp_path / "unused.npz"), "--out", str(out), "--seeds", "default"]
+    monkeypatch.setattr(sys, "argv", [*args, "--draws", "1"])
+    bench.main()
+    table = capsys.readouterr().out
+    assert "| vineyard | dead reckoning ATE m | draws: ATE SE(2) m |" in table
+    (row,) = [line for line in table.splitlines() if line.startswith("| default |")]
+    assert row.endswith(" of 1 |") and len(row.split("|")) == 7
+    assert (out / "default" / "localize_auto" / "draw_0" / "summary.json").exists()
+    monkeypatch.setattr(sys, "argv", [*args, "--survey-sigma-m", "0.05"])
+    bench.main()
+    table = capsys.readouterr().out
+    assert "against the true trunks as a 0.05 m survey, bearings from auto" in table
+    (row,) = [line for line in table.splitlines() if line.startswith("| default |")]
+    assert float(row.split("|")[2]) < 0.05  # true bearings against the true trunks, 3 s of driving (8 mm)
+    assert "median " in table and " m, max " in table
+    summary = json.loads((out / "default" / "survey_pf_auto" / "summary.json").read_text())
+    # a file without the camera's columns: its base_link bearings, and why
+    assert summary["bearings_from"] == "base_link" and "no camera_bearing_rad column" in summary["bearings_from_why"]
