@@ -480,15 +480,11 @@ def _axis_instances(windows: WindowResult, frame: _FrameInputs) -> list[_Instanc
         if edges is None:
             out.append(_Instance(TrunkDetection(stamp_ns, u, v_base, score), None))
             continue
-        axis = fit_axis(
-            band_votes(edges.gx, u, top, bottom, grouping.axis_search_px, grouping.axis, foliage=edges.foliage),
-            grouping.axis,
-        )
+        axis, stakes = _trunk_axis(edges, u, top, bottom, grouping)
         if axis is None:
             if not grouping.require_axis:
                 out.append(_Instance(TrunkDetection(stamp_ns, u, v_base, score), None))
             continue
-        axis, stakes = trunk_beside_stake(edges, axis, u, top, bottom, grouping)
         extras = _extra_axes(edges, axis, float(np.mean(centres_u[g])), top, bottom, grouping, stakes)
         if grouping.stake_extras:
             extras = [e for e in extras if not is_stake_beside(e, axis, grouping)]
@@ -532,16 +528,25 @@ def trunk_axis_at(
     measures it (the edge-pair fit searched ``axis_search_px`` either side, then widened over a
     lit side when ``edges`` carry the images for it); None when no axis is confirmed. For a
     column known otherwise (a mask, a click) in place of the classifier's windows."""
+    axis, _stakes = _trunk_axis(edges, u_px, top, bottom, grouping)
+    if axis is None or edges.bark is None:
+        return axis
+    return texture_extent(edges.bark, axis, grouping.axis.band_px, grouping.extent)
+
+
+def _trunk_axis(
+    edges: AxisImages, u_px: float, top: int, bottom: int, grouping: GroupingSettings
+) -> tuple[TrunkAxis | None, tuple[TrunkAxis, ...]]:
+    """The edge-pair axis searched ``axis_search_px`` about column ``u_px`` (None: none
+    confirmed), a stake beside a trunk passed over for the trunk (``trunk_beside_stake``), and
+    the stakes passed over."""
     axis = fit_axis(
         band_votes(edges.gx, u_px, top, bottom, grouping.axis_search_px, grouping.axis, foliage=edges.foliage),
         grouping.axis,
     )
     if axis is None:
-        return None
-    axis, _stakes = trunk_beside_stake(edges, axis, u_px, top, bottom, grouping)
-    if edges.bark is None:
-        return axis
-    return texture_extent(edges.bark, axis, grouping.axis.band_px, grouping.extent)
+        return None, ()
+    return trunk_beside_stake(edges, axis, u_px, top, bottom, grouping)
 
 
 def _edge_base_row(edges: AxisImages, axis: TrunkAxis, window_base: float | None, agree_px: float) -> float | None:
@@ -588,7 +593,8 @@ def trunk_beside_stake(
     """The trunk for a first ``axis`` fitted about column ``u_px``: the next axis of the same
     search (clear of ``axis``) when ``axis`` is a stake beside it (``is_stake_beside``), with
     the stake (for the further axes to keep clear of); else ``axis`` and no stake."""
-    if grouping.stake_width_ratio <= 0:
+    r = grouping.stake_width_ratio
+    if r <= 0 or r * axis.width_px > 2 * grouping.axis_search_px:  # no pair of the search that wide
         return axis, ()
     votes = band_votes(
         edges.gx, u_px, top, bottom, grouping.axis_search_px, grouping.axis, exclude=(axis,), foliage=edges.foliage
