@@ -108,6 +108,10 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     )
     assert result.returncode == 0, result.stderr
     assert "POLY_C_100" in result.stdout and model.exists()
+    bad = tmp_path / "bad.npz"
+    result = run("train", str(data), "--C", "0", "--out", str(bad))
+    assert result.returncode == 2 and "C must be > 0" in result.stderr and "Traceback" not in result.stderr
+    assert not bad.exists()
     result = run("test", str(data), "--model", str(model))
     assert result.returncode == 0, result.stderr
     assert "T " in result.stdout and "FN " in result.stdout and "accuracy" in result.stdout

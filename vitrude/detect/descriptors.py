@@ -19,6 +19,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.config import require
 from vitrude.cvarrays import u8
 from vitrude.detect.colour import N_COLOURS, QUANTISER_VERSION, colour_classes
 from vitrude.detect.lbp import lbp_codes, n_codes
@@ -35,6 +36,11 @@ class DescriptorSettings:
     lbp_radius: float = 2.0
     n_colours: int = N_COLOURS
     colour_quantiser: str = QUANTISER_VERSION
+
+    def __post_init__(self) -> None:
+        require(self.name in ("by-colour", "plus-colour"), "name must be 'by-colour' or 'plus-colour'")
+        require(1 <= self.lbp_points <= 16, "lbp_points must be within 1..16 (the codes are 16-bit)")
+        require(self.lbp_radius > 0 and self.n_colours >= 1, "lbp_radius must be > 0 and n_colours >= 1")
 
     @property
     def lbp_method(self) -> str:

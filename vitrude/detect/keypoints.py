@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.config import require
 from vitrude.cvarrays import i16
 
 WINDOW_HEIGHT_PX = 100
@@ -38,6 +39,14 @@ class KeypointSettings:
     window_width_px: int = WINDOW_WIDTH_PX
     edge_threshold: float = 80.0
     min_edge_fraction: float = 0.03
+
+    def __post_init__(self) -> None:
+        require(
+            self.spacing_px >= 1 and self.window_height_px >= 1 and self.window_width_px >= 1,
+            "spacing_px, window_height_px and window_width_px must be >= 1",
+        )
+        require(self.edge_threshold >= 0, "edge_threshold must be >= 0 (Sobel L1 units)")
+        require(0 <= self.min_edge_fraction <= 1, "min_edge_fraction must be within [0, 1]")
 
 
 def sobel_l1(gray: NDArray[np.uint8]) -> NDArray[np.int16]:

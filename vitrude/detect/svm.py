@@ -24,6 +24,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from vitrude.config import require
+
 KernelName = Literal["linear", "rbf", "poly"]
 
 
@@ -36,6 +38,11 @@ class SvmSettings:
     degree: int = 3
     C: float = 1.0
     gamma: float | None = None
+
+    def __post_init__(self) -> None:
+        require(self.kernel in ("linear", "rbf", "poly"), "kernel must be 'linear', 'rbf' or 'poly'")
+        require(self.C > 0 and self.degree >= 1, "C must be > 0 and degree >= 1")
+        require(self.gamma is None or self.gamma > 0, "gamma must be > 0 (or unset: 1 / n_features)")
 
     @property
     def label(self) -> str:

@@ -78,6 +78,14 @@ def test_model_file_errors(trained, tmp_path):
     np.savez(broken, **arrays)
     with pytest.raises(ModelError, match="do not match"):
         TrunkDetector.load(broken)
+    # a model file edited by hand: settings out of range are named, not used
+    header["settings"]["svm"]["C"] = -1.0
+    arrays["header"] = np.frombuffer(json.dumps({**header, "version": 1}).encode(), np.uint8)
+    arrays["support_vectors"] = np.load(path)["support_vectors"]
+    edited = tmp_path / "edited.npz"
+    np.savez(edited, **arrays)
+    with pytest.raises(ModelError, match=r"edited.npz: model settings not understood \(svm: C must be > 0"):
+        TrunkDetector.load(edited)
 
 
 def test_detect_finds_trunks_near_their_truth_columns(trained):
@@ -238,13 +246,20 @@ def test_a_narrow_axis_is_a_stake_only_beside_a_wider_one_on_the_same_ground():
         ("GroupingSettings", {"stake_width_ratio": 0.5}, "stake_width_ratio"),
         ("AxisSettings", {"band_px": 0}, "band_px"),
         ("ExtentSettings", {"min_ratio": 0.0}, "min_ratio"),
+        ("KeypointSettings", {"spacing_px": 0}, "spacing_px"),
+        ("KeypointSettings", {"min_edge_fraction": 1.5}, "min_edge_fraction"),
+        ("DescriptorSettings", {"lbp_points": 17}, "lbp_points"),
+        ("DescriptorSettings", {"name": "by-texture"}, "name must be"),
+        ("SvmSettings", {"C": 0.0}, "C must be > 0"),
+        ("SvmSettings", {"gamma": -1.0}, "gamma must be > 0"),
     ],
 )
-def test_instance_settings_out_of_range_are_one_config_error(cls, changes, says):
-    from vitrude.detect import axis, detector
+def test_settings_out_of_range_are_one_config_error(cls, changes, says):
+    from vitrude.detect import axis, descriptors, detector, keypoints, svm
     from vitrude.errors import ConfigError
 
-    settings_class = getattr(detector, cls, None) or getattr(axis, cls)
+    modules = (detector, axis, keypoints, descriptors, svm)
+    settings_class = next(getattr(m, cls) for m in modules if hasattr(m, cls))
     settings_class()  # the defaults are in range
     with pytest.raises(ConfigError, match=says):
         settings_class(**changes)
