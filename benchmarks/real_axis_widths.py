@@ -1,7 +1,7 @@
 """The trunk axis's column and width on real trunks: vine-trunk-thumbnails' masks (CC BY 4.0;
 see ../shared/data/real/README.md) as the truth.
 
-    python benchmarks/real_axis_widths.py
+    python benchmarks/real_axis_widths.py [--src THUMBNAILS]
 
 Every thumbnail (all splits) whose mask is one near-vertical trunk 5-38 px wide
 (``vitrude.evaluate.mask_trunk_images``: at least 60 rows of a single run, leaning at most
@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from vitrude.detect.detector import GroupingSettings
+from vitrude.errors import VitrudeError
 from vitrude.evaluate import axes_against_masks, mask_trunk_images
 
 THUMBS = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "vine-trunk-thumbnails"
@@ -49,8 +50,13 @@ def measure(thumbnails, grouping: GroupingSettings) -> dict[str, float]:
 
 
 def main() -> None:
-    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
-    thumbnails = mask_trunk_images(THUMBS)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--src", type=Path, default=THUMBS, help="vine-trunk-thumbnails' folder")
+    args = parser.parse_args()
+    try:
+        thumbnails = mask_trunk_images(args.src)
+    except VitrudeError as err:
+        raise SystemExit(f"real_axis_widths: {err}") from None
     default = GroupingSettings()
     plain = dataclasses.replace(default, extent_from_texture=False, stake_width_ratio=0.0)
     settings = {

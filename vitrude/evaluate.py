@@ -262,8 +262,11 @@ def mask_trunk_images(
     from vitrude.cvarrays import u8
     from vitrude.errors import VitrudeError
 
+    images = sorted(Path(root).glob("*/*.jpg"))
+    if not images:
+        raise VitrudeError(f"{root}: no thumbnails (<split>/<name>.jpg beside <name>_mask.png) there")
     out = []
-    for path in sorted(Path(root).glob("*/*.jpg")):
+    for path in images:
         mask = cv2.imread(str(path.with_name(path.stem + "_mask.png")), cv2.IMREAD_GRAYSCALE)
         trunk = MaskTrunk.of(mask > 0) if mask is not None else None
         if trunk is None or not min_width_px <= float(np.median(trunk.widths_px)) <= max_width_px:

@@ -150,3 +150,13 @@ def test_the_axis_finds_the_real_trunks_of_the_thumbnail_masks():
     assert len(scored) >= 88 and len(on) >= 77
     assert np.median([r for r, _ in on]) >= -0.3
     assert np.median([abs(e) for _, e in on]) <= 0.12
+
+
+def test_a_folder_without_thumbnails_is_one_error_naming_it(tmp_path):
+    from vitrude.errors import VitrudeError
+    from vitrude.evaluate import mask_trunk_images
+
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "notes.txt").write_text("no images here")
+    with pytest.raises(VitrudeError, match=f"{tmp_path}: no thumbnails"):
+        mask_trunk_images(tmp_path)

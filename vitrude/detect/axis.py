@@ -15,9 +15,9 @@ beside it whose bark texture and colour say they are the same trunk.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -65,19 +65,6 @@ class TrunkAxis:
         return self.u_px + self.slope * (v_px - self.v_px)
 
 
-@functools.lru_cache(maxsize=8)
-def _pair_geometry(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
-    """For n columns: (n, n) left and right column of every pair, and the (n, n) mask of the
-    columns at least two in from the left one (``inside[i, k]``: k >= i + 2), from which the
-    strongest edge strictly inside each pair is a running maximum. Built once per width: every
-    group of every frame has the same search width."""
-    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    inside = j >= i + 2
-    for a in (i, j, inside):
-        a.flags.writeable = False
-    return i, j, inside
-
-
 def band_votes(
     gx: NDArray[np.float32],
     u0: float,
@@ -94,7 +81,7 @@ def band_votes(
     the weaker edge of the best pair, in gradient units, width the distance between its edges.
     Pairs that overlap an ``exclude`` axis (a trunk already found, as wide as its ``width_px``)
     by more than ``overlap_px`` do not vote; with ``foliage`` (H, W excess green) neither do
-    pairs whose inside is leaves. All bands at once: (B, n, n) pair arrays for n columns."""
+    pairs whose inside is leaves. The pairs of each band searched by a compiled loop (``_best_pairs``)."""
     h, w = gx.shape
     c0, c1 = int(max(0, np.floor(u0 - half_px))), int(min(w, np.ceil(u0 + half_px) + 1))
     n = c1 - c0
@@ -104,54 +91,123 @@ def band_votes(
         return np.zeros((0, 4))
     ends = np.minimum(starts + band, h)
     rows_v = 0.5 * (starts + ends - 1)
-    i, j, inside = _pair_geometry(n)
-    sep = j - i
-    mid = c0 + 0.5 * (i + j)
-    pair_ok = (sep >= settings.min_width_px) & (sep <= 2 * half_px) & (np.abs(mid - u0) <= settings.max_shift_px)
     p = _band_means(gx, starts, ends, c0, c1)  # (B, n)
-    left, right = p[:, :, None], p[:, None, :]
-    if settings.polarity == "dark":  # falling edge on the left, rising on the right
-        opposite = (left < 0) & (right > 0)
-    elif settings.polarity == "bright":
-        opposite = (left > 0) & (right < 0)
-    else:
-        opposite = (left * right) < 0
-    a = np.abs(p)
-    sides = np.minimum(a[:, :, None], a[:, None, :])  # (B, n, n) the weaker side of each pair
-    allowed = pair_ok[None] & opposite
-    if settings.polarity != "either":  # a trunk's inside holds no edge as strong as its sides
-        running = np.maximum.accumulate(np.where(inside[None], a[:, None, :], 0.0), axis=2)  # [b, i, k]
-        inner = np.zeros_like(sides)
-        inner[:, :, 2:] = running[:, :, : n - 2]  # strongest of columns i+2 .. j-2
-        allowed &= inner < settings.max_inner_edge * sides
-    for axis in exclude:
-        allowed &= (
-            np.abs(mid[None] - np.asarray(axis.u_at(rows_v))[:, None, None])
-            >= 0.5 * (sep + axis.width_px)[None] - overlap_px
-        )
-    if foliage is not None:  # a trunk's inside is not leaves
-        q = np.concatenate(
-            [np.zeros((len(starts), 1)), np.cumsum(_band_means(foliage, starts, ends, c0, c1), axis=1)], 1
-        )
-        lo, hi = np.minimum(i + 1, j), np.maximum(j, i + 1)
-        inside_mean = (q[:, hi] - q[:, lo]) / np.maximum(j - i - 1, 1)[None]
-        allowed &= inside_mean <= settings.max_foliage
-    strength = np.where(allowed, sides, 0.0).reshape(len(starts), -1)
-    best = np.argmax(strength, axis=1)
-    best_strength = strength[np.arange(len(starts)), best]
-    keep = best_strength >= settings.min_edge
-    k = best[keep]
-    return np.stack([rows_v[keep], mid.flat[k], best_strength[keep], sep.flat[k].astype(np.float64)], axis=1).reshape(
-        -1, 4
+    if foliage is None:
+        q = np.zeros((len(starts), 0))
+    else:  # per band, the running sum of excess green over the columns: a pair's inside mean
+        q = _running_sums(_band_means(foliage, starts, ends, c0, c1))
+    excluded_u = np.array([np.asarray(axis.u_at(rows_v)) for axis in exclude]).reshape(len(exclude), len(starts))
+    excluded_w = np.array([axis.width_px for axis in exclude], np.float64)
+    mid, width, strength = _best_pairs(
+        p,
+        q,
+        excluded_u,
+        excluded_w,
+        c0,
+        float(u0),
+        int(half_px),
+        int(settings.min_width_px),
+        float(settings.max_shift_px),
+        _POLARITY_CODES[settings.polarity],
+        float(settings.max_inner_edge),
+        float(settings.max_foliage),
+        float(overlap_px),
     )
+    keep = strength >= settings.min_edge
+    return np.stack([rows_v[keep], mid[keep], strength[keep], width[keep]], axis=1).reshape(-1, 4)
 
 
-def _band_means(image: NDArray[np.float32], starts, ends, c0: int, c1: int) -> NDArray[np.float64]:
-    """(B, c1 - c0) the mean of each band of rows ``starts[b]..ends[b]`` over columns c0..c1."""
-    block = image[starts[0] : ends[-1], c0:c1].astype(np.float64)
-    cum = np.concatenate([np.zeros((1, c1 - c0)), np.cumsum(block, axis=0)], axis=0)
-    s, e = starts - starts[0], ends - starts[0]
-    return (cum[e] - cum[s]) / (e - s)[:, None]
+_POLARITY_CODES = {"dark": 0, "bright": 1, "either": 2}
+
+
+@numba.njit(cache=True, nogil=True)
+def _best_pairs(
+    p, q, excluded_u, excluded_w, c0, u0, half_px, min_width, max_shift, polarity, max_inner, max_foliage, overlap
+):  # pragma: no cover - compiled
+    """Per band b of the band means ``p`` (B, n): the middle column, width and strength (the
+    weaker side) of the strongest allowed pair of opposite edges (i, j), i < j; strength 0 where
+    none is allowed. ``q`` (B, n + 1): running sums of excess green (no columns: no foliage
+    test); ``excluded_u`` (E, B), ``excluded_w`` (E,): axes whose pairs may not overlap by more
+    than ``overlap`` px. The first strongest pair in (i, j) order wins, as numpy's argmax."""
+    n_bands, n = p.shape
+    mid_out = np.empty(n_bands)
+    width_out = np.empty(n_bands)
+    strength_out = np.empty(n_bands)
+    for b in range(n_bands):
+        best, best_i, best_j = 0.0, 0, 0
+        for i in range(n):
+            left = p[b, i]
+            if (polarity == 0 and not left < 0) or (polarity == 1 and not left > 0):
+                continue
+            inner = 0.0  # the strongest edge at columns i + 2 .. j - 2
+            for j in range(i + 1, n):
+                if j - 2 >= i + 2:
+                    inner = max(inner, abs(p[b, j - 2]))
+                sep = j - i
+                if sep > 2 * half_px:
+                    break
+                if sep < min_width:
+                    continue
+                mid = c0 + 0.5 * (i + j)
+                if not abs(mid - u0) <= max_shift:
+                    continue
+                right = p[b, j]
+                if polarity == 0:
+                    opposite = right > 0
+                elif polarity == 1:
+                    opposite = right < 0
+                else:
+                    opposite = left * right < 0
+                if not opposite:
+                    continue
+                sides = min(abs(left), abs(right))
+                if sides <= best:
+                    continue
+                if polarity != 2 and not inner < max_inner * sides:
+                    continue
+                clear = True
+                for e in range(excluded_u.shape[0]):
+                    if not abs(mid - excluded_u[e, b]) >= 0.5 * (sep + excluded_w[e]) - overlap:
+                        clear = False
+                        break
+                if not clear:
+                    continue
+                if q.shape[1] > 0 and not (q[b, j] - q[b, i + 1]) / max(j - i - 1, 1) <= max_foliage:
+                    continue
+                best, best_i, best_j = sides, i, j
+        mid_out[b] = c0 + 0.5 * (best_i + best_j)
+        width_out[b] = float(best_j - best_i)
+        strength_out[b] = best
+    return mid_out, width_out, strength_out
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_means(image, starts, ends, c0, c1):  # pragma: no cover - compiled
+    """(B, c1 - c0) the mean of each band of rows ``starts[b]..ends[b]`` (consecutive bands,
+    ascending) over columns c0..c1 of ``image`` (H, W): running sums down each column in float64
+    from ``starts[0]``, differenced at the bands' ends."""
+    n_bands, n = len(starts), c1 - c0
+    first = starts[0]
+    cum = np.zeros((ends[-1] - first + 1, n))
+    for r in range(first, ends[-1]):
+        for k in range(n):
+            cum[r - first + 1, k] = cum[r - first, k] + np.float64(image[r, c0 + k])
+    out = np.empty((n_bands, n))
+    for b in range(n_bands):
+        s, e = starts[b] - first, ends[b] - first
+        for k in range(n):
+            out[b, k] = (cum[e, k] - cum[s, k]) / (e - s)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _running_sums(values):  # pragma: no cover - compiled
+    """(B, n + 1) per row the running sum of ``values`` (B, n), from 0."""
+    out = np.zeros((values.shape[0], values.shape[1] + 1))
+    for b in range(values.shape[0]):
+        for k in range(values.shape[1]):
+            out[b, k + 1] = out[b, k] + values[b, k]
+    return out
 
 
 def fit_axis(votes: NDArray[np.float64], settings: AxisSettings = AxisSettings()) -> TrunkAxis | None:
@@ -160,24 +216,17 @@ def fit_axis(votes: NDArray[np.float64], settings: AxisSettings = AxisSettings()
     if len(votes) < settings.min_support:
         return None
     v, u, s, wd = votes[:, 0], votes[:, 1], votes[:, 2], votes[:, 3]
-    best_weight, best = -1.0, None
-    for a in range(len(v)):
-        for b in range(a + 1, len(v)):
-            slope = (u[b] - u[a]) / (v[b] - v[a])
-            if abs(slope) > settings.max_slope:
-                continue
-            inliers = np.abs(u - (u[a] + slope * (v - v[a]))) <= settings.inlier_px
-            if settings.width_tolerance > 0:
-                w_ab = 0.5 * (wd[a] + wd[b])
-                tol = max(2.0, settings.width_tolerance * w_ab)
-                if abs(wd[a] - wd[b]) > tol:
-                    continue
-                inliers &= np.abs(wd - w_ab) <= tol
-            inliers = _heaviest_run(v, s, inliers, (settings.max_gap_bands + 1) * settings.band_px)
-            weight = float(s[inliers].sum())
-            if weight > best_weight:
-                best_weight, best = weight, inliers
-    if best is None or best.sum() < settings.min_support:
+    found, best = _best_line(
+        np.ascontiguousarray(v),
+        np.ascontiguousarray(u),
+        np.ascontiguousarray(s),
+        np.ascontiguousarray(wd),
+        float(settings.max_slope),
+        float(settings.inlier_px),
+        float(settings.width_tolerance),
+        float((settings.max_gap_bands + 1) * settings.band_px),
+    )
+    if not found or best.sum() < settings.min_support:
         return None
     vi, ui, si = v[best], u[best], s[best]
     v_low = float(vi.max())
@@ -188,14 +237,59 @@ def fit_axis(votes: NDArray[np.float64], settings: AxisSettings = AxisSettings()
     return TrunkAxis(float(intercept), v_low, slope, int(best.sum()), float(vi.min()), width)
 
 
-def _heaviest_run(v: NDArray[np.float64], s: NDArray[np.float64], inliers: NDArray[np.bool_], max_step: float):
-    """The inliers of the heaviest run of bands whose rows follow each other within ``max_step``."""
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _best_line(v, u, s, wd, max_slope, inlier_px, width_tolerance, max_step):  # pragma: no cover - compiled
+    """Exhaustive RANSAC over pairs of votes (rows ``v``, columns ``u``, strengths ``s``,
+    widths ``wd``, each (B,)): whether any pair gave a line, and the (B,) inliers of the
+    heaviest one (its inliers' heaviest run of bands, ``_heaviest_run``). Pairs in (a, b)
+    order; a later pair wins only when strictly heavier."""
+    n = len(v)
+    best = np.zeros(n, np.bool_)
+    best_weight, found = -1.0, False
+    inliers = np.empty(n, np.bool_)
+    for a in range(n):
+        for b in range(a + 1, n):
+            slope = (u[b] - u[a]) / (v[b] - v[a])
+            if abs(slope) > max_slope:
+                continue
+            w_ab, tol = 0.0, 0.0
+            if width_tolerance > 0:
+                w_ab = 0.5 * (wd[a] + wd[b])
+                tol = max(2.0, width_tolerance * w_ab)
+                if abs(wd[a] - wd[b]) > tol:
+                    continue
+            for k in range(n):
+                inliers[k] = abs(u[k] - (u[a] + slope * (v[k] - v[a]))) <= inlier_px
+                if width_tolerance > 0:
+                    inliers[k] = inliers[k] and abs(wd[k] - w_ab) <= tol
+            run = _heaviest_run(v, s, inliers, max_step)
+            weight = 0.0
+            for k in range(n):
+                if run[k]:
+                    weight += s[k]
+            if weight > best_weight:
+                best_weight, best, found = weight, run, True
+    return found, best
+
+
+@numba.njit(cache=True, nogil=True)
+def _heaviest_run(v, s, inliers, max_step):  # pragma: no cover - compiled
+    """The inliers (B,) of the heaviest run of bands whose rows follow each other within
+    ``max_step``; the first of equally heavy runs."""
     idx = np.nonzero(inliers)[0]
     idx = idx[np.argsort(v[idx])]
-    runs = np.split(idx, np.nonzero(np.diff(v[idx]) > max_step + 1e-9)[0] + 1)
-    keep = max(runs, key=lambda r: float(s[r].sum()))
-    out = np.zeros_like(inliers)
-    out[keep] = True
+    out = np.zeros(len(inliers), np.bool_)
+    best_weight, best_start, best_end = -1.0, 0, 0
+    start, weight = 0, 0.0
+    for m in range(len(idx) + 1):
+        if m == len(idx) or (m > 0 and v[idx[m]] - v[idx[m - 1]] > max_step + 1e-9):
+            if weight > best_weight:
+                best_weight, best_start, best_end = weight, start, m
+            start, weight = m, 0.0
+        if m < len(idx):
+            weight += s[idx[m]]
+    for m in range(best_start, best_end):
+        out[idx[m]] = True
     return out
 
 

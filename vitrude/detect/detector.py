@@ -267,14 +267,14 @@ class TrunkDetector:
         half = kp.window_width_px // 2
         shifts = np.arange(-half, half + 1, self.settings.grouping.scan_step_px)
         cand, owner = [], []
-        for gi, corners in enumerate(groups):
-            tops = np.unique(corners[:, 0])
-            left0 = int(np.median(corners[:, 1]))
-            for s in shifts:
-                left = int(np.clip(left0 + s, 0, w - kp.window_width_px))
+        lefts0 = [int(np.median(corners[:, 1])) for corners in groups]
+        for gi, (corners, left0) in enumerate(zip(groups, lefts0, strict=True)):
+            tops = np.unique(corners[:, 0]).tolist()
+            for s in shifts.tolist():
+                left = min(max(left0 + s, 0), w - kp.window_width_px)  # np.clip's, for one int
                 for t in tops:
-                    cand.append((int(t), left))
-                    owner.append((gi, int(s)))
+                    cand.append((t, left))
+                    owner.append((gi, s))
         if not cand:
             return []
         feats = window_descriptors(
@@ -283,8 +283,7 @@ class TrunkDetector:
         _cls, score = self.predict_features(feats)
         out: list[tuple[float, float] | None] = []
         owner_arr = np.array(owner)
-        for gi, corners in enumerate(groups):
-            left0 = int(np.median(corners[:, 1]))
+        for gi, left0 in enumerate(lefts0):
             sel = owner_arr[:, 0] == gi
             per_shift = np.array([score[sel & (owner_arr[:, 1] == s)].mean() for s in shifts])
             best = int(np.argmax(per_shift))
