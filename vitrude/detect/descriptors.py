@@ -71,21 +71,44 @@ def code_maps(rgb: NDArray[np.uint8], settings: DescriptorSettings, gray: NDArra
 
 
 @numba.njit(cache=True, nogil=True)
-def _window_histograms(lbp, colour, corners, wh: int, ww: int, n_lbp: int, by_colour: bool, n_feat: int):
+def _add_block(counts, lbp, colour, r0, r1, c0, c1, n_lbp: int, by_colour: bool, sign: int):  # pragma: no cover
+    """Add ``sign`` times the codes of rows r0..r1, columns c0..c1 to the histogram ``counts``."""
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            if by_colour:
+                counts[colour[r, c] * n_lbp + lbp[r, c]] += sign
+            else:
+                counts[lbp[r, c]] += sign
+                counts[n_lbp + colour[r, c]] += sign
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_histograms(lbp, colour, corners, order, wh: int, ww: int, n_lbp: int, by_colour: bool, n_feat: int):
+    """(K, n_feat) normalised histograms of the windows at ``corners`` (K, 2), visited in
+    ``order``: a window overlapping the one before it on the same rows (or the same columns)
+    is that one's counts with the columns (rows) it leaves taken out and those it enters put
+    in; else counted whole. Counts are integers: the same histograms in any order."""
     k = corners.shape[0]
     out = np.zeros((k, n_feat), np.float64)
-    for i in range(k):
-        r0 = corners[i, 0]
-        c0 = corners[i, 1]
-        for r in range(r0, r0 + wh):
-            for c in range(c0, c0 + ww):
-                if by_colour:
-                    out[i, colour[r, c] * n_lbp + lbp[r, c]] += 1.0
-                else:
-                    out[i, lbp[r, c]] += 1.0
-                    out[i, n_lbp + colour[r, c]] += 1.0
+    counts = np.zeros(n_feat, np.int64)
     scale = 1.0 / (wh * ww) if by_colour else 0.5 / (wh * ww)
-    return out * scale
+    pr, pc = -1, -1
+    for m in range(k):
+        i = order[m]
+        r0, c0 = corners[i, 0], corners[i, 1]
+        if m > 0 and r0 == pr and pc < c0 < pc + ww:  # moved right along the same rows
+            _add_block(counts, lbp, colour, r0, r0 + wh, pc, c0, n_lbp, by_colour, -1)
+            _add_block(counts, lbp, colour, r0, r0 + wh, pc + ww, c0 + ww, n_lbp, by_colour, 1)
+        elif m > 0 and c0 == pc and pr < r0 < pr + wh:  # moved down the same columns
+            _add_block(counts, lbp, colour, pr, r0, c0, c0 + ww, n_lbp, by_colour, -1)
+            _add_block(counts, lbp, colour, pr + wh, r0 + wh, c0, c0 + ww, n_lbp, by_colour, 1)
+        elif not (m > 0 and r0 == pr and c0 == pc):
+            counts[:] = 0
+            _add_block(counts, lbp, colour, r0, r0 + wh, c0, c0 + ww, n_lbp, by_colour, 1)
+        for f in range(n_feat):
+            out[i, f] = counts[f] * scale
+        pr, pc = r0, c0
+    return out
 
 
 def window_descriptors(
@@ -99,7 +122,26 @@ def window_descriptors(
         raise ValueError(f"windows of {wh}x{ww} at these corners do not fit a {h}x{w} image")
     by_colour = settings.name == "by-colour"
     n_lbp = n_codes(settings.lbp_points, settings.lbp_method)  # type: ignore[arg-type]
-    return _window_histograms(maps.lbp, maps.colour, corners, wh, ww, n_lbp, by_colour, settings.n_features)
+    return _window_histograms(
+        maps.lbp, maps.colour, corners, _visit_order(corners, wh, ww), wh, ww, n_lbp, by_colour, settings.n_features
+    )
+
+
+def _visit_order(corners: NDArray[np.int64], wh: int, ww: int) -> NDArray[np.int64]:
+    """The order ``_window_histograms`` counts the windows (K, 2) in: along the rows (windows
+    sliding sideways: the fine scan's) or down the columns (a lattice's windows, taller than its
+    spacing), whichever leaves fewer pixels to count."""
+    if len(corners) < 2:
+        return np.arange(len(corners), dtype=np.int64)
+    orders = []
+    for major, minor, span, other in ((0, 1, ww, wh), (1, 0, wh, ww)):
+        order = np.lexsort((corners[:, minor], corners[:, major]))
+        a, b = corners[order[:-1]], corners[order[1:]]
+        step = b[:, minor] - a[:, minor]
+        slides = (a[:, major] == b[:, major]) & (step > 0) & (step < span)
+        pixels = np.where(slides, 2 * step * other, wh * ww).sum()
+        orders.append((int(pixels), order))
+    return min(orders, key=lambda o: o[0])[1].astype(np.int64)
 
 
 def patch_descriptors(patches: NDArray[np.uint8], margin_px: int, settings: DescriptorSettings) -> NDArray[np.float64]:

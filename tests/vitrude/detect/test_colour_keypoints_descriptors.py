@@ -96,6 +96,24 @@ def test_patch_descriptors_equal_frame_windows():
         assert np.allclose(patch_descriptors(patches, 2, s), frame)
 
 
+def test_windows_sliding_over_each_other_are_counted_as_each_alone():
+    """A fine scan's windows (3 px apart on the same rows), a lattice's (30 px apart down the
+    same columns, 100 px tall) and scattered ones: each window's histogram is the one it has
+    counted alone, whichever order they are counted in."""
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 256, (300, 240, 3)).astype(np.uint8)
+    sideways = [[t, left] for t in (7, 50) for left in range(40, 71, 3)]
+    down = [[t, 90] for t in range(0, 200, 30)]
+    scattered = rng.integers(0, [200, 210], (12, 2)).tolist()
+    for name in ("by-colour", "plus-colour"):
+        s = DescriptorSettings(name=name)
+        maps = code_maps(rgb, s)
+        for corners in (sideways, down, scattered, sideways + down + scattered):
+            together = window_descriptors(maps, np.array(corners), (100, 30), s)
+            alone = np.vstack([window_descriptors(maps, np.array([c]), (100, 30), s) for c in corners])
+            assert np.array_equal(together, alone)
+
+
 def test_windows_outside_the_image_are_rejected():
     s = DescriptorSettings()
     maps = code_maps(np.zeros((120, 40, 3), np.uint8), s)
