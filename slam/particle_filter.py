@@ -35,7 +35,10 @@ class ParticleSettings:
     min_bearing_sigma_deg: float = 1.0  # each bearing's sigma at least this
     false_probability: float = 0.3  # a detection fits no trunk of the map (the likelihood's floor)
     max_range_m: float = 14.0  # trunks farther than this from a particle are not candidates
-    motion_noise_scale: float = 1.0  # the odometry's covariance times this spreads the cloud
+    # the odometry's covariance (as the graph takes it against a map) times this spreads the
+    # cloud: wheels that over-read for metres (slip on loose soil) must leave particles where
+    # the robot is, or the cloud runs ahead and settles a trunk along the row (session 22)
+    motion_noise_scale: float = 4.0
     # a detection's log width about its trunk's log(diameter / distance) (None: widths unused),
     # and the most a width mismatch costs (d2; None: uncapped), narrower than the trunk would
     # look and wider: one-sided as the graph's against a map (AssociationSettings.

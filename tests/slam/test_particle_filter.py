@@ -36,12 +36,13 @@ def _detections(pose, points, diameters, rng, false_fraction=0.2, sigma_deg=0.5)
     return b, np.full(len(b), sigma_rad), w
 
 
-def _drive(points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=True, seed=2, **settings):
+def _drive(points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=True, seed=2, over_read=(), **settings):
     """Drive along the alley (y = 0) 0.3 m a keyframe with exact odometry, the filter started
     ``start_offset`` (3,) from the truth with a 0.3 m / 3 deg spread; at keyframe ``slip_at``
-    the odometry says ``slip_m`` more than was driven. The world is turned by 35 deg (the
-    heading matters); ``settings``: ParticleSettings' besides count and seed. The filter's
-    error (m, rad) at each keyframe."""
+    the odometry says ``slip_m`` more than was driven, and at the keyframes ``over_read`` a
+    quarter more (the wheels spinning on loose soil, as the simulator's slip bursts). The world
+    is turned by 35 deg (the heading matters); ``settings``: ParticleSettings' besides count
+    and seed. The filter's error (m, rad) at each keyframe."""
     rng = np.random.default_rng(seed)
     turn = math.radians(35.0)
     c, s = math.cos(turn), math.sin(turn)
@@ -54,7 +55,7 @@ def _drive(points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=Tr
     for k in range(80):
         if k:
             truth = truth + [0.3 * c, 0.3 * s, 0.0]
-            said = 0.3 + (slip_m if k == slip_at else 0.0)
+            said = 0.3 + (slip_m if k == slip_at else 0.0) + (0.075 if k in over_read else 0.0)
             pf.predict(np.array([said, 0.0, 0.0]), step_cov)
         if measure:
             pf.correct(*_detections(truth, points, diameters, rng))
@@ -84,6 +85,20 @@ def test_the_cloud_comes_back_after_the_wheels_slip_and_dead_reckoning_does_not(
     assert np.all(both_ways[55:, 0] < 0.08), both_ways[55:, 0].max()
     blind = _drive(points, diameters, np.zeros(3), slip_at=40, slip_m=0.5, measure=False)
     assert np.all(blind[45:, 0] > 0.3)  # without the trunks the slip stays
+
+
+def test_the_cloud_follows_wheels_that_over_read_for_six_metres():
+    """Twenty keyframes of wheels reading a quarter too far (1.5 m over 6 m, as on seed 14's
+    vineyard): the default motion noise (4 times the odometry's covariance) keeps particles
+    where the robot is and the trunks keep the cloud there; with the odometry's covariance
+    alone the cloud runs ahead and settles a trunk along the row (1.1-1.4 m, seeds 2-4)."""
+    points, diameters = _rows()
+    slipping = range(30, 50)
+    errors = _drive(points, diameters, np.zeros(3), over_read=slipping)
+    assert np.all(errors[30:55, 0] < 0.2), errors[30:55, 0].max()  # measured 0.11
+    assert np.all(errors[60:, 0] < 0.08), errors[60:, 0].max()
+    narrow = _drive(points, diameters, np.zeros(3), over_read=slipping, motion_noise_scale=1.0)
+    assert np.all(narrow[60:, 0] > 0.8), narrow[60:, 0].min()
 
 
 def test_without_detections_the_cloud_spreads_with_the_odometry():
