@@ -410,13 +410,16 @@ def detect(
             "GroupingSettings, e.g. grouping.extent_from_texture=false); repeatable."
         ),
     ] = None,
+    jobs: Annotated[
+        int, typer.Option(min=1, help="Frames detected in this many processes at once (the same files as with 1).")
+    ] = 1,
 ) -> None:
     """Detect trunks: detections.csv (one row per trunk instance) and annotated images (Fig. 7)."""
     from vitrude.pipeline import detect_to_folder
 
     n_images, n_detections, scores = detect_to_folder(
         source, model, out, image_topic, annotate_every, progress=_progress, truth_dir=truth,
-        ground_slope_deg=ground_slope_deg, grouping_set=settings_set or [],
+        ground_slope_deg=ground_slope_deg, grouping_set=settings_set or [], jobs=jobs,
     )  # fmt: skip
     _echo(f"detections: {out / 'detections.csv'}  ({n_detections} trunks in {n_images} images)")
     if scores is not None:
@@ -510,6 +513,7 @@ def localize(
             "e.g. association.gate_probability=0.99; a loop_closure.* one turns loop closures on); repeatable."
         ),
     ] = None,
+    jobs: Annotated[int, typer.Option(min=1, help="With --model: frames detected in this many processes.")] = 1,
 ) -> None:
     """Localize a run: trunk bearings + wheel odometry -> trajectory.tum, trunks.csv/.geojson,
     associations.csv, summary.json, map.png. With --prior-map, against a known trunk map."""
@@ -534,7 +538,7 @@ def localize(
         assert model is not None  # exactly one of the two was given
         with BagReader(bag, topics) as reader:
             reader.odometry_topic()  # a bag without one (or with several) fails before detecting
-        detect_to_folder(bag, model, out, image_topic, annotate_every=0, progress=_progress)
+        detect_to_folder(bag, model, out, image_topic, annotate_every=0, progress=_progress, jobs=jobs)
         detections = out / "detections.csv"
     summary = localize_to_folder(
         bag,

@@ -143,12 +143,14 @@ def detect_to_folder(
     truth_dir: Path | None = None,
     ground_slope_deg: float = 3.0,
     grouping_set: Sequence[str] = (),
+    jobs: int = 1,
 ):
     """Run the detector; returns (images, trunk instances, InstanceScores or None). With
     ``truth_dir`` (a simulated run's truth/), detections are scored against visible.csv. The
     ranges' sigmas allow for a local ground slope of ``ground_slope_deg`` (0: flat terraces).
     ``grouping_set``: ``grouping.KEY=VALUE`` changes to the model's instance settings
-    (``vitrude.detect.detector.with_grouping_assignments``)."""
+    (``vitrude.detect.detector.with_grouping_assignments``). ``jobs``: frames detected in this
+    many processes at once (the files the same as with one)."""
     from vitrude.detect.detector import TrunkDetector, with_grouping_assignments
     from vitrude.evaluate import InstanceScores, required_trunks, seen_trunks, truth_axis_columns
     from vitrude.plot import annotate_windows, save_image
@@ -196,8 +198,7 @@ def detect_to_folder(
                     "camera_range_sigma_m",
                 ]
             )
-            for name, stamp, rgb in _iter_source(source, image_topic):
-                found, windows = detector.detect_with_windows(rgb, stamp)
+            for name, stamp, rgb, (found, windows) in _detected(detector, _iter_source(source, image_topic), jobs):
                 if truth is not None and scores is not None:
                     rows = truth.get(stamp)
                     matched_truth += rows is not None
@@ -241,6 +242,69 @@ def detect_to_folder(
             bar.close()
         tmp.unlink(missing_ok=True)
     return n_images, n_det, scores
+
+
+def _detected(detector, frames: Iterator[tuple[str, int, NDArray[np.uint8]]], jobs: int):
+    """(name, stamp_ns, rgb, (detections, windows)) of each frame in order: ``detector``'s
+    ``detect_with_windows`` here (``jobs`` 1) or in ``jobs`` worker processes, each with its own
+    copy of the detector, at most two frames a worker in flight."""
+    if jobs <= 1:
+        for name, stamp, rgb in frames:
+            yield name, stamp, rgb, detector.detect_with_windows(rgb, stamp)
+        return
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")  # no fork of a process holding OpenCV's threads
+    saved = {var: os.environ.get(var) for var in _THREAD_VARS}
+    os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))  # the workers' BLAS on one thread from their start
+    try:
+        yield from _detected_in_pool(detector, frames, jobs, context)
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _detected_in_pool(detector, frames: Iterator[tuple[str, int, NDArray[np.uint8]]], jobs: int, context):
+    """``_detected`` in ``jobs`` processes of ``context``."""
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(jobs, mp_context=context, initializer=_start_worker, initargs=(detector,)) as pool:
+        pending: deque = deque()
+        try:
+            for name, stamp, rgb in frames:
+                pending.append((name, stamp, rgb, pool.submit(_detect_in_worker, rgb, stamp)))
+                if len(pending) >= 2 * jobs:
+                    name0, stamp0, rgb0, future = pending.popleft()
+                    yield name0, stamp0, rgb0, future.result()
+            while pending:
+                name0, stamp0, rgb0, future = pending.popleft()
+                yield name0, stamp0, rgb0, future.result()
+        finally:
+            for *_frame, future in pending:
+                future.cancel()
+
+
+_WORKER_DETECTOR = None
+
+
+def _start_worker(detector) -> None:
+    """A detection worker's start: one thread for OpenCV (the workers are the parallelism;
+    BLAS's one thread is set before they start), the detector kept for its frames."""
+    global _WORKER_DETECTOR
+    cv2.setNumThreads(1)
+    _WORKER_DETECTOR = detector
+
+
+def _detect_in_worker(rgb: NDArray[np.uint8], stamp_ns: int):
+    assert _WORKER_DETECTOR is not None  # set by _start_worker
+    return _WORKER_DETECTOR.detect_with_windows(rgb, stamp_ns)
 
 
 # ---- localize: bag + detections -> trajectory, trunk map, associations ---------------------------

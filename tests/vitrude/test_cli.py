@@ -142,6 +142,17 @@ def test_train_test_detect_on_small_data(small_dataset, tiny_run, tmp_path):
     if len(lines) > 1:  # the bag has CameraInfo and /tf_static: every detection has a bearing
         assert all(row.split(",")[5] != "" for row in lines[1:])
     assert len(list(out.glob("*_detections.png"))) == 3  # frames 0, 5, 10 of 15
+    # two worker processes write the same files, in the same order
+    out2 = tmp_path / "det_jobs2"
+    result2 = run(
+        "--quiet", "detect", str(outputs.bag), "--model", str(model), "--out", str(out2),
+        "--truth", str(outputs.truth_dir), "--annotate-every", "5", "--jobs", "2",
+    )  # fmt: skip
+    assert result2.returncode == 0, result2.stderr
+    assert result2.stdout == result.stdout.replace(str(out), str(out2))
+    assert (out2 / "detections.csv").read_bytes() == (out / "detections.csv").read_bytes()
+    for png in out.glob("*_detections.png"):
+        assert (out2 / png.name).read_bytes() == png.read_bytes()
     # the model's instance settings can change when detecting, nothing else of it
     plain = tmp_path / "det_plain"
     args = ("--quiet", "detect", str(outputs.bag), "--model", str(model), "--annotate-every", "0")
