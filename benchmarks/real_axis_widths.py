@@ -57,6 +57,8 @@ def main() -> None:
         thumbnails = mask_trunk_images(args.src)
     except VitrudeError as err:
         raise SystemExit(f"real_axis_widths: {err}") from None
+    if not thumbnails:
+        raise SystemExit(f"real_axis_widths: {args.src}: no thumbnail's mask is one trunk 5-38 px wide")
     default = GroupingSettings()
     plain = dataclasses.replace(default, extent_from_texture=False, stake_width_ratio=0.0)
     settings = {

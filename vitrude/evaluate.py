@@ -267,7 +267,8 @@ def mask_trunk_images(
         raise VitrudeError(f"{root}: no thumbnails (<split>/<name>.jpg beside <name>_mask.png) there")
     out = []
     for path in images:
-        mask = cv2.imread(str(path.with_name(path.stem + "_mask.png")), cv2.IMREAD_GRAYSCALE)
+        mask_path = path.with_name(path.stem + "_mask.png")
+        mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) if mask_path.exists() else None
         trunk = MaskTrunk.of(mask > 0) if mask is not None else None
         if trunk is None or not min_width_px <= float(np.median(trunk.widths_px)) <= max_width_px:
             continue
