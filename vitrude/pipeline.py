@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import os
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -247,34 +248,18 @@ def detect_to_folder(
 def _detected(detector, frames: Iterator[tuple[str, int, NDArray[np.uint8]]], jobs: int):
     """(name, stamp_ns, rgb, (detections, windows)) of each frame in order: ``detector``'s
     ``detect_with_windows`` here (``jobs`` 1) or in ``jobs`` worker processes, each with its own
-    copy of the detector, at most two frames a worker in flight."""
+    copy of the detector, at most two frames a worker in flight; on one thread each way
+    (``_one_thread``), so that both write the same numbers."""
     if jobs <= 1:
-        for name, stamp, rgb in frames:
-            yield name, stamp, rgb, detector.detect_with_windows(rgb, stamp)
+        with _one_thread():
+            for name, stamp, rgb in frames:
+                yield name, stamp, rgb, detector.detect_with_windows(rgb, stamp)
         return
     import multiprocessing
-
-    context = multiprocessing.get_context("spawn")  # no fork of a process holding OpenCV's threads
-    saved = {var: os.environ.get(var) for var in _THREAD_VARS}
-    os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))  # the workers' BLAS on one thread from their start
-    try:
-        yield from _detected_in_pool(detector, frames, jobs, context)
-    finally:
-        for var, value in saved.items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
-
-
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-def _detected_in_pool(detector, frames: Iterator[tuple[str, int, NDArray[np.uint8]]], jobs: int, context):
-    """``_detected`` in ``jobs`` processes of ``context``."""
     from collections import deque
     from concurrent.futures import ProcessPoolExecutor
 
+    context = multiprocessing.get_context("spawn")  # no fork of a process holding OpenCV's threads
     with ProcessPoolExecutor(jobs, mp_context=context, initializer=_start_worker, initargs=(detector,)) as pool:
         pending: deque = deque()
         try:
@@ -291,14 +276,32 @@ def _detected_in_pool(detector, frames: Iterator[tuple[str, int, NDArray[np.uint
                 future.cancel()
 
 
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """BLAS and OpenCV on one thread while detecting: a multithreaded BLAS sums the SVM's
+    products in another order (the scores' last digits change with the thread count), and the
+    workers of ``jobs`` must not share the cores out twice."""
+    from threadpoolctl import threadpool_limits
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        cv2.setNumThreads(before)
+
+
 _WORKER_DETECTOR = None
+_WORKER_THREADS = None  # the worker's ``_one_thread``, entered for its whole life (kept: not closed)
 
 
 def _start_worker(detector) -> None:
-    """A detection worker's start: one thread for OpenCV (the workers are the parallelism;
-    BLAS's one thread is set before they start), the detector kept for its frames."""
-    global _WORKER_DETECTOR
-    cv2.setNumThreads(1)
+    """A detection worker's start: BLAS and OpenCV on one thread for good (``_one_thread``),
+    the detector kept for its frames."""
+    global _WORKER_DETECTOR, _WORKER_THREADS
+    _WORKER_THREADS = _one_thread()
+    _WORKER_THREADS.__enter__()
     _WORKER_DETECTOR = detector
 
 
