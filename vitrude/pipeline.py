@@ -265,15 +265,19 @@ def _detected(detector, frames: Iterator[tuple[str, int, NDArray[np.uint8]]], jo
         try:
             for name, stamp, rgb in frames:
                 pending.append((name, stamp, rgb, pool.submit(_detect_in_worker, rgb, stamp)))
-                if len(pending) >= 2 * jobs:
-                    name0, stamp0, rgb0, future = pending.popleft()
-                    yield name0, stamp0, rgb0, future.result()
+                while len(pending) >= 2 * jobs:
+                    yield _collected(pending.popleft())
             while pending:
-                name0, stamp0, rgb0, future = pending.popleft()
-                yield name0, stamp0, rgb0, future.result()
+                yield _collected(pending.popleft())
         finally:
             for *_frame, future in pending:
                 future.cancel()
+
+
+def _collected(submitted: tuple):
+    """(name, stamp_ns, rgb, (detections, windows)) of a frame submitted to the pool."""
+    name, stamp, rgb, future = submitted
+    return name, stamp, rgb, future.result()
 
 
 @contextmanager
@@ -293,15 +297,17 @@ def _one_thread() -> Iterator[None]:
 
 
 _WORKER_DETECTOR = None
-_WORKER_THREADS = None  # the worker's ``_one_thread``, entered for its whole life (kept: not closed)
 
 
 def _start_worker(detector) -> None:
-    """A detection worker's start: BLAS and OpenCV on one thread for good (``_one_thread``),
-    the detector kept for its frames."""
-    global _WORKER_DETECTOR, _WORKER_THREADS
-    _WORKER_THREADS = _one_thread()
-    _WORKER_THREADS.__enter__()
+    """A detection worker's start: BLAS and OpenCV on one thread for its whole life (as
+    ``_one_thread``; threadpoolctl's limits called, not entered, stay set), the detector kept
+    for its frames."""
+    from threadpoolctl import threadpool_limits
+
+    global _WORKER_DETECTOR
+    cv2.setNumThreads(1)
+    threadpool_limits(limits=1)
     _WORKER_DETECTOR = detector
 
 

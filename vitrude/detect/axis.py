@@ -215,18 +215,18 @@ def fit_axis(votes: NDArray[np.float64], settings: AxisSettings = AxisSettings()
     ``min_support`` bands."""
     if len(votes) < settings.min_support:
         return None
-    v, u, s, wd = votes[:, 0], votes[:, 1], votes[:, 2], votes[:, 3]
-    found, best = _best_line(
-        np.ascontiguousarray(v),
-        np.ascontiguousarray(u),
-        np.ascontiguousarray(s),
-        np.ascontiguousarray(wd),
+    v, u, s, wd = np.ascontiguousarray(votes.T)
+    best = _best_line(
+        v,
+        u,
+        s,
+        wd,
         float(settings.max_slope),
         float(settings.inlier_px),
         float(settings.width_tolerance),
         float((settings.max_gap_bands + 1) * settings.band_px),
     )
-    if not found or best.sum() < settings.min_support:
+    if best.sum() < settings.min_support:  # none when no pair gave a line (min_support >= 1)
         return None
     vi, ui, si = v[best], u[best], s[best]
     v_low = float(vi.max())
@@ -240,12 +240,12 @@ def fit_axis(votes: NDArray[np.float64], settings: AxisSettings = AxisSettings()
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _best_line(v, u, s, wd, max_slope, inlier_px, width_tolerance, max_step):  # pragma: no cover - compiled
     """Exhaustive RANSAC over pairs of votes (rows ``v``, columns ``u``, strengths ``s``,
-    widths ``wd``, each (B,)): whether any pair gave a line, and the (B,) inliers of the
-    heaviest one (its inliers' heaviest run of bands, ``_heaviest_run``). Pairs in (a, b)
-    order; a later pair wins only when strictly heavier."""
+    widths ``wd``, each (B,)): the (B,) inliers of the heaviest line (its inliers' heaviest
+    run of bands, ``_heaviest_run``; none when no pair gives one). Pairs in (a, b) order; a
+    later pair wins only when strictly heavier."""
     n = len(v)
     best = np.zeros(n, np.bool_)
-    best_weight, found = -1.0, False
+    best_weight = -1.0
     inliers = np.empty(n, np.bool_)
     for a in range(n):
         for b in range(a + 1, n):
@@ -268,8 +268,8 @@ def _best_line(v, u, s, wd, max_slope, inlier_px, width_tolerance, max_step):  #
                 if run[k]:
                     weight += s[k]
             if weight > best_weight:
-                best_weight, best, found = weight, run, True
-    return found, best
+                best_weight, best = weight, run
+    return best
 
 
 @numba.njit(cache=True, nogil=True)
