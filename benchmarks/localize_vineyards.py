@@ -11,6 +11,8 @@ user would: `vitrude simulate` (DIR/<name>/run), `vitrude detect` on its bag wit
 (`localize_draws.py`: the default odometry covariance factor times 1, 1.001, 0.999 ...;
 DIR/<name>/localize_<bearings-from>[_<set>]/draw_K; `--bearings-from` and `--set` as
 `vitrude localize`'s).
+`--scene-set KEY=VALUE` simulates every vineyard so (`vitrude simulate --set`, e.g.
+`world.stake_fraction=0.7`: give it its own DIR), `--jobs N` detects in N processes.
 A vineyard already simulated or detected in DIR is reused. Prints, per vineyard, dead
 reckoning's ATE, each draw's and how many draws beat dead reckoning.
 
@@ -51,15 +53,18 @@ def _vitrude(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "vitrude.cli", *args], check=True)
 
 
-def prepare(name: str, out: Path, model: Path) -> tuple[Path, Path]:
-    """Simulate and detect one vineyard (unless done in ``out`` before): (run folder, detections.csv)."""
+def prepare(name: str, out: Path, model: Path, scene_set: Sequence[str] = (), jobs: int = 1) -> tuple[Path, Path]:
+    """Simulate (``scene_set``: `vitrude simulate --set` assignments) and detect (in ``jobs``
+    processes) one vineyard, unless done in ``out`` before: (run folder, detections.csv)."""
     run, det = out / name / "run", out / name / "detections"
     if not any(run.glob("*.mcap")):
         seed = [] if name == "default" else ["--seed", name.removeprefix("seed_")]
-        _vitrude("simulate", "--out", str(run), "--overwrite", *seed)
+        sets = [arg for assignment in scene_set for arg in ("--set", assignment)]
+        _vitrude("simulate", "--out", str(run), "--overwrite", *seed, *sets)
     if not (det / "detections.csv").exists():
         bag = next(run.glob("*.mcap"))
-        _vitrude("detect", str(bag), "--model", str(model), "--out", str(det), "--truth", str(run / "truth"))
+        truth = ("--truth", str(run / "truth"))
+        _vitrude("detect", str(bag), "--model", str(model), "--out", str(det), *truth, "--jobs", str(jobs))
     return run, det / "detections.csv"
 
 
@@ -110,7 +115,7 @@ def _survey_table(args: argparse.Namespace) -> None:
     rows = []
     for seed in args.seeds:
         name = "default" if seed == "default" else f"seed_{int(seed)}"
-        run, detections = prepare(name, args.out, args.model)
+        run, detections = prepare(name, args.out, args.model, args.scene_set, args.jobs)
         known = None
         if args.oracle == "ids":
             known = _true_ids(run, detections)[0]
@@ -208,6 +213,14 @@ def main() -> None:
         help="with --survey-sigma-m: the truth's ids or widths given",
     )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="as `vitrude localize --set`")
+    parser.add_argument(
+        "--scene-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="simulate the vineyards so (`vitrude simulate --set`, e.g. world.stake_fraction=0.7; give another --out)",
+    )
+    parser.add_argument("--jobs", type=int, default=1, help="detect in this many processes (`vitrude detect --jobs`)")
     args = parser.parse_args()
     if args.oracle and args.survey_sigma_m is None:
         parser.error("--oracle needs --survey-sigma-m")
@@ -217,7 +230,7 @@ def main() -> None:
     rows = []
     for seed in args.seeds:
         name = "default" if seed == "default" else f"seed_{int(seed)}"
-        run, detections = prepare(name, args.out, args.model)
+        run, detections = prepare(name, args.out, args.model, args.scene_set, args.jobs)
         out = args.out / name / f"localize_{args.bearings_from}{_sets_tag(args.set)}"
         draws, dead = localize_draws(
             run,

@@ -98,6 +98,11 @@ def _progress(total: int, unit: str, desc: str) -> Any:
     return tqdm(total=total, unit=unit, desc=desc, disable=_STATE["quiet"], dynamic_ncols=True, file=sys.stderr)
 
 
+def _set_option(help_text: str) -> Any:
+    """The repeatable ``--set KEY=VALUE`` option of a command (``vitrude.config.with_assignments``)."""
+    return typer.Option("--set", metavar="KEY=VALUE", help=help_text)
+
+
 @app.command()
 def simulate(
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (bag, truth/, scene.yaml).")],
@@ -115,8 +120,13 @@ def simulate(
     labels: Annotated[
         bool, typer.Option(help="Also write per-pixel material labels (truth/labels/<stamp_ns>.png).")
     ] = False,
+    settings_set: Annotated[
+        list[str] | None,
+        _set_option("Change the scene (a dotted path into its recipe, e.g. world.stake_fraction=0.7); repeatable."),
+    ] = None,
 ) -> None:
     """Simulate a steep-slope vineyard run and write its ROS bag with ground truth."""
+    from vitrude.config import with_assignments
     from vitrude.sim.scene import load_scene
     from vitrude.sim.simulate import default_workers, plan_simulation, write_simulation
 
@@ -132,7 +142,7 @@ def simulate(
         cam["compressed"] = False
     if cam:
         overrides["camera"] = cam
-    scene_cfg = load_scene(scene, overrides)
+    scene_cfg = with_assignments(load_scene(scene, overrides), settings_set or [])
     sim = plan_simulation(scene_cfg)
     n = len(sim.frame_stamps_ns)
     with _progress(n, "frame", f"simulating {scene_cfg.name}") as bar:
@@ -150,7 +160,8 @@ def simulate(
 
         plot_scene_top_view(sim, out / "top_view.png")
     _echo(f"bag:    {outputs.bag}  ({outputs.n_frames} frames, {outputs.n_odometry} odometry, {outputs.n_gnss} GNSS)")
-    _echo(f"truth:  {outputs.truth_dir}/  (trunks.csv, trajectory.tum, visible.csv)")
+    stakes = ", stakes.csv" if sim.world.plants.is_stake.any() else ""
+    _echo(f"truth:  {outputs.truth_dir}/  (trunks.csv{stakes}, trajectory.tum, visible.csv)")
     _echo(f"scene:  {outputs.scene_yaml}")
     _echo(f"route:  {sim.route.length_m:.1f} m in {sim.duration_s:.1f} s")
     if pictures:
@@ -385,11 +396,6 @@ def tables(
     _echo(f"tables: {md}  {csv_path}")
 
 
-def _set_option(help_text: str) -> Any:
-    """The repeatable ``--set KEY=VALUE`` option of a command (``vitrude.config.with_assignments``)."""
-    return typer.Option("--set", metavar="KEY=VALUE", help=help_text)
-
-
 @app.command()
 def detect(
     source: Annotated[Path, typer.Argument(help="A bag, an image, or a folder of images.")],
@@ -531,6 +537,8 @@ def localize(
 
     if (model is None) == (detections is None):
         raise VitrudeError("give either --model (detect, then localize) or --detections (a detections.csv)")
+    if detections is not None and jobs != 1:
+        raise VitrudeError(f"--jobs {jobs}: nothing is detected with --detections (--jobs is for --model)")
     with_assignments(localize_settings(), settings_set or [])  # a wrong --set fails before detecting
     prior = _prior_map_choice(prior_map, prior_map_sigma_m, start_pose, loop_closures, particle_filter)
     topics = TopicChoice(image=image_topic, odometry=odom_topic)

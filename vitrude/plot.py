@@ -112,7 +112,7 @@ def dead_reckoning_in_map(odom_xyyaw: NDArray[np.float64], start_pose_map: NDArr
 
 def plot_scene_top_view(sim: Simulation, path: Path, title: str | None = None) -> None:
     """Top view of a simulated run: terraces, trunks, masts, the route, dead reckoning, GNSS."""
-    from vitrude.sim.world import KIND_MAST
+    from vitrude.sim.world import KIND_MAST, KIND_TRUNK
 
     plt = _pyplot()
     world = sim.world
@@ -137,17 +137,20 @@ def plot_scene_top_view(sim: Simulation, path: Path, title: str | None = None) -
             color="#555",
         )
     pl = world.plants
-    trunk = pl.kind != KIND_MAST
+    trunk, mast = pl.kind == KIND_TRUNK, pl.kind == KIND_MAST
     ax.scatter(pl.xyz_m[trunk, 0], pl.xyz_m[trunk, 1], s=7, c="#6b3e1f", label=f"vine trunks ({trunk.sum()})", zorder=3)
     ax.scatter(
-        pl.xyz_m[~trunk, 0],
-        pl.xyz_m[~trunk, 1],
+        pl.xyz_m[mast, 0],
+        pl.xyz_m[mast, 1],
         s=16,
         marker="s",
         c="#777",
-        label=f"masts ({(~trunk).sum()})",
+        label=f"masts ({mast.sum()})",
         zorder=3,
     )
+    if pl.is_stake.any():
+        stake = pl.is_stake
+        ax.scatter(pl.xyz_m[stake, 0], pl.xyz_m[stake, 1], s=2, c="#222", label=f"stakes ({stake.sum()})", zorder=3)
     ax.plot(
         truth[:, 0],
         truth[:, 1],

@@ -69,6 +69,9 @@ def test_simulate_then_bag_info(tmp_path):
     [
         (["bag-info", "/nonexistent/run.mcap"], 3, "no such bag"),
         (["simulate", "--scene", "atlantis", "--out", "x"], 2, "unknown scene 'atlantis'"),
+        (["simulate", "--set", "world.stake_fraction=2", "--out", "x"], 2, "world.stake_fraction must be within 0-1"),
+        (["simulate", "--set", "world.stakes=0.5", "--out", "x"], 2, "world.stakes: unknown key"),
+        (["localize", "run.mcap", "--detections", "d.csv", "--jobs", "2", "--out", "x"], 2, "--jobs 2: nothing is"),
     ],
 )
 def test_user_errors_are_one_line(args, code, message, tmp_path):
@@ -77,6 +80,22 @@ def test_user_errors_are_one_line(args, code, message, tmp_path):
     assert message in result.stderr
     assert "Traceback" not in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_simulate_with_stakes_keeps_them_out_of_the_trunks_truth(tmp_path):
+    out = tmp_path / "run"
+    args = ("--quiet", "simulate", "--scene", "tiny", "--duration-s", "1.2", "--no-pictures")
+    result = run(*args, "--set", "world.stake_fraction=0.8", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    plain = run(*args, "--out", str(tmp_path / "plain"))
+    assert plain.returncode == 0, plain.stderr
+    trunks = (out / "truth" / "trunks.csv").read_text()
+    assert trunks == (tmp_path / "plain" / "truth" / "trunks.csv").read_text()  # the same trunks and ids
+    stakes = (out / "truth" / "stakes.csv").read_text().splitlines()
+    assert stakes[0] == trunks.splitlines()[0] and len(stakes) > 20
+    assert all(",stake," in line for line in stakes[1:]) and ",stake," not in trunks
+    assert not (tmp_path / "plain" / "truth" / "stakes.csv").exists()
+    assert "stake_fraction: 0.8" in (out / "scene.yaml").read_text()
 
 
 def test_scene_typo_is_reported_with_file_and_key(tmp_path):

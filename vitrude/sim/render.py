@@ -30,7 +30,7 @@ from vitrude.cvarrays import f32
 from vitrude.errors import ConfigError
 from vitrude.sim.scene import CameraConfig, RenderConfig
 from vitrude.sim.textures import TextureSet, build_textures
-from vitrude.sim.world import KIND_MAST, World
+from vitrude.sim.world import KIND_MAST, KIND_STAKE, KIND_TRUNK, World
 
 _NEAR_M = 0.12
 ID_BACKGROUND = -1
@@ -38,8 +38,8 @@ ID_CANOPY = -2
 ID_CORDON = -3  # the cordon arms along the wire at the top of each vine
 
 # material labels per pixel (the segmentation truth the patch datasets are cut with)
-MATERIALS: tuple[str, ...] = ("sky", "floor", "bank", "distant", "canopy", "trunk", "mast", "cordon")
-M_SKY, M_FLOOR, M_BANK, M_DISTANT, M_CANOPY, M_TRUNK, M_MAST, M_CORDON = range(8)
+MATERIALS: tuple[str, ...] = ("sky", "floor", "bank", "distant", "canopy", "trunk", "mast", "cordon", "stake")
+M_SKY, M_FLOOR, M_BANK, M_DISTANT, M_CANOPY, M_TRUNK, M_MAST, M_CORDON, M_STAKE = range(9)
 _PLANT_TEX_COLS = 24
 _CANOPY_BLOCK = 4  # canopy segments merged into one quad far from the camera
 _CANOPY_LOD_M = 7.0  # blocks closer than this are drawn segment by segment
@@ -48,7 +48,8 @@ _ARM_LENGTH_M = 0.35  # cordon arm length each side of a trunk
 
 @dataclass(frozen=True)
 class VisibleTrunks:
-    """Truth for one frame: the trunks and masts in view (arrays of length K)."""
+    """Truth for one frame: the trunks and masts in view (arrays of length K; stakes are drawn
+    and hide what is behind them, but are not listed)."""
 
     trunk_id: NDArray[np.int64]
     u_px: NDArray[np.float64]
@@ -137,10 +138,9 @@ class Renderer:
         """Per-plant textures (RGBA, one per kind and style) and canopy segment arrays."""
         pl = self.world.plants
         self.plant_rgba: dict[tuple[int, int], NDArray[np.float32]] = {}
-        for style, tex in enumerate(self.tex.bark):
-            self.plant_rgba[(0, style)] = _with_alpha(tex)
-        for style, tex in enumerate(self.tex.masts):
-            self.plant_rgba[(KIND_MAST, style)] = _with_alpha(tex)
+        for kind, textures in ((KIND_TRUNK, self.tex.bark), (KIND_MAST, self.tex.masts), (KIND_STAKE, self.tex.stakes)):
+            for style, tex in enumerate(textures):
+                self.plant_rgba[(kind, style)] = _with_alpha(tex)
         for key in list(self.plant_rgba):
             assert self.plant_rgba[key].shape[1] == _PLANT_TEX_COLS
         self._scratch = {t.shape: t.copy() for t in self.plant_rgba.values()}
@@ -238,7 +238,7 @@ class Renderer:
         labels[ids == ID_CANOPY] = M_CANOPY
         labels[ids == ID_CORDON] = M_CORDON
         plant = ids >= 0
-        labels[plant] = np.where(self.world.plants.kind[ids[plant]] == KIND_MAST, M_MAST, M_TRUNK)
+        labels[plant] = np.array([M_TRUNK, M_MAST, M_STAKE], np.uint8)[self.world.plants.kind[ids[plant]]]
         return labels
 
     # ---- camera ------------------------------------------------------------------------------
@@ -562,7 +562,7 @@ class Renderer:
         side /= np.linalg.norm(side, axis=1, keepdims=True) + 1e-12
         side *= np.where(side[:, :1] < 0, -1.0, 1.0)
         d = pl.diameter_m[sel][:, None]
-        d_top = d * np.where(pl.kind[sel] == KIND_MAST, 1.0, 0.8)[:, None]
+        d_top = d * np.where(pl.kind[sel] == KIND_TRUNK, 0.8, 1.0)[:, None]
         corners = np.stack(
             [top_o - side * d_top / 2, top_o + side * d_top / 2, base_o + side * d / 2, base_o - side * d / 2], axis=1
         )
@@ -600,7 +600,7 @@ class Renderer:
 
     def _cordon_arms(self, sel: NDArray[np.int64], cam, r_opt_world) -> list[Any]:
         """For each trunk in ``sel``: its two cordon arms along the row as image segments
-        (top, left end, right end, thickness px), or None (masts, or behind the camera)."""
+        (top, left end, right end, thickness px), or None (masts, stakes, or behind the camera)."""
         k = self.camera.intrinsics
         pl = self.world.plants
         h = pl.height_m[sel]
@@ -611,7 +611,7 @@ class Renderer:
         px = _project(np.where(opt[..., 2:3] > _NEAR_M, opt, 1.0), k)
         out: list[Any] = []
         for j, pid in enumerate(sel):
-            if pl.kind[pid] == KIND_MAST or np.any(opt[j, :, 2] < _NEAR_M) or np.any(np.abs(px[j]) > 8000):
+            if pl.kind[pid] != KIND_TRUNK or np.any(opt[j, :, 2] < _NEAR_M) or np.any(np.abs(px[j]) > 8000):
                 out.append(None)
                 continue
             thickness = int(max(1, round(k.fx_px * 0.025 / opt[j, 0, 2])))
@@ -731,12 +731,13 @@ class Renderer:
 
     def _visibility(self, ids, plants: dict[str, Any], total_px: dict[int, int]) -> VisibleTrunks:
         counts = np.bincount(ids[ids >= 0].ravel(), minlength=len(self.world.plants))
+        is_stake = self.world.plants.is_stake
         rows = []
         for i, n_total in total_px.items():
             u = float(plants["u_px"][i])
-            if not (0 <= u < self.width):
-                continue
             pid = int(plants["id"][i])
+            if not (0 <= u < self.width) or is_stake[pid]:
+                continue
             visible = min(int(counts[pid]), n_total)
             rows.append(
                 (

@@ -46,6 +46,12 @@ class WorldConfig:
     canopy_bottom_m: float = 0.8
     canopy_top_m: float = 1.75
     canopy_thickness_m: float = 0.45
+    # a vine's stake (tutor) beside its trunk: the fraction of vines with one, a thin rod
+    # stake_offset_m along the row from the trunk's axis, either side; not a trunk in the truth
+    stake_fraction: float = 0.0
+    stake_diameter_m: tuple[float, float] = (0.015, 0.025)
+    stake_offset_m: tuple[float, float] = (0.03, 0.08)
+    stake_height_m: tuple[float, float] = (0.9, 1.3)
 
     def __post_init__(self) -> None:
         require(self.n_terraces >= 1, "world.n_terraces must be at least 1")
@@ -62,6 +68,11 @@ class WorldConfig:
             "world ranges must be given as (low, high)",
         )
         require(self.canopy_bottom_m < self.canopy_top_m, "world.canopy_bottom_m must be below canopy_top_m")
+        require(0.0 <= self.stake_fraction <= 1.0, "world.stake_fraction must be within 0-1")
+        require(
+            all(0 < lo <= hi for lo, hi in (self.stake_diameter_m, self.stake_offset_m, self.stake_height_m)),
+            "world.stake_diameter_m, stake_offset_m and stake_height_m must be (low, high) with 0 < low <= high",
+        )
 
 
 @dataclass(frozen=True)

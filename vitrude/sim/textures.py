@@ -47,6 +47,10 @@ SKY_HORIZON = np.array([0.72, 0.80, 0.92, 0.50], np.float32)
 CLOUD = np.array([0.94, 0.94, 0.95, 0.90], np.float32)
 HAZE = np.array([0.56, 0.63, 0.72, 0.48], np.float32)
 WIRE = np.array([0.20, 0.20, 0.21, 0.22], np.float32)
+STEEL_ROD = np.array([0.16, 0.16, 0.17, 0.18], np.float32)
+RUST = np.array([0.34, 0.18, 0.10, 0.36], np.float32)
+STAKE_WOOD = np.array([0.24, 0.19, 0.14, 0.30], np.float32)
+_STAKE_TEXTURE_SEED = 0x57A4E  # stakes have their own textures, so the scene's stream is unchanged
 
 
 def to_profile(rgbn: NDArray[np.float32], profile: str) -> NDArray[np.float32]:
@@ -150,6 +154,17 @@ def mast_textures(rng: np.random.Generator, size: tuple[int, int] = (256, 24)) -
     return [np.clip(t, 0, 1).astype(np.float32) for t in (wood, concrete, metal)]
 
 
+def stake_textures(rng: np.random.Generator, size: tuple[int, int] = (256, 24)) -> list[NDArray[np.float32]]:
+    """Two vine-stake materials, (H, W, 4) each: a dark steel rod with rust streaks and a
+    planed wooden stake. Both smooth and straight-edged, unlike bark."""
+    h, w = size
+    streak = periodic_noise((h, w), rng, beta=1.8, stretch=(0.15, 1.0))
+    steel = _mix(STEEL_ROD[None, None], RUST[None, None], _smoothstep(streak, 0.6, 1.6) * 0.6)
+    grain = periodic_noise((h, w), rng, beta=1.4, stretch=(0.08, 1.0))
+    wood = STAKE_WOOD[None, None] * (0.9 + 0.08 * grain[..., None])
+    return [np.clip(t, 0, 1).astype(np.float32) for t in (steel, wood)]
+
+
 def canopy_textures(
     n_variants: int, rng: np.random.Generator, size: tuple[int, int] = (96, 128)
 ) -> list[NDArray[np.float32]]:
@@ -187,6 +202,7 @@ class TextureSet:
     bank_texel_m: float
     bark: list[NDArray[np.float32]]
     masts: list[NDArray[np.float32]]
+    stakes: list[NDArray[np.float32]]
     canopy: list[NDArray[np.float32]]  # RGB + alpha
     clouds: NDArray[np.float32]
     sky_zenith: NDArray[np.float32]
@@ -216,6 +232,7 @@ def build_textures(profile: str, cloud_cover: float, rng: np.random.Generator) -
         bank_texel_m=2.0 / 256,
         bark=[to_profile(t, profile) for t in bark_textures(4, rng)],
         masts=[to_profile(t, profile) for t in mast_textures(rng)],
+        stakes=[to_profile(t, profile) for t in stake_textures(np.random.default_rng(_STAKE_TEXTURE_SEED))],
         canopy=canopy,
         clouds=cloud_texture((512, 512), cloud_cover, rng),
         sky_zenith=to_profile(SKY_ZENITH, profile),

@@ -20,7 +20,8 @@ from vitrude.sim.scene import WorldConfig
 
 KIND_TRUNK = 0
 KIND_MAST = 1
-KIND_NAMES = ("trunk", "mast")
+KIND_STAKE = 2  # a vine's stake: drawn and occluding, but not a trunk of the truth
+KIND_NAMES = ("trunk", "mast", "stake")
 
 
 @dataclass(frozen=True)
@@ -47,10 +48,11 @@ class Contour:
 
 @dataclass(frozen=True)
 class Plants:
-    """All trunks and masts, one entry each (arrays of length M)."""
+    """All trunks, masts and stakes, one entry each (arrays of length M; the stakes last, so
+    that a world's trunk and mast ids do not depend on its stakes)."""
 
     ids: NDArray[np.int64]
-    kind: NDArray[np.int8]  # KIND_TRUNK or KIND_MAST
+    kind: NDArray[np.int8]  # KIND_TRUNK, KIND_MAST or KIND_STAKE
     xyz_m: NDArray[np.float64]  # (M, 3) base of the axis, z = floor height of its terrace
     diameter_m: NDArray[np.float64]
     height_m: NDArray[np.float64]
@@ -62,6 +64,11 @@ class Plants:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @property
+    def is_stake(self) -> NDArray[np.bool_]:
+        """(M,) whether each plant is a stake (not a trunk or mast of the truth)."""
+        return self.kind == KIND_STAKE
 
 
 @dataclass(frozen=True)
@@ -144,6 +151,8 @@ def build_world(config: WorldConfig, rng: np.random.Generator) -> World:
         row_plants = _lay_row(config, contour, row, rng)
         records.extend(row_plants)
         canopy.extend(_canopy_for_row(config, row_plants, row, rng))
+    if config.stake_fraction > 0:  # drawn last: the rows and canopy are those of the world without
+        records.extend(_stakes_beside(config, contour, records, rng))
     plants = _plants_from_records(records)
     return World(config=config, contour=contour, plants=plants, canopy=tuple(canopy))
 
@@ -215,6 +224,44 @@ def _lay_row(config: WorldConfig, contour: Contour, row: int, rng: np.random.Gen
             )
     plants.sort(key=lambda p: p[1])
     return plants
+
+
+def _stakes_beside(
+    config: WorldConfig, contour: Contour, records: list[tuple], rng: np.random.Generator
+) -> list[tuple]:
+    """Stakes (records as ``_lay_row``'s) beside a ``stake_fraction`` of the trunks: a thin rod
+    ``stake_offset_m`` along the row from the trunk's base (either side), 2 cm off the row's
+    line (sigma), upright within 2 degrees, on the trunk's ground."""
+    stakes: list[tuple] = []
+    for rec in records:
+        if rec[0] != KIND_TRUNK or rng.random() >= config.stake_fraction:
+            continue
+        x, y, z = rec[1], rec[2], rec[3]
+        tangent = np.array([1.0, float(contour.slope(x))])
+        tangent /= np.linalg.norm(tangent)
+        normal = np.array([-tangent[1], tangent[0]])
+        along = rng.uniform(*config.stake_offset_m) * (1.0 if rng.random() < 0.5 else -1.0)
+        xy = np.array([x, y]) + along * tangent + rng.normal(0.0, 0.02) * normal
+        lean = math.tan(math.radians(2.0 * math.sqrt(rng.random())))
+        azimuth = rng.uniform(0, 2 * np.pi)
+        tint = np.clip(rng.normal(1.0, 0.08) * rng.normal(1.0, 0.03, 3), 0.6, 1.4)
+        stakes.append(
+            (
+                KIND_STAKE,
+                float(xy[0]),
+                float(xy[1]),
+                z,
+                rng.uniform(*config.stake_diameter_m),
+                rng.uniform(*config.stake_height_m),
+                lean * math.cos(azimuth),
+                lean * math.sin(azimuth),
+                tint,
+                int(rng.integers(0, 2)),
+                rec[10],
+                rec[11],
+            )
+        )
+    return stakes
 
 
 def _canopy_for_row(

@@ -119,3 +119,28 @@ def test_motion_blur_smears_when_turning(sim, renderer):
     blurred = renderer.render(pose, t, 1.5, rng_for(1, _STREAM_FRAME, 0)).image.astype(float)
     grad = lambda im: np.abs(np.diff(im.mean(axis=2), axis=1)).mean()  # noqa: E731
     assert grad(blurred) < 0.8 * grad(sharp)
+
+
+def test_stakes_are_drawn_and_hide_what_is_behind_them_but_are_not_trunks_of_the_truth(sim):
+    from vitrude.sim.render import M_STAKE
+
+    staked = plan_simulation(
+        load_scene("tiny", {"duration_s": 30.0, "camera": {"compressed": False}, "world": {"stake_fraction": 0.8}})
+    )
+    plain_renderer, staked_renderer = make_renderer(sim), make_renderer(staked)
+    is_stake = staked.world.plants.is_stake
+    stake_px = more_hidden = 0
+    for index in (5, 20, 60):
+        a, b = _render(sim, plain_renderer, index), _render(staked, staked_renderer, index)
+        assert np.array_equal(a.visible.trunk_id, b.visible.trunk_id)  # the same trunks listed
+        assert np.array_equal(a.visible.u_px, b.visible.u_px)
+        assert np.all(b.visible.occluded_fraction >= a.visible.occluded_fraction - 1e-12)
+        on_stake = (b.ids >= 0) & is_stake[np.maximum(b.ids, 0)]
+        assert np.array_equal(b.labels == M_STAKE, on_stake)
+        assert not np.any(a.labels == M_STAKE)
+        stake_px += int(on_stake.sum())
+        more_hidden += int(np.sum(b.visible.occluded_fraction > a.visible.occluded_fraction + 0.01))
+        # where a stake is drawn the picture differs from the plain one
+        differs = np.abs(a.image.astype(int) - b.image.astype(int)).max(axis=2) > 0
+        assert differs[on_stake].mean() > 0.9
+    assert stake_px > 300 and more_hidden >= 1

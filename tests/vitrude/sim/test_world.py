@@ -58,3 +58,38 @@ def test_same_seed_same_world_other_seed_other_world():
     a, b, c = _world(3), _world(3), _world(4)
     assert np.array_equal(a.plants.xyz_m, b.plants.xyz_m)
     assert a.plants.xyz_m.shape != c.plants.xyz_m.shape or not np.allclose(a.plants.xyz_m, c.plants.xyz_m)
+
+
+def test_stakes_stand_beside_trunks_and_leave_the_rest_of_the_world_as_it_was():
+    plain, staked = _world(5), _world(5, stake_fraction=0.7)
+    n = len(plain.plants)
+    pl = staked.plants
+    assert not plain.plants.is_stake.any()
+    # trunks, masts and canopy are the world without stakes, with the same ids; stakes come last
+    assert np.array_equal(pl.xyz_m[:n], plain.plants.xyz_m) and np.array_equal(pl.ids[:n], plain.plants.ids)
+    assert [s.start_xy_m.tolist() for s in staked.canopy] == [s.start_xy_m.tolist() for s in plain.canopy]
+    assert np.all(pl.is_stake[n:]) and not pl.is_stake[:n].any()
+    trunks = np.nonzero(pl.kind == KIND_TRUNK)[0]
+    stakes = np.nonzero(pl.is_stake)[0]
+    assert 0.6 * len(trunks) < len(stakes) < 0.8 * len(trunks)
+    cfg = staked.config
+    gaps = np.hypot(*(pl.xyz_m[stakes, None, :2] - pl.xyz_m[None, trunks, :2]).transpose(2, 0, 1))
+    nearest = trunks[np.argmin(gaps, axis=1)]
+    gap = gaps.min(axis=1)
+    assert np.all(gap >= cfg.stake_offset_m[0] - 0.07) and np.all(gap <= np.hypot(cfg.stake_offset_m[1], 0.1))
+    assert np.array_equal(pl.row[stakes], pl.row[nearest]) and np.array_equal(pl.xyz_m[stakes, 2], pl.xyz_m[nearest, 2])
+    # along the row, either side of the trunk; thin rods, upright
+    side = np.sign(pl.xyz_m[stakes, 0] - pl.xyz_m[nearest, 0])
+    assert 0.3 < np.mean(side > 0) < 0.7
+    lo, hi = cfg.stake_diameter_m
+    assert np.all((pl.diameter_m[stakes] >= lo) & (pl.diameter_m[stakes] <= hi))
+    assert np.max(np.hypot(*pl.lean_xy[stakes].T)) <= np.tan(np.radians(2.0)) + 1e-12
+
+
+def test_stake_settings_are_checked():
+    from vitrude.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="stake_fraction"):
+        WorldConfig(stake_fraction=1.5)
+    with pytest.raises(ConfigError, match="stake_diameter_m"):
+        WorldConfig(stake_diameter_m=(0.03, 0.01))
