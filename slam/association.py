@@ -58,6 +58,7 @@ only if ``add_prior_map(..., new_trunks=True)``.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from collections.abc import Callable
@@ -289,8 +290,10 @@ class _Object:
     trunk_id: int | None = None
 
 
+@functools.lru_cache(maxsize=64)
 def gate_chi2(probability: float, dof: int) -> float:
-    """The chi-square quantile of ``probability`` for ``dof`` degrees of freedom."""
+    """The chi-square quantile of ``probability`` for ``dof`` degrees of freedom (remembered:
+    scipy's quantile costs about 0.4 ms, asked for every keyframe)."""
     if dof == 2:
         return -2.0 * math.log(1.0 - probability)
     from scipy.stats import chi2
@@ -1107,7 +1110,7 @@ class AssociatingSlam:
         cov = jac @ self.slam.isam.marginalCovariance(pose_key(base)) @ jac.T + q_acc  # the latest pose's
         points = np.array([self._landmark(t) for t in trunks])
         point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
-        by_dof = {d: gate_chi2(self.settings.gate_probability, d) for d in (1, 2)}  # scipy's ppf: once
+        by_dof = {d: gate_chi2(self.settings.gate_probability, d) for d in (1, 2)}
         margin = self.settings.prior_ambiguity_margin
         width_model = self._width_model(trunks)  # once per keyframe: each assignment below uses it
 

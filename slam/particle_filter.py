@@ -21,10 +21,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from slam.association import uncapped, width_d2
+from slam.association import uncapped
 from slam.errors import RecordError, check_settings
 from slam.types import wrap_angle_rad
 
@@ -148,27 +149,29 @@ class ParticleLocalizer:
         trunks = self._nearby()
         if not len(trunks):
             return np.full(len(self.poses), len(bearings) * math.log(floor))
-        d = self.points[trunks][None, :, :] - self.poses[:, None, :2]  # (P, T, 2)
-        distance = np.hypot(d[..., 0], d[..., 1])
-        predicted = np.arctan2(d[..., 1], d[..., 0]) - self.poses[:, 2:3]  # (P, T)
-        reachable = distance <= s.max_range_m
         sig = np.maximum(sigmas, math.radians(s.min_bearing_sigma_deg))
-        log_w = expected = None
+        log_w = np.full(len(bearings), np.nan)  # NaN: no width
         inverse_variance = 0.0
         if widths is not None and s.width_log_sigma is not None:
             inverse_variance = s.width_log_sigma**-2
             w = np.asarray(widths, np.float64)
-            log_w = np.log(np.where(w > 0, w, np.nan))  # NaN: no width
-            expected = self.log_diameters[trunks][None, :] - np.log(np.maximum(distance, 0.3))  # (P, T)
-        caps = uncapped(s.width_narrow_cost_cap), uncapped(s.width_wide_cost_cap)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                log_w = np.log(np.where(w > 0, w, np.nan))
+        best = _best_d2(
+            self.poses,
+            np.ascontiguousarray(self.points[trunks]),
+            np.ascontiguousarray(self.log_diameters[trunks]),
+            np.asarray(bearings, np.float64),
+            sig,
+            log_w,
+            inverse_variance,
+            uncapped(s.width_narrow_cost_cap),
+            uncapped(s.width_wide_cost_cap),
+            s.max_range_m,
+        )  # (P, D)
         total = np.zeros(len(self.poses))
-        for i, b in enumerate(bearings):
-            d2 = (wrap_angle_rad(b - predicted) / sig[i]) ** 2
-            if log_w is not None and expected is not None and np.isfinite(log_w[i]):
-                cue = width_d2(log_w[i] - expected, inverse_variance, *caps)
-                d2 = d2 + np.nan_to_num(cue, nan=0.0)  # NaN: the trunk's diameter unknown
-            best = np.min(np.where(reachable, d2, np.inf), axis=1)
-            total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best))
+        for i in range(len(bearings)):  # in the detections' order, as summed before
+            total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best[:, i]))
         return total
 
     def _resample(self, weights: NDArray[np.float64]) -> None:
@@ -190,3 +193,72 @@ class ParticleLocalizer:
         dev = self.poses - mean
         dev[:, 2] = wrap_angle_rad(dev[:, 2])
         return mean, (dev * w[:, None]).T @ dev
+
+
+@numba.njit(cache=True, nogil=True)
+def _wrapped(angle):  # pragma: no cover - compiled
+    """``angle`` wrapped to (-pi, pi], as ``slam.types.wrap_angle_rad``."""
+    return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _best_d2(
+    poses, points, log_diameters, bearings, sigmas, log_widths, inverse_variance, narrow_cap, wide_cap, max_range_m
+):  # pragma: no cover - compiled
+    """(P, D) each detection's best d2 at each particle ``poses`` (P, 3) over the trunks
+    ``points`` (T, 2) within ``max_range_m``: its bearing's (``bearings``, ``sigmas`` (D,), the
+    difference wrapped to (-pi, pi]) plus, where both have one, its width cue's (``log_widths``
+    (D,) and ``log_diameters`` (T,), NaN: none; the log-width excess's square times
+    ``inverse_variance``, capped at ``narrow_cap`` below zero and ``wide_cap`` above, as
+    ``slam.association.width_d2``, never below 0); inf where no trunk is in range.
+
+    Per particle the trunks in range are sorted by predicted bearing, and each detection's are
+    visited outwards from its own bearing, each way until the bearing's d2 alone exceeds the
+    best found: the same minimum as over every trunk, at a fraction of the cost."""
+    n_p, n_t, n_d = poses.shape[0], points.shape[0], bearings.shape[0]
+    out = np.full((n_p, n_d), np.inf)
+    predicted = np.empty(n_t)
+    around = np.empty(n_t)  # the predicted bearings wrapped, to sort by
+    expected = np.empty(n_t)
+    wrapped_bearings = np.empty(n_d)
+    for i in range(n_d):
+        wrapped_bearings[i] = _wrapped(bearings[i])
+    for p in range(n_p):
+        x, y, yaw = poses[p, 0], poses[p, 1], poses[p, 2]
+        m = 0
+        for t in range(n_t):
+            dx, dy = points[t, 0] - x, points[t, 1] - y
+            distance = np.hypot(dx, dy)
+            if not distance <= max_range_m:
+                continue
+            predicted[m] = np.arctan2(dy, dx) - yaw
+            around[m] = _wrapped(predicted[m])
+            expected[m] = log_diameters[t] - np.log(max(distance, 0.3))
+            m += 1
+        if m == 0:
+            continue
+        order = np.argsort(around[:m])
+        sorted_around = around[:m][order]
+        for i in range(n_d):
+            bw = wrapped_bearings[i]
+            k = np.searchsorted(sorted_around, bw)
+            best = np.inf
+            for step in (1, -1):
+                for c in range(m):
+                    idx = (k + c) % m if step > 0 else (k - 1 - c) % m
+                    offset = np.mod(step * (sorted_around[idx] - bw), 2.0 * np.pi)  # this way round
+                    if offset > np.pi:
+                        break  # the rest lie nearer the other way round
+                    lower = max(offset - 1e-9, 0.0) / sigmas[i]
+                    if lower * lower > best:
+                        break
+                    j = order[idx]
+                    d2 = (_wrapped(bearings[i] - predicted[j]) / sigmas[i]) ** 2
+                    if np.isfinite(log_widths[i]) and not np.isnan(expected[j]):  # NaN: a diameter unknown
+                        excess = log_widths[i] - expected[j]
+                        cue = excess**2 * inverse_variance
+                        d2 = d2 + (min(cue, narrow_cap) if excess < 0 else min(cue, wide_cap))
+                    if d2 < best:
+                        best = d2
+            out[p, i] = best
+    return out

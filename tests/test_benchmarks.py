@@ -68,3 +68,19 @@ def test_localize_vineyards_prints_its_no_map_and_survey_tables(tiny_run, tmp_pa
     summary = json.loads((out / "default" / "survey_pf_auto" / "summary.json").read_text())
     # a file without the camera's columns: its base_link bearings, and why
     assert summary["bearings_from"] == "base_link" and "no camera_bearing_rad column" in summary["bearings_from_why"]
+
+
+def test_localize_scaling_prints_its_table(monkeypatch, capsys, tmp_path):
+    bench = _benchmark("localize_scaling")
+    rows_json = tmp_path / "rows.json"
+    monkeypatch.setattr(
+        sys, "argv", ["localize_scaling.py", "--durations", "8", "--modes", "survey", "--json", str(rows_json)]
+    )
+    bench.main()
+    table = capsys.readouterr().out
+    (row,) = [line for line in table.splitlines() if line.startswith("| survey |")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "8" and int(cells[3]) > 10 and int(cells[4]) > 100  # keyframes, observations
+    assert float(cells[8]) < 0.1  # 8 s of true bearings against a 5 cm survey
+    (saved,) = json.loads(rows_json.read_text())
+    assert saved["mode"] == "survey" and len(saved["trajectory_sha1"]) == 16

@@ -162,3 +162,62 @@ def test_bad_particle_settings_say_which(field, value, says):
 def test_a_map_without_trunks_is_refused():
     with pytest.raises(RecordError, match="needs a map with trunks"):
         ParticleLocalizer(np.zeros((0, 2)))
+
+
+def _reference_log_likelihood(pf, bearings, sigmas, widths):
+    """The likelihood as written before it was compiled (numpy over particles x trunks, one
+    detection at a time): the oracle of the compiled one."""
+    from slam.association import uncapped, width_d2
+
+    s = pf.settings
+    floor = s.false_probability
+    trunks = pf._nearby()
+    if not len(trunks):
+        return np.full(len(pf.poses), len(bearings) * math.log(floor))
+    d = pf.points[trunks][None, :, :] - pf.poses[:, None, :2]
+    distance = np.hypot(d[..., 0], d[..., 1])
+    predicted = np.arctan2(d[..., 1], d[..., 0]) - pf.poses[:, 2:3]
+    reachable = distance <= s.max_range_m
+    sig = np.maximum(sigmas, math.radians(s.min_bearing_sigma_deg))
+    log_w = expected = None
+    inverse_variance = 0.0
+    if widths is not None and s.width_log_sigma is not None:
+        inverse_variance = s.width_log_sigma**-2
+        log_w = np.log(np.where(widths > 0, widths, np.nan))
+        expected = pf.log_diameters[trunks][None, :] - np.log(np.maximum(distance, 0.3))
+    caps = uncapped(s.width_narrow_cost_cap), uncapped(s.width_wide_cost_cap)
+    total = np.zeros(len(pf.poses))
+    for i, b in enumerate(bearings):
+        d2 = (wrap_angle_rad(b - predicted) / sig[i]) ** 2
+        if log_w is not None and expected is not None and np.isfinite(log_w[i]):
+            d2 = d2 + np.nan_to_num(width_d2(log_w[i] - expected, inverse_variance, *caps), nan=0.0)
+        best = np.min(np.where(reachable, d2, np.inf), axis=1)
+        total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best))
+    return total
+
+
+def test_the_compiled_likelihood_is_the_numpy_one_to_the_bit():
+    """Random maps (some diameters unknown), clouds, detections (bearings beyond pi, widths
+    missing or not, caps on and off, trunks out of every particle's range): the compiled search
+    over trunks sorted by bearing gives exactly the exhaustive numpy likelihood."""
+    rng = np.random.default_rng(0)
+    for trial in range(120):
+        points = rng.uniform(-20, 20, (int(rng.integers(1, 150)), 2))
+        diameters = rng.uniform(0.05, 0.15, len(points))
+        diameters[rng.random(len(points)) < 0.2] = np.nan
+        settings = ParticleSettings(
+            count=int(rng.integers(10, 200)),
+            max_range_m=float(rng.choice([3.0, 14.0])),
+            width_wide_cost_cap=None if trial % 2 else 4.0,
+            width_narrow_cost_cap=0.0 if trial % 3 else None,
+            width_log_sigma=None if trial % 7 == 0 else 0.3,
+        )
+        pf = ParticleLocalizer(points, diameters, settings)
+        pf.start(rng.uniform(-5, 5, 3), np.diag([4.0, 4.0, 1.0]))
+        n = int(rng.integers(1, 40))
+        bearings, sigmas = rng.uniform(-4, 4, n), rng.uniform(0.001, 0.05, n)
+        widths = np.exp(rng.uniform(-5, -2, n))
+        widths[rng.random(n) < 0.2] = np.nan
+        widths_given = None if trial % 5 == 0 else widths
+        got = pf._log_likelihood(bearings, sigmas, widths_given)
+        np.testing.assert_array_equal(got, _reference_log_likelihood(pf, bearings, sigmas, widths_given))
