@@ -377,16 +377,22 @@ def read_truth_trunks_with_diameters(
 
 
 def _write_truth_files(sim: Simulation, truth_dir: Path) -> None:
+    """``trunks.csv`` (trunks and masts), ``stakes.csv`` (a world with stakes only) and
+    ``trajectory.tum`` into ``truth_dir``."""
     pl = sim.world.plants
     header = "id,x_m,y_m,kind,z_m,diameter_m,height_m,terrace,row"
-    tables: dict[str, list[str]] = {"trunks.csv": [header], "stakes.csv": [header]}
-    for i in range(len(pl)):
-        x, y, z = pl.xyz_m[i]
-        tables["stakes.csv" if pl.is_stake[i] else "trunks.csv"].append(
-            f"{pl.ids[i]},{x:.4f},{y:.4f},{KIND_NAMES[pl.kind[i]]},{z:.3f},{pl.diameter_m[i]:.4f},"
-            f"{pl.height_m[i]:.3f},{pl.terrace[i]},{pl.row[i]}"
-        )
-    for name, lines in tables.items():
-        if len(lines) > 1 or name == "trunks.csv":  # stakes.csv only for a world with stakes
-            (truth_dir / name).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+    def table(rows: NDArray[np.intp]) -> str:
+        lines = [header]
+        for i in rows:
+            x, y, z = pl.xyz_m[i]
+            lines.append(
+                f"{pl.ids[i]},{x:.4f},{y:.4f},{KIND_NAMES[pl.kind[i]]},{z:.3f},{pl.diameter_m[i]:.4f},"
+                f"{pl.height_m[i]:.3f},{pl.terrace[i]},{pl.row[i]}"
+            )
+        return "\n".join(lines) + "\n"
+
+    (truth_dir / "trunks.csv").write_text(table(np.flatnonzero(~pl.is_stake)), encoding="utf-8")
+    if pl.is_stake.any():
+        (truth_dir / "stakes.csv").write_text(table(np.flatnonzero(pl.is_stake)), encoding="utf-8")
     (truth_dir / "trajectory.tum").write_text(format_tum(sim.truth, sim.truth_z_m()), encoding="utf-8")
