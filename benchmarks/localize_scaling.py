@@ -49,14 +49,15 @@ def long_scene(duration_s: float):
 
 def one_case(duration_s: float, mode: str) -> dict:
     """Localize the run of ``duration_s`` (``mode`` 'survey' or 'none'): the table's numbers."""
+    from sim_bearing_slam import survey_map
+
     from slam.keyframes import dead_reckoning, sensor_pose
     from slam.localize import localize
     from slam.metrics import ate
-    from slam.types import Odometry, Pose2D, Trajectory2D, TrunkMap
+    from slam.types import Odometry, Pose2D
     from vitrude.pipeline import localize_settings
     from vitrude.sim.simulate import plan_simulation
     from vitrude.sim.truth_bearings import TruthBearingSettings, bearings_from_truth, seen_by_geometry
-    from vitrude.sim.world import KIND_STAKE
 
     sim = plan_simulation(long_scene(duration_s))
     stream = sim.odometry
@@ -65,7 +66,7 @@ def one_case(duration_s: float, mode: str) -> dict:
         for s, p, c in zip(stream.stamps_ns, stream.poses_xyyaw, stream.covariances, strict=True)
     ]
     plants = sim.world.plants
-    keep = plants.kind != KIND_STAKE
+    keep = ~plants.is_stake
     ids, xy, diameters = plants.ids[keep], plants.xyz_m[keep, :2], plants.diameter_m[keep]
     frames = sim.frame_stamps_ns
     true_at_frames = sim.route.pose_at((frames - sim.start_ns) / 1e9)
@@ -75,18 +76,14 @@ def one_case(duration_s: float, mode: str) -> dict:
     observations, _truth = bearings_from_truth(
         frames, sensor_at_frames, seen, ids, xy, TruthBearingSettings(), diameters
     )
-    prior = None
-    if mode == "survey":
-        noisy = xy + np.random.default_rng(1000).normal(0.0, SURVEY_SIGMA_M, xy.shape)
-        prior = TrunkMap(ids, noisy, np.tile(np.eye(2) * SURVEY_SIGMA_M**2, (len(ids), 1, 1)), diameters_m=diameters)
-    truth_stamps = sim.truth.stamps_ns
-    truth = Trajectory2D(truth_stamps, sim.truth.poses_xyyaw)
+    prior = survey_map(ids, xy, diameters, SURVEY_SIGMA_M) if mode == "survey" else None
+    truth = sim.truth  # a property that computes the poses: once
     t0 = time.perf_counter()
     result = localize(
         odometry, observations, localize_settings(), tuple(true_at_frames[0]), prior_map=prior, sensor_xy_m=mount
     )
     wall_s = time.perf_counter() - t0
-    path_m = float(np.sum(np.linalg.norm(np.diff(sim.truth.poses_xyyaw[:, :2], axis=0), axis=1)))
+    path_m = float(np.sum(np.linalg.norm(np.diff(truth.poses_xyyaw[:, :2], axis=0), axis=1)))
     return {
         "duration_s": duration_s,
         "mode": mode,

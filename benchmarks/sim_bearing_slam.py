@@ -366,7 +366,6 @@ def prior_map(args, trunk_ids, trunk_xy, trunk_diameters):
     ``--survey-sigma-m`` of noise (declared with that sigma, at least 1 cm; the true diameters
     unless --survey-without-diameters), or ``--prior-map``."""
     from slam.io import read_trunk_map_csv
-    from slam.types import TrunkMap
 
     if args.survey_sigma_m is not None and args.prior_map is not None:
         raise SystemExit("give --survey-sigma-m or --prior-map, not both")
@@ -374,11 +373,19 @@ def prior_map(args, trunk_ids, trunk_xy, trunk_diameters):
         return read_trunk_map_csv(args.prior_map)
     if args.survey_sigma_m is None:
         return None
-    rng = np.random.default_rng(1000 + args.seed)
-    xy = trunk_xy + rng.normal(0.0, args.survey_sigma_m, trunk_xy.shape)
-    sigma = max(args.survey_sigma_m, 0.01)
     diameters = np.full(len(trunk_ids), np.nan) if args.survey_without_diameters else trunk_diameters
-    return TrunkMap(trunk_ids, xy, np.tile(np.eye(2) * sigma**2, (len(trunk_ids), 1, 1)), diameters_m=diameters)
+    return survey_map(trunk_ids, trunk_xy, diameters, args.survey_sigma_m, args.seed)
+
+
+def survey_map(trunk_ids, trunk_xy, trunk_diameters, sigma_m: float, seed: int = 0):
+    """The true trunks as a survey with ``sigma_m`` of noise would state them (noise drawn from
+    seed 1000 + ``seed``; declared with that sigma, at least 1 cm), with ``trunk_diameters``."""
+    from slam.types import TrunkMap
+
+    rng = np.random.default_rng(1000 + seed)
+    xy = trunk_xy + rng.normal(0.0, sigma_m, trunk_xy.shape)
+    sigma = max(sigma_m, 0.01)
+    return TrunkMap(trunk_ids, xy, np.tile(np.eye(2) * sigma**2, (len(trunk_ids), 1, 1)), diameters_m=trunk_diameters)
 
 
 def turning_stretches_m(truth, window_m: float = 5.0, min_deg: float = 45.0) -> list[tuple[float, float]]:

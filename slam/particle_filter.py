@@ -159,8 +159,8 @@ class ParticleLocalizer:
                 log_w = np.log(np.where(w > 0, w, np.nan))
         best = _best_d2(
             self.poses,
-            np.ascontiguousarray(self.points[trunks]),
-            np.ascontiguousarray(self.log_diameters[trunks]),
+            self.points[trunks],  # fancy indexing: fresh contiguous copies
+            self.log_diameters[trunks],
             np.asarray(bearings, np.float64),
             sig,
             log_w,

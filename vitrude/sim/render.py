@@ -146,9 +146,8 @@ class Renderer:
         self._scratch = {t.shape: t.copy() for t in self.plant_rgba.values()}
         self.plant_tint = (pl.tint * self.light_tint).astype(np.float32)
         self._prepare_canopy()
-        slope = self.world.contour.slope(pl.xyz_m[:, 0])
-        tangent = np.column_stack([np.ones(len(pl)), slope])
-        self._row_tangent = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+        self._row_tangent = self.world.contour.unit_tangent(pl.xyz_m[:, 0])
+        self._plant_material = np.array([M_TRUNK, M_MAST, M_STAKE], np.uint8)[pl.kind]  # per plant id
         bark = np.mean([t.mean(axis=(0, 1)) for t in self.tex.bark], axis=0)
         self._arm_colour = tuple(
             float(v) for v in bark * 0.75 * (self.ambient + 0.25 * self.sun_strength) * self.light_tint
@@ -238,7 +237,7 @@ class Renderer:
         labels[ids == ID_CANOPY] = M_CANOPY
         labels[ids == ID_CORDON] = M_CORDON
         plant = ids >= 0
-        labels[plant] = np.array([M_TRUNK, M_MAST, M_STAKE], np.uint8)[self.world.plants.kind[ids[plant]]]
+        labels[plant] = self._plant_material[ids[plant]]
         return labels
 
     # ---- camera ------------------------------------------------------------------------------
@@ -731,12 +730,11 @@ class Renderer:
 
     def _visibility(self, ids, plants: dict[str, Any], total_px: dict[int, int]) -> VisibleTrunks:
         counts = np.bincount(ids[ids >= 0].ravel(), minlength=len(self.world.plants))
-        is_stake = self.world.plants.is_stake
         rows = []
         for i, n_total in total_px.items():
             u = float(plants["u_px"][i])
             pid = int(plants["id"][i])
-            if not (0 <= u < self.width) or is_stake[pid]:
+            if not (0 <= u < self.width) or self._plant_material[pid] == M_STAKE:
                 continue
             visible = min(int(counts[pid]), n_total)
             rows.append(

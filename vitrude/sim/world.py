@@ -41,6 +41,11 @@ class Contour:
         k = 2 * np.pi / self.wavelength_m
         return self.amplitude_m * k * np.cos(k * np.asarray(x_m) + self.phase_rad)
 
+    def unit_tangent(self, x_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(N, 2) the rows' unit direction (towards +x) at each of ``x_m`` (N,)."""
+        tangent = np.column_stack([np.ones(len(x_m)), self.slope(x_m)])
+        return tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+
     def c_of(self, x_m: NDArray[np.float64], y_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """Contour coordinate c(x, y) = y - f(x)."""
         return np.asarray(y_m) - self.offset(x_m)
@@ -237,8 +242,7 @@ def _stakes_beside(
         if rec[0] != KIND_TRUNK or rng.random() >= config.stake_fraction:
             continue
         x, y, z = rec[1], rec[2], rec[3]
-        tangent = np.array([1.0, float(contour.slope(x))])
-        tangent /= np.linalg.norm(tangent)
+        tangent = contour.unit_tangent(np.array([x]))[0]
         normal = np.array([-tangent[1], tangent[0]])
         along = rng.uniform(*config.stake_offset_m) * (1.0 if rng.random() < 0.5 else -1.0)
         xy = np.array([x, y]) + along * tangent + rng.normal(0.0, 0.02) * normal

@@ -121,13 +121,13 @@ def test_motion_blur_smears_when_turning(sim, renderer):
     assert grad(blurred) < 0.8 * grad(sharp)
 
 
-def test_stakes_are_drawn_and_hide_what_is_behind_them_but_are_not_trunks_of_the_truth(sim):
+def test_stakes_are_drawn_and_hide_what_is_behind_them_but_are_not_trunks_of_the_truth(sim, renderer):
     from vitrude.sim.render import M_STAKE
 
     staked = plan_simulation(
         load_scene("tiny", {"duration_s": 30.0, "camera": {"compressed": False}, "world": {"stake_fraction": 0.8}})
     )
-    plain_renderer, staked_renderer = make_renderer(sim), make_renderer(staked)
+    plain_renderer, staked_renderer = renderer, make_renderer(staked)  # the module's plain renderer
     is_stake = staked.world.plants.is_stake
     stake_px = more_hidden = 0
     for index in (5, 20, 60):
