@@ -290,6 +290,18 @@ class _Object:
     trunk_id: int | None = None
 
 
+class _Detections:
+    """A keyframe's detections as continuity tests them, what depends on each alone computed
+    once: ``items``, their (2, 2) continuity noise ``local_covs``, chi-square ``gates`` (1 dof
+    without a range, 2 with) and log widths (rad; NaN: none)."""
+
+    def __init__(self, items: list[Measurement], local_cov, gate_probability: float) -> None:
+        self.items = items
+        self.local_covs = [local_cov(m) for m in items]
+        self.gates = [gate_chi2(gate_probability, 2 if m.range_m is not None else 1) for m in items]
+        self.log_widths = [math.nan if m.width_rad is None else math.log(m.width_rad) for m in items]
+
+
 @functools.lru_cache(maxsize=64)
 def gate_chi2(probability: float, dof: int) -> float:
     """The chi-square quantile of ``probability`` for ``dof`` degrees of freedom (remembered:
@@ -402,13 +414,11 @@ def mahalanobis2(
 ) -> float:
     """Squared Mahalanobis distance of a detection to a prediction (bearing only when the
     detection has no range); ``s_state`` (2, 2) is the prediction's covariance."""
-    if m.range_m is None:
-        nu = np.array([float(wrap_angle_rad(m.bearing_rad - z_pred[0]))])
-        s = s_state[:1, :1] + r_meas[:1, :1]
-    else:
-        nu = np.array([float(wrap_angle_rad(m.bearing_rad - z_pred[0])), m.range_m - z_pred[1]])
-        s = s_state + r_meas
-    return float(nu @ np.linalg.solve(s, nu))
+    if m.range_m is None:  # one dimension: nu (nu / s) is what a 1 x 1 solve gives, to the bit
+        nu_b = float(wrap_angle_rad(m.bearing_rad - z_pred[0]))
+        return nu_b * (nu_b / float(s_state[0, 0] + r_meas[0, 0]))
+    nu = np.array([float(wrap_angle_rad(m.bearing_rad - z_pred[0])), m.range_m - z_pred[1]])
+    return float(nu @ np.linalg.solve(s_state + r_meas, nu))
 
 
 def _as_observations(sightings: list[tuple[int, Measurement]]):
@@ -840,12 +850,11 @@ class AssociatingSlam:
             rows = [i for i in range(len(measurements)) if i not in continued]
             if not tier or not rows:
                 continue
+            candidates = _Detections([measurements[i] for i in rows], self._local_cov, self.settings.gate_probability)
             cost = np.full((len(rows), len(tier)), _NO_MATCH)
             for c, j in enumerate(tier):
-                for r, i in enumerate(rows):
-                    cost[r, c] = self._continuity_cost(recent[j], predictors[j], pose, measurements[i], widths[j])
-            gated = self._gated(cost, [measurements[i] for i in rows], self.settings.gate_probability)
-            for r, c in assign(gated, _NO_MATCH):
+                cost[:, c] = self._continuity_costs(recent[j], predictors[j], pose, candidates, widths[j])
+            for r, c in assign(cost, _NO_MATCH):
                 i, obj = rows[r], recent[tier[c]]
                 continued.add(i)
                 self._attach(obj, pose_id, measurements[i])
@@ -923,29 +932,35 @@ class AssociatingSlam:
             [(x, c + drift**2 * (latest - p) * np.eye(2)) for (p, _m), (x, c) in zip(ranged, points, strict=True)]
         )
 
-    def _continuity_cost(
+    def _continuity_costs(
         self,
         obj: _Object,
         predictor,
         pose: NDArray[np.float64],
-        m: Measurement,
+        detections: _Detections,
         width: tuple[float, float] | None = None,
-    ) -> float:
-        """Squared Mahalanobis distance of ``m`` to what ``obj`` predicts (``_predictor``), plus
-        the width cue's capped term when ``width`` (``_width_prediction``) and ``m`` have one."""
-        r_loc = self._local_cov(m)
-        gap = self._keyframe - obj.last_keyframe + 1
-        drift = (self.settings.local_drift_m_per_keyframe * gap) ** 2 * np.eye(2)
+    ) -> NDArray[np.float64]:
+        """(D,) each detection's squared Mahalanobis distance to what ``obj`` predicts
+        (``_predictor``), plus the width cue's capped term when ``width``
+        (``_width_prediction``) and the detection have one; no-match beyond the detection's gate.
+        What depends on ``obj`` alone is computed once, the same to the bit as per pair."""
+        out = np.full(len(detections.items), _NO_MATCH)
         if predictor is None:
-            d2 = self._ray_cost(obj, pose, m)
+            d2s = self._ray_costs(obj, pose, detections)
         else:
+            gap = self._keyframe - obj.last_keyframe + 1
+            drift = (self.settings.local_drift_m_per_keyframe * gap) ** 2 * np.eye(2)
             point, cov = predictor
             z, _h_pose, h_lm = predict(pose, point)
-            d2 = mahalanobis2(m, z, h_lm @ (cov + drift) @ h_lm.T, r_loc)
-        if width is None or m.width_rad is None or d2 >= _NO_MATCH:
-            return d2
-        log_width, variance = width
-        return d2 + min((math.log(m.width_rad) - log_width) ** 2 / variance, self.settings.width_cost_cap)
+            s_state = h_lm @ (cov + drift) @ h_lm.T
+            d2s = [mahalanobis2(m, z, s_state, r) for m, r in zip(detections.items, detections.local_covs, strict=True)]
+        for k, (d2, m, gate) in enumerate(zip(d2s, detections.items, detections.gates, strict=True)):
+            if width is not None and m.width_rad is not None and d2 < _NO_MATCH:
+                log_width, variance = width
+                d2 = d2 + min((detections.log_widths[k] - log_width) ** 2 / variance, self.settings.width_cost_cap)
+            if d2 < gate:
+                out[k] = d2
+        return out
 
     def _width_prediction(self, obj: _Object, predictor, pose: NDArray[np.float64]) -> tuple[float, float] | None:
         """The log apparent width (rad) ``obj`` predicts at ``pose`` and its variance, from the
@@ -1003,26 +1018,38 @@ class AssociatingSlam:
         info += np.eye(2) / self.settings.max_range_m**2  # bounded along the rays
         return point, np.linalg.inv(info)
 
-    def _ray_cost(self, obj: _Object, pose: NDArray[np.float64], m: Measurement) -> float:
-        """A bearing-only track without a point: the change of the ray's direction in the map,
-        in sigmas (the smallest change continues a track). Rays that clearly diverge (they meet
-        behind a camera or beyond ``max_range_m``, with more parallax than the noise explains)
-        do not match."""
+    def _ray_costs(self, obj: _Object, pose: NDArray[np.float64], detections: _Detections) -> list[float]:
+        """A bearing-only track without a point, per detection: the change of the ray's
+        direction in the map, in sigmas, squared (the smallest change continues a track). Rays
+        that clearly diverge (they meet behind a camera or beyond ``max_range_m``, with more
+        parallax than the noise explains) do not match; beyond its gate a detection's is not
+        looked at further (it cannot match either way)."""
         last_pose_id, last = obj.sightings[-1]
         origin = self._pose(last_pose_id)
         depth = self._ray_depth(origin, last, pose)
         predicted, spread = (origin[2] + last.bearing_rad - pose[2], 0.0) if depth is None else depth
-        change = float(wrap_angle_rad(predicted - m.bearing_rad))
-        sigma = math.hypot(math.sqrt(self._local_cov(m)[0, 0] + self._local_cov(last)[0, 0]), spread)
-        if abs(change) > 3.0 * sigma:
-            poses = np.array([origin, pose])
-            bearings = np.array([last.bearing_rad, m.bearing_rad])
-            point = triangulate(poses, bearings)
-            if point is None or not in_front_of_all(point, poses, bearings):
-                return _NO_MATCH
-            if math.hypot(point[0] - pose[0], point[1] - pose[1]) > self.settings.max_range_m:
-                return _NO_MATCH
-        return (change / sigma) ** 2
+        last_variance = self._local_cov(last)[0, 0]
+        out = []
+        for m, local, gate in zip(detections.items, detections.local_covs, detections.gates, strict=True):
+            change = float(wrap_angle_rad(predicted - m.bearing_rad))
+            sigma = math.hypot(math.sqrt(local[0, 0] + last_variance), spread)
+            d2 = (change / sigma) ** 2
+            if abs(change) > 3.0 * sigma and d2 < gate and self._rays_diverge(origin, last, pose, m):
+                d2 = _NO_MATCH
+            out.append(d2)
+        return out
+
+    def _rays_diverge(
+        self, origin: NDArray[np.float64], last: Measurement, pose: NDArray[np.float64], m: Measurement
+    ) -> bool:
+        """Whether ``last``'s ray from ``origin`` and ``m``'s from ``pose`` meet nowhere a trunk
+        could be: behind either camera, or beyond ``max_range_m`` from ``pose``."""
+        poses = np.array([origin, pose])
+        bearings = np.array([last.bearing_rad, m.bearing_rad])
+        point = triangulate(poses, bearings)
+        if point is None or not in_front_of_all(point, poses, bearings):
+            return True
+        return math.hypot(point[0] - pose[0], point[1] - pose[1]) > self.settings.max_range_m
 
     def _ray_depth(
         self, origin: NDArray[np.float64], last: Measurement, pose: NDArray[np.float64]

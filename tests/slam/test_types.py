@@ -15,6 +15,18 @@ def test_wrap_angle_is_in_half_open_interval():
     assert wrapped[5] == pytest.approx(7.0 - 2 * math.pi)
 
 
+def test_a_wrapped_float_is_the_wrapped_array_to_the_bit():
+    # the scalar path (Python's modulo) must give what the array path (numpy's) gives: the back
+    # end's results may not depend on which one an angle took
+    rng = np.random.default_rng(3)
+    edges = [math.pi, -math.pi, 0.0, -0.0, 3 * math.pi, -2 * math.pi, np.nextafter(math.pi, 4.0), 1e-300]
+    angles = np.concatenate([rng.normal(0.0, 4.0, 20000), rng.uniform(-1e4, 1e4, 5000), edges])
+    scalar = np.array([wrap_angle_rad(float(a)) for a in angles])
+    assert isinstance(wrap_angle_rad(1.0), float) and isinstance(wrap_angle_rad(np.float64(7.0)), float)
+    assert scalar.tobytes() == wrap_angle_rad(angles).tobytes()
+    assert wrap_angle_rad(7) == pytest.approx(7.0 - 2 * math.pi)
+
+
 def test_pose_compose_inverse_between():
     a = Pose2D(1.0, 2.0, 0.5)
     b = Pose2D(-0.3, 0.7, -1.2)
