@@ -185,8 +185,15 @@ class AssociationSettings:
     # a pose hint (observe's: a particle filter's) is taken where at least this many more
     # detections fit a prior map's trunks unambiguously from it than from the graph's prediction
     # (over the detector's five vineyards from one start, 1: 0.53 m median, 2: 0.31;
-    # docs/benchmarks.md, session 18)
+    # docs/benchmarks.md, session 18) ...
     pose_hint_min_gain: int = 2
+    # ... but where the hint and the graph's prediction disagree beyond this chi-square
+    # probability (3 dof, their covariances summed), where the keyframe's detections fit the
+    # map better from it (each one's best d2 from the pose taken as exact, capped at its gate,
+    # summed): a graph lost in a turn claims centimetres where it is off by decimetres, and its
+    # wrong unambiguous fits can be as many as the filter's right ones (docs/benchmarks.md,
+    # session 24); None: by the count alone
+    pose_hint_disagreement_probability: float | None = 0.999
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -218,6 +225,10 @@ class AssociationSettings:
                 (self.prior_ambiguity_margin >= 0, "prior_ambiguity_margin must be >= 0"),
                 (self.prior_search_keyframes >= 1, "prior_search_keyframes must be >= 1"),
                 (self.pose_hint_min_gain >= 1, "pose_hint_min_gain must be >= 1"),
+                (
+                    self.pose_hint_disagreement_probability is None or 0 < self.pose_hint_disagreement_probability < 1,
+                    "pose_hint_disagreement_probability must be within (0, 1) (or None)",
+                ),
                 (
                     self.prior_fitted_ambiguity_margin is None or self.prior_fitted_ambiguity_margin >= 0,
                     "prior_fitted_ambiguity_margin must be >= 0 (or None)",
@@ -262,6 +273,7 @@ class AssociationDiagnostics:
     prior_trunks_activated: int = 0  # prior map trunks that came within reach (in the graph)
     pose_searches: int = 0  # correlative searches of the pose against a prior map (too few fit) ...
     pose_searches_fitted: int = 0  # ... and those after which enough fitted to fix the pose
+    pose_hints_apart: int = 0  # keyframes whose pose hint and the graph's prediction disagreed
     # keyframes whose detections were assigned from the pose hint (a particle filter's) rather
     # than the graph's prediction: more of them fitted there unambiguously
     pose_hints_taken: int = 0
@@ -1150,9 +1162,28 @@ class AssociatingSlam:
             return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= by]
 
         first = unambiguous(measurements, pose, cov)
-        if self._pose_hint is not None and len(first) + self.settings.pose_hint_min_gain <= len(measurements):
-            hinted = unambiguous(measurements, *self._pose_hint)  # (else it could not fit enough more)
-            if len(hinted) >= len(first) + self.settings.pose_hint_min_gain:
+
+        def misfit(at: NDArray[np.float64]) -> float:
+            """The detections' best d2 to a trunk from ``at`` taken as exact, each capped at
+            its gate, summed: how well the keyframe fits the map from there."""
+            costs = predicted_d2(measurements, at, np.zeros((3, 3)), points, point_covs)
+            costs += self._width_costs(measurements, at, points, width_model)
+            return float(np.minimum(costs.min(axis=1), gates_of(measurements)).sum())
+
+        first = unambiguous(measurements, pose, cov)
+        if self._pose_hint is not None:
+            hint, hint_cov = self._pose_hint
+            if self._apart(pose, cov, hint, hint_cov):
+                # the graph, lost, claims centimetres where it is off by decimetres, and its
+                # wrong fits can be as many as the hint's right ones: the better fit decides
+                self.diagnostics.pose_hints_apart += 1
+                take = misfit(hint) < misfit(pose)
+                hinted = unambiguous(measurements, hint, hint_cov) if take else first
+            else:
+                need = len(first) + self.settings.pose_hint_min_gain
+                hinted = unambiguous(measurements, hint, hint_cov) if need <= len(measurements) else first
+                take = len(hinted) >= need
+            if take:
                 (pose, cov), first = self._pose_hint, hinted
                 self.diagnostics.pose_hints_taken += 1
         if len(first) >= _MIN_POSE_FIT:
@@ -1176,6 +1207,21 @@ class AssociatingSlam:
             (i, trunks[j])
             for i, j in unambiguous(measurements, pose, cov, margin if fitted_margin is None else fitted_margin)
         ]
+
+    def _apart(
+        self,
+        pose: NDArray[np.float64],
+        cov: NDArray[np.float64],
+        hint: NDArray[np.float64],
+        hint_cov: NDArray[np.float64],
+    ) -> bool:
+        """Whether the graph's prediction (pose, (3, 3) cov) and the pose hint disagree beyond
+        ``pose_hint_disagreement_probability`` (chi-square, 3 dof, their covariances summed)."""
+        probability = self.settings.pose_hint_disagreement_probability
+        if probability is None:
+            return False
+        diff = np.array([hint[0] - pose[0], hint[1] - pose[1], wrap_angle_rad(float(hint[2] - pose[2]))])
+        return float(diff @ np.linalg.solve(cov + hint_cov, diff)) > gate_chi2(probability, 3)
 
     def _search_pose(
         self,

@@ -17,10 +17,12 @@ fit from it (a graph lost in a turn comes back).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -74,11 +76,22 @@ class PriorMapSettings:
     # its settings
     particle_filter: bool = True
     particles: ParticleSettings = field(default_factory=ParticleSettings)
+    # iSAM2's step against a map, in place of slam.isam2_optimizer (None: that one). The map's
+    # trunks hold the graph, so Gauss-Newton's steps do not overshoot as they can from fresh
+    # bearing-only trunks, and its back-substitution stays local where dogleg's step costs the
+    # whole graph every update: a 40-minute run localizes in 0.40x the time; on 17 of the
+    # simulator's 18 draws against a survey the same to the millimetre, the five detector
+    # vineyards too (docs/benchmarks.md, session 24)
+    isam2_optimizer: Literal["dogleg", "gauss-newton"] | None = "gauss-newton"
 
     def __post_init__(self) -> None:
         check_settings(
             "prior map settings",
             (
+                (
+                    self.isam2_optimizer in (None, "dogleg", "gauss-newton"),
+                    "isam2_optimizer must be dogleg, gauss-newton or None",
+                ),
                 (self.sigma_m is None or self.sigma_m > 0, "sigma_m must be > 0 (or None)"),
                 (self.odometry_covariance_factor > 0, "odometry_covariance_factor must be > 0"),
                 (self.start_sigma_m > 0 and self.start_sigma_deg > 0, "start sigmas must be > 0"),
@@ -243,6 +256,8 @@ def _solve(
         p = settings.prior_map
         first_sigmas = np.array([p.start_sigma_m, p.start_sigma_m, math.radians(p.start_sigma_deg)])
         odometry_scale *= p.odometry_covariance_factor
+        if p.isam2_optimizer is not None:
+            slam_settings = dataclasses.replace(slam_settings, isam2_optimizer=p.isam2_optimizer)
     ad = sensor_adjoint(sensor_xy_m)
     front = AssociatingSlam(LandmarkSlam(slam_settings), settings.association)
     if prior_map is not None:
@@ -319,6 +334,7 @@ def _solve(
         "odometry_scale_rejected": d.odometry_scale_rejected,
         "landmark_covariances": d.landmark_covariances,
         "isam2_rebuilds": list(d.isam2_rebuilds),
+        "isam2_optimizer": slam_settings.isam2_optimizer,  # the step that ran (prior_map's against a map)
         "total_s": time.perf_counter() - t0,
         "association": dict(vars(front.diagnostics)),
     }

@@ -610,7 +610,12 @@ def localize(
             f"against the prior map: {p['trunks_seen']} of its {p['trunks']} trunks seen "
             f"({p['observations_of_prior_trunks']} bearings), {p['new_trunks']} new trunks; "
             f"the pose searched for at {a['pose_searches']} keyframes, fixed after {a['pose_searches_fitted']}"
-            + (f"; the particle filter's pose taken at {a['pose_hints_taken']}" if "particle_resamples" in p else "")
+            + (
+                f"; the particle filter's pose taken at {a['pose_hints_taken']} "
+                f"(apart from the graph's at {a['pose_hints_apart']})"
+                if "particle_resamples" in p
+                else ""
+            )
         )
     if summary["diameters_camera_unread"]:
         _echo(

@@ -640,19 +640,28 @@ def _irregular_rows(seed=1, length_m=32.0):
 
 def test_a_pose_hint_brings_the_graph_back_after_a_slip_and_a_wrong_one_does_not_lead_it_astray():
     """Against a survey, the wheels slip 1 m at step 50: the graph alone is lost for good
-    (measured 0.85-1.01 m off from step 70 on); given the true pose as a hint (5 cm, 0.5 deg:
-    as a particle filter's once it has the pose) it takes the hint where two more detections
-    fit from there (9 keyframes) and is back within 10 cm from step 80 on (measured 3 cm at
-    most; with pose_hint_min_gain=1 from step 60; the steps about the slip stay up to 0.94 m
-    off: a metre's slip is no Gaussian odometry error). Without the slip a hint a metre off is
-    taken at one keyframe and harms nothing (4.1 cm, 4.0 without)."""
+    (measured 0.85-1.01 m off from step 70 on). Given the true pose as a hint (5 cm, 0.5 deg:
+    as a particle filter's once it has the pose), far from the graph's prediction and fitting
+    the detections better, it is taken and the graph is back within 10 cm from step 55 on
+    (measured 7 cm at most, 3.4 cm from step 60; the steps just before the slip are pulled up
+    to 0.5 m off by the smoothing: a metre's slip is no Gaussian odometry error). By the count
+    of unambiguous fits alone (pose_hint_disagreement_probability=None) it takes the hint
+    where two more detections fit from there, and the graph is still 0.9 m off at step 60
+    (back from step 80 on). A hint a metre off, and the slip none, is never taken (apart from
+    the graph at every keyframe, it fits worse) and harms nothing (4.0 cm)."""
     trunks = _irregular_rows()
     cov = np.diag([0.05**2, 0.05**2, math.radians(0.5) ** 2])
     drive = partial(_drive, trunks, False, prior_map=_survey(trunks), n_steps=120, seen_within_m=12.0, max_range_m=8.0)
     lost, _truth, poses = drive(slip=(50, 1.0))
     assert _pose_errors_m(lost, poses)[70:].min() > 0.5
     back, _truth, poses = drive(slip=(50, 1.0), pose_hint=lambda _i, pose: (pose.copy(), cov))
-    assert _pose_errors_m(back, poses)[80:].max() < 0.1
-    assert back.diagnostics.pose_hints_taken > 0
+    assert _pose_errors_m(back, poses)[55:].max() < 0.1
+    assert back.diagnostics.pose_hints_taken > 0 and back.diagnostics.pose_hints_apart > 0
+    by_count, _truth, poses = drive(
+        slip=(50, 1.0), pose_hint=lambda _i, pose: (pose.copy(), cov), pose_hint_disagreement_probability=None
+    )
+    errors = _pose_errors_m(by_count, poses)
+    assert errors[60] > 0.5 and errors[80:].max() < 0.1 and by_count.diagnostics.pose_hints_apart == 0
     misled, _truth, poses = drive(pose_hint=lambda _i, pose: (pose + [1.0, 0.0, 0.0], cov))
     assert _pose_errors_m(misled, poses).max() < 0.1
+    assert misled.diagnostics.pose_hints_taken == 0 and misled.diagnostics.pose_hints_apart > 100

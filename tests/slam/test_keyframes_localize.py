@@ -9,7 +9,7 @@ from slam.errors import RecordError
 from slam.io import format_associations_csv, format_trunk_map_csv, format_trunk_map_geojson, local_to_geodetic
 from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
 from slam.landmarks import DiameterSettings
-from slam.localize import LocalizeSettings, localize
+from slam.localize import LocalizeSettings, PriorMapSettings, localize
 from slam.metrics import association_scores, ate, map_scores
 from slam.smoother import SlamSettings
 from slam.types import BearingObservation, Odometry, Pose2D, Trajectory2D, TrunkMap
@@ -251,12 +251,32 @@ def test_localize_against_a_prior_map_keeps_its_ids_and_leaves_out_the_trunks_ne
     assert d["trunks"] == len(survey) and d["trunks_seen"] == len(seen) == len(ids) and d["new_trunks"] == 0
     own = [(t, j) for t, j in zip(result.trunk_ids, obs_truth, strict=True) if j >= 0 and 500 <= t < 500 + len(trunks)]
     assert np.mean([t == 500 + j for t, j in own]) >= 0.97, len(own)
+    assert result.diagnostics["isam2_optimizer"] == "gauss-newton"  # against a map (prior_map.isam2_optimizer)
+
+
+def test_against_a_prior_map_the_graph_steps_by_prior_maps_optimizer_or_by_slams():
+    """prior_map.isam2_optimizer replaces slam.isam2_optimizer against a map (None: slam's);
+    dogleg and Gauss-Newton both localize the alley run within 10 cm; without a map slam's
+    runs; a value neither names is one error."""
+    from dataclasses import replace
+
+    odometry, observations, _obs_truth, truth, stamps, trunks, _d, settings = _alley_run()
+    survey = _survey_of(trunks, 0.02)
+    reference = Trajectory2D(stamps, truth)
+    for optimizer, expected in ((None, "dogleg"), ("dogleg", "dogleg"), ("gauss-newton", "gauss-newton")):
+        chosen = replace(settings, prior_map=replace(settings.prior_map, isam2_optimizer=optimizer))
+        result = localize(odometry, observations, chosen, tuple(truth[0]), prior_map=survey)
+        assert result.diagnostics["isam2_optimizer"] == expected
+        assert ate(result.trajectory, reference, align=False).max_m < 0.1, optimizer
+    assert settings.slam.isam2_optimizer == "dogleg"
+    assert localize(odometry, observations, settings, tuple(truth[0])).diagnostics["isam2_optimizer"] == "dogleg"
+    with pytest.raises(RecordError, match="isam2_optimizer"):
+        PriorMapSettings(isam2_optimizer="newton")  # type: ignore[arg-type]
 
 
 def test_a_prior_map_without_covariances_needs_one_sigma_and_no_post_run_loop_closure():
     from dataclasses import replace
 
-    from slam.localize import PriorMapSettings
     from slam.loop_closure import RegistrationSettings
 
     odometry, observations, _truth, truth, _stamps, trunks, _d, settings = _alley_run()

@@ -458,8 +458,9 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     said = f"searched for at {searched['pose_searches']} keyframes, fixed after {searched['pose_searches_fitted']}"
     assert said in done.stdout
     assert summary["settings"]["prior_map"]["particle_filter"] is True  # the default
-    taken = searched["pose_hints_taken"]
-    assert f"the particle filter's pose taken at {taken}" in done.stdout
+    taken, apart = searched["pose_hints_taken"], searched["pose_hints_apart"]
+    assert f"the particle filter's pose taken at {taken} (apart from the graph's at {apart})" in done.stdout
+    assert summary["diagnostics"]["isam2_optimizer"] == "gauss-newton"  # against a map
     without = run(
         *command, str(tmp_path / "nopf"), "--prior-map", str(survey), "--prior-map-sigma-m", "0.02",
         "--start-pose", "-1,0.2,0", "--no-particle-filter",
