@@ -275,7 +275,8 @@ class AssociationDiagnostics:
     pose_searches_fitted: int = 0  # ... and those after which enough fitted to fix the pose
     pose_hints_apart: int = 0  # keyframes whose pose hint and the graph's prediction disagreed
     # keyframes whose detections were assigned from the pose hint (a particle filter's) rather
-    # than the graph's prediction: more of them fitted there unambiguously
+    # than the graph's prediction: more of them fitted there unambiguously, or, the two apart,
+    # they fitted the map better from there
     pose_hints_taken: int = 0
 
 
@@ -862,10 +863,10 @@ class AssociatingSlam:
             rows = [i for i in range(len(measurements)) if i not in continued]
             if not tier or not rows:
                 continue
-            candidates = _Detections([measurements[i] for i in rows], self._local_cov, self.settings.gate_probability)
+            detections = _Detections([measurements[i] for i in rows], self._local_cov, self.settings.gate_probability)
             cost = np.full((len(rows), len(tier)), _NO_MATCH)
             for c, j in enumerate(tier):
-                cost[:, c] = self._continuity_costs(recent[j], predictors[j], pose, candidates, widths[j])
+                cost[:, c] = self._continuity_costs(recent[j], predictors[j], pose, detections, widths[j])
             for r, c in assign(cost, _NO_MATCH):
                 i, obj = rows[r], recent[tier[c]]
                 continued.add(i)
@@ -966,9 +967,9 @@ class AssociatingSlam:
             z, _h_pose, h_lm = predict(pose, point)
             s_state = h_lm @ (cov + drift) @ h_lm.T
             d2s = [mahalanobis2(m, z, s_state, r) for m, r in zip(detections.items, detections.local_covs, strict=True)]
+        log_width, variance = (math.nan, math.nan) if width is None else width
         for k, (d2, m, gate) in enumerate(zip(d2s, detections.items, detections.gates, strict=True)):
             if width is not None and m.width_rad is not None and d2 < _NO_MATCH:
-                log_width, variance = width
                 d2 = d2 + min((detections.log_widths[k] - log_width) ** 2 / variance, self.settings.width_cost_cap)
             if d2 < gate:
                 out[k] = d2
@@ -1160,8 +1161,6 @@ class AssociatingSlam:
             costs = predicted_d2(ms, at_pose, at_cov, points, point_covs)
             costs += self._width_costs(ms, at_pose, points, width_model)
             return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= by]
-
-        first = unambiguous(measurements, pose, cov)
 
         def misfit(at: NDArray[np.float64]) -> float:
             """The detections' best d2 to a trunk from ``at`` taken as exact, each capped at
