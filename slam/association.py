@@ -1162,12 +1162,14 @@ class AssociatingSlam:
             costs += self._width_costs(ms, at_pose, points, width_model)
             return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= by]
 
+        gates = gates_of(measurements)
+
         def misfit(at: NDArray[np.float64]) -> float:
             """The detections' best d2 to a trunk from ``at`` taken as exact, each capped at
             its gate, summed: how well the keyframe fits the map from there."""
             costs = predicted_d2(measurements, at, np.zeros((3, 3)), points, point_covs)
             costs += self._width_costs(measurements, at, points, width_model)
-            return float(np.minimum(costs.min(axis=1), gates_of(measurements)).sum())
+            return float(np.minimum(costs.min(axis=1), gates).sum())
 
         first = unambiguous(measurements, pose, cov)
         if self._pose_hint is not None:

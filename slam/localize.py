@@ -17,11 +17,10 @@ fit from it (a graph lost in a turn comes back).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -257,7 +256,7 @@ def _solve(
         first_sigmas = np.array([p.start_sigma_m, p.start_sigma_m, math.radians(p.start_sigma_deg)])
         odometry_scale *= p.odometry_covariance_factor
         if p.isam2_optimizer is not None:
-            slam_settings = dataclasses.replace(slam_settings, isam2_optimizer=p.isam2_optimizer)
+            slam_settings = replace(slam_settings, isam2_optimizer=p.isam2_optimizer)
     ad = sensor_adjoint(sensor_xy_m)
     front = AssociatingSlam(LandmarkSlam(slam_settings), settings.association)
     if prior_map is not None:
