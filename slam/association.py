@@ -833,8 +833,8 @@ class AssociatingSlam:
     ) -> None:
         """Associate the detections of the latest pose: continue recent objects, start tracks,
         promote or merge tracks that have enough sightings. ``pose_hint``: the latest pose
-        (x, y, yaw) and its (3, 3) covariance from elsewhere (a particle filter against the
-        prior map, ``slam.particle_filter``): where ``pose_hint_min_gain`` more detections fit a
+        (x, y, yaw) and its (3, 3) covariance in its tangent, from elsewhere (a particle filter
+        against the prior map, ``slam.particle_filter``): where ``pose_hint_min_gain`` more detections fit a
         prior map's trunks unambiguously from it than from the graph's prediction, they are
         assigned from it (the graph's estimate, once lost, does not come back by itself)."""
         self._pose_hint = pose_hint
@@ -1217,11 +1217,12 @@ class AssociatingSlam:
         hint_cov: NDArray[np.float64],
     ) -> bool:
         """Whether the graph's prediction (pose, (3, 3) cov) and the pose hint disagree beyond
-        ``pose_hint_disagreement_probability`` (chi-square, 3 dof, their covariances summed)."""
+        ``pose_hint_disagreement_probability`` (chi-square, 3 dof, their covariances summed:
+        both in their pose's tangent, and the hint taken in the prediction's)."""
         probability = self.settings.pose_hint_disagreement_probability
         if probability is None:
             return False
-        diff = np.array([hint[0] - pose[0], hint[1] - pose[1], wrap_angle_rad(float(hint[2] - pose[2]))])
+        diff = pose2(pose).localCoordinates(pose2(hint))
         return float(diff @ np.linalg.solve(cov + hint_cov, diff)) > gate_chi2(probability, 3)
 
     def _search_pose(

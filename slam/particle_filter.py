@@ -96,9 +96,11 @@ class ParticleLocalizer:
         self.resamples = 0
 
     def start(self, pose_xyyaw: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
-        """Draw the cloud about ``pose_xyyaw`` (3,) with ``covariance`` (3, 3)."""
-        noise = self.rng.multivariate_normal(np.zeros(3), covariance, self.settings.count)
-        self.poses = np.asarray(pose_xyyaw, np.float64)[None, :] + noise
+        """Draw the cloud about ``pose_xyyaw`` (3,) with ``covariance`` (3, 3) in the pose's
+        tangent (its own frame, as GTSAM's: x ahead, y to the left, then yaw)."""
+        pose = np.asarray(pose_xyyaw, np.float64)
+        noise = self.rng.multivariate_normal(np.zeros(3), turned(covariance, float(pose[2])), self.settings.count)
+        self.poses = pose[None, :] + noise
         self.poses[:, 2] = wrap_angle_rad(self.poses[:, 2])
         self.log_weights = np.zeros(self.settings.count)
 
@@ -185,14 +187,24 @@ class ParticleLocalizer:
         self.resamples += 1
 
     def estimate(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The cloud's weighted mean pose (3,) (yaw the circular mean) and its (3, 3) covariance."""
+        """The cloud's weighted mean pose (3,) (yaw the circular mean) and its (3, 3) covariance
+        in the mean pose's tangent (its own frame, as GTSAM's marginals and ``start``'s)."""
         w = np.exp(self.log_weights - self.log_weights.max())
         w /= w.sum()
         yaw = math.atan2(float(w @ np.sin(self.poses[:, 2])), float(w @ np.cos(self.poses[:, 2])))
         mean = np.array([float(w @ self.poses[:, 0]), float(w @ self.poses[:, 1]), yaw])
         dev = self.poses - mean
         dev[:, 2] = wrap_angle_rad(dev[:, 2])
-        return mean, (dev * w[:, None]).T @ dev
+        return mean, turned((dev * w[:, None]).T @ dev, -yaw)
+
+
+def turned(covariance: NDArray[np.float64], yaw_rad: float) -> NDArray[np.float64]:
+    """A pose's (3, 3) covariance (x m, y m, yaw rad) with its (x, y) block turned by
+    ``yaw_rad``: from a pose's tangent (its own frame) into the map's by the pose's yaw, back
+    by minus it (first order in the pose's own spread)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    j = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return j @ np.asarray(covariance, np.float64) @ j.T
 
 
 @numba.njit(cache=True, nogil=True)

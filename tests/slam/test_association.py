@@ -665,3 +665,15 @@ def test_a_pose_hint_brings_the_graph_back_after_a_slip_and_a_wrong_one_does_not
     misled, _truth, poses = drive(pose_hint=lambda _i, pose: (pose + [1.0, 0.0, 0.0], cov))
     assert _pose_errors_m(misled, poses).max() < 0.1
     assert misled.diagnostics.pose_hints_taken == 0 and misled.diagnostics.pose_hints_apart > 100
+
+
+def test_the_graphs_pose_and_the_hint_are_compared_in_the_poses_own_frame():
+    """Heading up the map's y, 0.5 m uncertain along the heading and 2 cm across (both
+    covariances in the pose's tangent, as GTSAM's marginals and the particle filter's): a hint
+    0.3 m ahead agrees with the prediction, one 0.3 m to the side does not."""
+    front = AssociatingSlam(LandmarkSlam(SlamSettings()), AssociationSettings())
+    pose = np.array([2.0, 1.0, math.pi / 2])
+    cov = np.diag([0.5**2, 0.02**2, math.radians(1.0) ** 2])
+    hint_cov = np.diag([0.02**2, 0.02**2, math.radians(0.5) ** 2])
+    assert not front._apart(pose, cov, pose + [0.0, 0.3, 0.0], hint_cov)
+    assert front._apart(pose, cov, pose + [-0.3, 0.0, 0.0], hint_cov)

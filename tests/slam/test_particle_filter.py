@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from slam.errors import RecordError, SlamError
-from slam.particle_filter import ParticleLocalizer, ParticleSettings
+from slam.particle_filter import ParticleLocalizer, ParticleSettings, turned
 from slam.types import wrap_angle_rad
 
 
@@ -112,6 +112,25 @@ def test_without_detections_the_cloud_spreads_with_the_odometry():
     np.testing.assert_allclose(pose[:2], [3.0, 0.0], atol=0.05)
     assert after[1, 1] > 5 * before[1, 1]  # the heading's spread swings the cloud sideways too
     assert pf.resamples == 0
+
+
+def test_the_clouds_covariance_is_in_the_poses_own_frame_as_the_graphs():
+    """Started heading up the map's y with 20 cm along the heading and 1 cm across (GTSAM's
+    tangent, as the graph's marginals): the cloud spreads along the map's y, and the estimate
+    gives the spread back in the pose's frame."""
+    points, diameters = _rows()
+    pf = ParticleLocalizer(points, diameters, ParticleSettings(count=4000))
+    pf.start(np.array([1.0, 2.0, math.pi / 2]), np.diag([0.2**2, 0.01**2, 1e-6]))
+    np.testing.assert_allclose([pf.poses[:, 0].std(), pf.poses[:, 1].std()], [0.01, 0.2], rtol=0.1)
+    _pose, cov = pf.estimate()
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), [0.2, 0.01, 1e-3], rtol=0.1)
+
+
+def test_turning_a_covariance_by_a_yaw_and_back_is_the_identity():
+    cov = np.array([[0.04, 0.01, 0.002], [0.01, 0.02, -0.001], [0.002, -0.001, 0.003]])
+    np.testing.assert_allclose(turned(turned(cov, 0.7), -0.7), cov, atol=1e-15)
+    quarter = turned(cov, math.pi / 2)  # x ahead becomes the map's y
+    np.testing.assert_allclose(np.diag(quarter), [0.02, 0.04, 0.003], atol=1e-15)
 
 
 def test_a_keyframe_without_detections_changes_no_weight():
