@@ -464,6 +464,10 @@ def fuse_points(points: list[tuple[NDArray[np.float64], NDArray[np.float64]]]):
 
 
 _MIN_POSE_FIT = 3  # detections of a prior map's trunks that fix a pose
+# how far the graph may move a prior map's trunk from its surveyed place: this many of its
+# larger sigma plus a metre (_prior_near; a 5 cm survey's trunk 1.5 m, 30 of its sigmas)
+_PRIOR_MOVE_SIGMAS = 10.0
+_PRIOR_MOVE_M = 1.0
 _GRID_XY_M = 0.05  # the correlative pose search's steps
 _GRID_YAW_RAD = math.radians(0.25)
 _IDENTITY = gtsam.Pose2()
@@ -729,6 +733,7 @@ class AssociatingSlam:
         self._prior_diameter = np.zeros(0)
         self._prior_active = np.zeros(0, bool)
         self._prior_index: dict[int, int] = {}
+        self._prior_move_m: NDArray[np.float64] | None = None  # _prior_near's, per trunk
         self._prior_new_trunks = True
         # the latest keyframes' (keyframe, pose id, detections) for the correlative search when lost
         self._search_window: deque[tuple[int, int, list[Measurement]]] = deque(maxlen=settings.prior_search_keyframes)
@@ -1320,8 +1325,8 @@ class AssociatingSlam:
         if prior_only:
             reach += self.settings.prior_activation_margin_m
         out = []
-        for t in self.slam.landmark_ids:
-            if t in seen_now or (prior_only and t not in self._prior_index):
+        for t in self._prior_near(pose, reach) if prior_only else self.slam.landmark_ids:
+            if t in seen_now:
                 continue
             if not self.slam.isam.valueExists(landmark_key(t)):
                 continue
@@ -1329,6 +1334,17 @@ class AssociatingSlam:
             if math.hypot(xy[0] - pose[0], xy[1] - pose[1]) <= reach:
                 out.append(t)
         return out
+
+    def _prior_near(self, pose: NDArray[np.float64], reach_m: float) -> list[int]:
+        """The prior map's trunk ids (ascending) whose surveyed place is within ``reach_m`` of
+        ``pose`` plus how far the graph may have moved them (``_PRIOR_MOVE_SIGMAS`` times the
+        larger sigma of their covariance, and ``_PRIOR_MOVE_M``): a scan of the map's arrays
+        that spares the graph's estimate of every trunk far away."""
+        if self._prior_move_m is None:
+            sigmas = np.sqrt(np.linalg.eigvalsh(self._prior_cov)[:, -1]) if len(self._prior_cov) else np.zeros(0)
+            self._prior_move_m = _PRIOR_MOVE_M + _PRIOR_MOVE_SIGMAS * sigmas
+        near = np.hypot(*(self._prior_xy - pose[:2]).T) <= reach_m + self._prior_move_m
+        return sorted(int(t) for t in self._prior_ids[near])
 
     def _landmark(self, trunk_id: int) -> NDArray[np.float64]:
         """A trunk's current estimate, cached until the next update."""
