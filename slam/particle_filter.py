@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numba
 import numpy as np
@@ -48,6 +49,16 @@ class ParticleSettings:
     width_narrow_cost_cap: float | None = 0.0
     width_wide_cost_cap: float | None = None
     resample_fraction: float = 0.5  # resample when the effective number falls below this
+    # KLD-sampling (Fox, IJRR 2003): each resampling draws as many particles as bound, with
+    # kld_confidence, the KL divergence between the cloud's histogram (bins kld_bin_m x
+    # kld_bin_m x kld_bin_deg) and the posterior's by kld_error; at least min_count (None:
+    # always count), at most count. A cloud that has the pose needs few, one spread along a
+    # row of look-alike trunks many (min_count above count: count)
+    min_count: int | None = 250
+    kld_error: float = 0.05
+    kld_confidence: float = 0.99
+    kld_bin_m: float = 0.2
+    kld_bin_deg: float = 5.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -65,6 +76,10 @@ class ParticleSettings:
                     "width_narrow_cost_cap and width_wide_cost_cap must be >= 0 (or None)",
                 ),
                 (0 < self.resample_fraction <= 1, "resample_fraction must be in (0, 1]"),
+                (self.min_count is None or self.min_count >= 10, "min_count must be >= 10 (or None)"),
+                (0 < self.kld_error < 1, "kld_error must be in (0, 1)"),
+                (0.5 < self.kld_confidence < 1, "kld_confidence must be in (0.5, 1)"),
+                (self.kld_bin_m > 0 and self.kld_bin_deg > 0, "kld_bin_m and kld_bin_deg must be > 0"),
             ),
         )
 
@@ -178,13 +193,34 @@ class ParticleLocalizer:
 
     def _resample(self, weights: NDArray[np.float64]) -> None:
         """Draw the cloud again from its normalised ``weights`` (P,): systematic resampling, one
-        random offset for all (the least variance of the usual schemes); the weights even after."""
-        n = len(weights)
-        positions = (self.rng.random() + np.arange(n)) / n
-        index = np.minimum(np.searchsorted(np.cumsum(weights), positions), n - 1)
+        random offset for all (the least variance of the usual schemes), as many particles as
+        ``kld_count`` asks of a draw of ``count``; the weights even after."""
+        cumulative = np.cumsum(weights)
+        offset = self.rng.random()
+        index = _systematic(cumulative, offset, self.settings.count)
+        if self.settings.min_count is not None:
+            n = self.kld_count(self.poses[index])
+            if n < len(index):
+                index = _systematic(cumulative, offset, n)
         self.poses = self.poses[index]
-        self.log_weights = np.zeros(n)
+        self.log_weights = np.zeros(len(index))
         self.resamples += 1
+
+    def kld_count(self, poses: NDArray[np.float64]) -> int:
+        """The particles KLD-sampling asks for a cloud of ``poses`` (P, 3): from k, the bins
+        they occupy, (k - 1) / (2 e) (1 - 2 / (9 (k - 1)) + sqrt(2 / (9 (k - 1))) z)^3 (the
+        Wilson-Hilferty chi-square quantile; e ``kld_error``, z the normal quantile of
+        ``kld_confidence``), within [``min_count``, ``count``]."""
+        s = self.settings
+        low = s.count if s.min_count is None else min(s.min_count, s.count)
+        bins = np.floor(poses / [s.kld_bin_m, s.kld_bin_m, math.radians(s.kld_bin_deg)]).astype(np.int64)
+        k = len(np.unique(bins, axis=0))
+        if k < 2:
+            return low
+        z = NormalDist().inv_cdf(s.kld_confidence)
+        a = 2.0 / (9.0 * (k - 1))
+        n = (k - 1) / (2.0 * s.kld_error) * (1.0 - a + math.sqrt(a) * z) ** 3
+        return int(min(max(math.ceil(n), low), s.count))
 
     def estimate(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The cloud's weighted mean pose (3,) (yaw the circular mean) and its (3, 3) covariance
@@ -205,6 +241,13 @@ def turned(covariance: NDArray[np.float64], yaw_rad: float) -> NDArray[np.float6
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     j = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return j @ np.asarray(covariance, np.float64) @ j.T
+
+
+def _systematic(cumulative: NDArray[np.float64], offset: float, n: int) -> NDArray[np.intp]:
+    """(n,) indices of a systematic draw from the weights' ``cumulative`` sum (P,) at
+    ``offset`` in [0, 1)."""
+    positions = (offset + np.arange(n)) / n
+    return np.minimum(np.searchsorted(cumulative, positions), len(cumulative) - 1)
 
 
 @numba.njit(cache=True, nogil=True)

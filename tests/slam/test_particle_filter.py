@@ -133,6 +133,46 @@ def test_turning_a_covariance_by_a_yaw_and_back_is_the_identity():
     np.testing.assert_allclose(np.diag(quarter), [0.02, 0.04, 0.003], atol=1e-15)
 
 
+def test_kld_sampling_draws_many_particles_while_the_cloud_is_spread_and_few_once_it_has_the_pose():
+    """Started 0.5 m off with a 0.3 m spread: the first resamplings keep most of the 1000
+    particles, and within a few keyframes the cloud has the pose on the minimum (measured:
+    250-278 from keyframe 4 on, seeds 2-4); with min_count None it keeps all 1000."""
+    points, diameters = _rows()
+
+    def counts(**settings):
+        rng = np.random.default_rng(3)
+        pf = ParticleLocalizer(points, diameters, ParticleSettings(count=1000, seed=3, **settings))
+        truth = np.zeros(3)
+        pf.start(truth + [0.5, 0.2, math.radians(2.0)], np.diag([0.3**2, 0.3**2, math.radians(3) ** 2]))
+        out = []
+        for k in range(30):
+            if k:
+                truth = truth + [0.3, 0.0, 0.0]
+                pf.predict(np.array([0.3, 0.0, 0.0]), np.diag([0.03**2, 0.02**2, math.radians(0.5) ** 2]))
+            pf.correct(*_detections(truth, points, diameters, rng))
+            out.append(len(pf.poses))
+        pose, _cov = pf.estimate()
+        return np.array(out), math.hypot(*(pose[:2] - truth[:2]))
+
+    adaptive, error = counts()
+    assert adaptive[1] > 500 and np.all(adaptive[10:] < 350), adaptive
+    assert error < 0.08
+    fixed, _error = counts(min_count=None)
+    assert np.all(fixed == 1000)
+
+
+def test_kld_count_grows_with_the_bins_the_cloud_occupies():
+    pf = ParticleLocalizer(*_rows(), ParticleSettings(count=2000, min_count=100))
+    rng = np.random.default_rng(0)
+    one_bin = np.full((500, 3), 0.01)
+    assert pf.kld_count(one_bin) == 100
+    spreads = [pf.kld_count(rng.normal(0.0, [sd, sd, sd / 10], (2000, 3))) for sd in (0.05, 0.1, 0.3, 1.0)]
+    assert spreads == sorted(spreads) and spreads[0] < 300 and spreads[-1] == 2000, spreads
+    # k = 100 bins in a row: (99 / 0.1) (1 - 2 / 891 + sqrt(2 / 891) 2.3263)^3 = 1346.55
+    row = np.column_stack([np.arange(100) * 0.2 + 0.1, np.full(100, 0.1), np.zeros(100)])
+    assert pf.kld_count(row) == 1347
+
+
 def test_a_keyframe_without_detections_changes_no_weight():
     points, diameters = _rows()
     pf = ParticleLocalizer(points, diameters, ParticleSettings(count=100))
