@@ -56,8 +56,10 @@ class SlamSettings:
     # association did better with it than with 1 on the vineyard runs (docs/benchmarks.md)
     relinearize_skip: int = 5
     # iSAM2's step: Powell's dogleg (a trust region) or GTSAM's default Gauss-Newton. Gauss-
-    # Newton steps from freshly triangulated bearing-only trunks can overshoot, and the run
-    # then ends in a different local minimum for a 1e-4 change of the inputs (docs/benchmarks.md)
+    # Newton steps from freshly triangulated bearing-only trunks overshot in session 4, and the
+    # run then ended in a different local minimum for a 1e-4 change of the inputs; on session
+    # 25's code they no longer do (vitrude's vineyard defaults take Gauss-Newton), but dogleg's
+    # step, which evaluates the whole graph every update, stays the cautious default here
     isam2_optimizer: Literal["dogleg", "gauss-newton"] = "dogleg"
     polish_max_iterations: int = 100
     # > 0: the final polish also estimates one odometry scale factor, with a prior of this sigma

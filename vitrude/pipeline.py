@@ -461,7 +461,7 @@ def localize_settings(
     of parallax before a bearing-only trunk is mapped, continuity over 8 keyframes, 4 sightings
     before a track is a trunk, trunks beyond ``max_range_m`` not mapped, the trunks' apparent
     widths a second continuity cue where the detections have them,
-    the odometry covariance times ``odometry_covariance_scale`` (default
+    iSAM2 stepping by Gauss-Newton, the odometry covariance times ``odometry_covariance_scale`` (default
     ``DEFAULT_ODOMETRY_COVARIANCE_SCALE``), the odometry's scale estimated
     with a prior of ``odometry_scale_prior_sigma`` (0: not estimated). No detection re-observes
     a trunk mapped long ago (online, in rows of look-alike trunks, most such decisions were
@@ -486,6 +486,10 @@ def localize_settings(
             landmark_prior_sigma_m=50.0,
             min_parallax_deg=5.0,
             odometry_scale_prior_sigma=odometry_scale_prior_sigma,
+            # without a map too: the five detector vineyards the same to the millimetre as
+            # dogleg, the simulator check's ten draws with the true ids the same (their own
+            # association either way), in a third of dogleg's time (docs/benchmarks.md, session 25)
+            isam2_optimizer="gauss-newton",
         ),
         # continuity means seen a moment ago: 8 keyframes (2.4 m of travel at 0.3 m); with 25 a
         # mapped trunk's ray took over the next trunk's track. A track becomes a trunk at 4
