@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -129,6 +130,14 @@ def main() -> None:
         help="the bearings measured from a sensor this far ahead and left of base_link (m), and localized so",
     )
     parser.add_argument(
+        "--start-offset",
+        type=float,
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("DX_M", "DY_M", "DYAW_DEG"),
+        help="the start given to the back end this far from the true one (map frame; see prior_map.start_sigma_m)",
+    )
+    parser.add_argument(
         "--decompose",
         action="store_true",
         help="also solve with our ids minus their mistakes, and with the true ids one trunk per pass",
@@ -172,7 +181,8 @@ def main() -> None:
     )
 
     prior = prior_map(args, trunk_ids, trunk_xy, trunk_diameters)
-    start = tuple(true_at_frames[0])
+    dx, dy, dyaw_deg = args.start_offset
+    start = tuple(true_at_frames[0] + [dx, dy, math.radians(dyaw_deg)])
     result = localize(odometry, observations, settings, start, prior_map=prior, sensor_xy_m=sensor_xy_m)
     # the true ids are the survey's ids (an earlier run's map has its own)
     oracle_prior = prior if args.survey_sigma_m is not None else None

@@ -268,6 +268,7 @@ def _solve(
             settings.prior_map.new_trunks,
         )
     particles = None if known_ids is not None else _particle_filter(prior_map, settings.prior_map)  # ids: no use
+    particle_counts: list[int] = []  # the cloud's size after each keyframe's correction (KLD-sampling)
     kf_stamps: list[int] = []
     last_pose = last_cov = None
     skipped = 0
@@ -296,6 +297,7 @@ def _solve(
             if particles is not None:
                 particles.correct(*_particle_inputs(measurements))
                 hint = particles.estimate()
+                particle_counts.append(len(particles.poses))
             front.observe(measurements, hint)
         else:
             for k in by_stamp[stamp]:
@@ -347,6 +349,9 @@ def _solve(
         }
         if particles is not None:
             diagnostics["prior_map"]["particle_resamples"] = particles.resamples
+            counts = particle_counts or [particles.settings.count]
+            diagnostics["prior_map"]["particles_median"] = int(np.median(counts))  # of the keyframes'
+            diagnostics["prior_map"]["particles_max"] = int(max(counts))
     trajectory = trajectory_at_odometry(track, kf.stamps_ns, kf.poses_xyyaw)
     return SlamResult(trajectory, kf, trunk_map, trunk_ids, diagnostics)
 

@@ -612,7 +612,8 @@ def localize(
             f"the pose searched for at {a['pose_searches']} keyframes, fixed after {a['pose_searches_fitted']}"
             + (
                 f"; the particle filter's pose taken at {a['pose_hints_taken']} "
-                f"(apart from the graph's at {a['pose_hints_apart']})"
+                f"(apart from the graph's at {a['pose_hints_apart']}; its cloud {p['particles_median']} "
+                f"particles, median of the keyframes, at most {p['particles_max']})"
                 if "particle_resamples" in p
                 else ""
             )

@@ -386,4 +386,6 @@ def test_localize_against_a_prior_map_with_the_particle_filter_beside_the_graph(
     result = localize(odometry, observations, settings, tuple(truth[0]), prior_map=survey)
     assert ate(result.trajectory, reference, align=False).max_m < 0.1
     assert result.diagnostics["prior_map"]["particle_resamples"] > 0
+    d = result.diagnostics["prior_map"]  # KLD-sampling: the cloud that has the pose is the smallest allowed
+    assert d["particles_median"] == settings.prior_map.particles.min_count < d["particles_max"] <= 1000, d
     assert "pose_hints_taken" in result.diagnostics["association"]

@@ -459,7 +459,10 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     assert said in done.stdout
     assert summary["settings"]["prior_map"]["particle_filter"] is True  # the default
     taken, apart = searched["pose_hints_taken"], searched["pose_hints_apart"]
-    assert f"the particle filter's pose taken at {taken} (apart from the graph's at {apart})" in done.stdout
+    assert f"the particle filter's pose taken at {taken} (apart from the graph's at {apart}; " in done.stdout
+    cloud = summary["diagnostics"]["prior_map"]
+    assert f"its cloud {cloud['particles_median']} particles, median of the keyframes, at most " in done.stdout
+    assert 250 <= cloud["particles_median"] <= cloud["particles_max"] <= 1000
     assert summary["diagnostics"]["isam2_optimizer"] == "gauss-newton"  # against a map
     without = run(
         *command, str(tmp_path / "nopf"), "--prior-map", str(survey), "--prior-map-sigma-m", "0.02",
