@@ -349,9 +349,9 @@ def _solve(
         }
         if particles is not None:
             diagnostics["prior_map"]["particle_resamples"] = particles.resamples
-            counts = particle_counts or [particles.settings.count]
-            diagnostics["prior_map"]["particles_median"] = int(np.median(counts))  # of the keyframes'
-            diagnostics["prior_map"]["particles_max"] = int(max(counts))
+            sizes = particle_counts or [particles.settings.count]
+            diagnostics["prior_map"]["particles_median"] = int(np.median(sizes))  # of the keyframes'
+            diagnostics["prior_map"]["particles_max"] = int(max(sizes))
     trajectory = trajectory_at_odometry(track, kf.stamps_ns, kf.poses_xyyaw)
     return SlamResult(trajectory, kf, trunk_map, trunk_ids, diagnostics)
 
