@@ -488,7 +488,8 @@ def localize_settings(
             odometry_scale_prior_sigma=odometry_scale_prior_sigma,
             # without a map too: the five detector vineyards the same to the millimetre as
             # dogleg, the simulator check's ten draws with the true ids the same (their own
-            # association either way), in a third of dogleg's time (docs/benchmarks.md, session 25)
+            # association either way), the true ids' solve in a third of dogleg's time, a
+            # 20-minute run in 0.40x (docs/benchmarks.md, session 25)
             isam2_optimizer="gauss-newton",
         ),
         # continuity means seen a moment ago: 8 keyframes (2.4 m of travel at 0.3 m); with 25 a
