@@ -733,7 +733,7 @@ class AssociatingSlam:
         self._prior_diameter = np.zeros(0)
         self._prior_active = np.zeros(0, bool)
         self._prior_index: dict[int, int] = {}
-        self._prior_move_m: NDArray[np.float64] | None = None  # _prior_near's, per trunk
+        self._prior_move_m = np.zeros(0)  # per trunk: how far the graph may move it (_prior_near)
         self._prior_new_trunks = True
         # the latest keyframes' (keyframe, pose id, detections) for the correlative search when lost
         self._search_window: deque[tuple[int, int, list[Measurement]]] = deque(maxlen=settings.prior_search_keyframes)
@@ -769,6 +769,7 @@ class AssociatingSlam:
         self._prior_diameter = np.full(len(ids), np.nan) if diameters_m is None else np.asarray(diameters_m, float)
         self._prior_active = np.zeros(len(ids), bool)
         self._prior_index = {int(t): k for k, t in enumerate(ids)}
+        self._prior_move_m = _PRIOR_MOVE_M + _PRIOR_MOVE_SIGMAS * np.sqrt(np.linalg.eigvalsh(self._prior_cov)[:, -1])
         self._prior_new_trunks = new_trunks
         self._next_trunk_id = int(ids.max()) + 1 if len(ids) else 0
 
@@ -840,8 +841,9 @@ class AssociatingSlam:
         promote or merge tracks that have enough sightings. ``pose_hint``: the latest pose
         (x, y, yaw) and its (3, 3) covariance in its tangent, from elsewhere (a particle filter
         against the prior map, ``slam.particle_filter``): where ``pose_hint_min_gain`` more detections fit a
-        prior map's trunks unambiguously from it than from the graph's prediction, they are
-        assigned from it (the graph's estimate, once lost, does not come back by itself)."""
+        prior map's trunks unambiguously from it than from the graph's prediction, or, the two apart
+        beyond ``pose_hint_disagreement_probability``, where they fit the map better from it,
+        they are assigned from it (the graph's estimate, once lost, does not come back by itself)."""
         self._pose_hint = pose_hint
         if not measurements:
             return
@@ -1340,9 +1342,6 @@ class AssociatingSlam:
         ``pose`` plus how far the graph may have moved them (``_PRIOR_MOVE_SIGMAS`` times the
         larger sigma of their covariance, and ``_PRIOR_MOVE_M``): a scan of the map's arrays
         that spares the graph's estimate of every trunk far away."""
-        if self._prior_move_m is None:
-            sigmas = np.sqrt(np.linalg.eigvalsh(self._prior_cov)[:, -1]) if len(self._prior_cov) else np.zeros(0)
-            self._prior_move_m = _PRIOR_MOVE_M + _PRIOR_MOVE_SIGMAS * sigmas
         near = np.hypot(*(self._prior_xy - pose[:2]).T) <= reach_m + self._prior_move_m
         return sorted(int(t) for t in self._prior_ids[near])
 

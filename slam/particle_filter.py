@@ -106,6 +106,7 @@ class ParticleLocalizer:
             self.log_diameters = np.where(diameters > 0, np.log(diameters), np.nan)
         self.settings = settings
         self.rng = np.random.default_rng(settings.seed)
+        self._kld_z = NormalDist().inv_cdf(settings.kld_confidence)  # kld_count's normal quantile
         self.poses = np.zeros((settings.count, 3))
         self.log_weights = np.zeros(settings.count)
         self.resamples = 0
@@ -217,9 +218,8 @@ class ParticleLocalizer:
         k = len(np.unique(bins, axis=0))
         if k < 2:
             return low
-        z = NormalDist().inv_cdf(s.kld_confidence)
         a = 2.0 / (9.0 * (k - 1))
-        n = (k - 1) / (2.0 * s.kld_error) * (1.0 - a + math.sqrt(a) * z) ** 3
+        n = (k - 1) / (2.0 * s.kld_error) * (1.0 - a + math.sqrt(a) * self._kld_z) ** 3
         return int(min(max(math.ceil(n), low), s.count))
 
     def estimate(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
