@@ -53,7 +53,11 @@ one-sided by default (``prior_width_narrow_cost_cap`` 0, ``prior_width_wide_cost
 uncapped): a detection too wide for a trunk where it is costs (the trunk is too far for it),
 one too narrow does not (a detector misses a side of a partly hidden trunk, and of a lit one
 where it does not find the lit side). The rest go on as above: tracks, and new trunks
-only if ``add_prior_map(..., new_trunks=True)``.
+only if ``add_prior_map(..., new_trunks=True)``. From a start known only to metres (the pose
+hint and the graph's prediction both wider than ``prior_wait_sigma_m`` or
+``prior_wait_sigma_deg``) the first keyframes wait: nothing is assigned from them until a
+later keyframe's pose is fixed on the map, and then their detections are assigned backwards
+from it along the odometry (``_backfill``).
 """
 
 from __future__ import annotations
@@ -194,6 +198,21 @@ class AssociationSettings:
     # wrong unambiguous fits can be as many as the filter's right ones (docs/benchmarks.md,
     # session 24); None: by the count alone
     pose_hint_disagreement_probability: float | None = 0.999
+    # from a start known only to metres the bearings alias onto the wrong trunks of a row, and
+    # the fits made from there held the start's error to the end (docs/benchmarks.md, session
+    # 25). So within the first prior_wait_keyframes keyframes, until a detection is assigned to
+    # the prior map, a keyframe whose pose hint and graph's prediction are both wider than
+    # prior_wait_sigma_m (the larger sigma of their x-y) or prior_wait_sigma_deg waits: nothing
+    # is assigned from it then, and once a later keyframe's pose is fixed on the map the waited
+    # keyframes' detections are assigned backwards from there along the odometry (``_backfill``;
+    # those that fit nothing, or all of them when the wait runs out, are dropped as "waited").
+    # The first keyframe whose hint is that narrow, the graph's prediction still wider, is
+    # assigned from the hint (the wide prediction's search aliases). 0.25 m, a quarter of the
+    # trunks' spacing (0.5 m: a cloud still 0.48 m wide fixed a start 0.5 m off, and the
+    # waited keyframes with it; docs/benchmarks.md, session 26). None: never wait
+    prior_wait_sigma_m: float | None = 0.25
+    prior_wait_sigma_deg: float = 5.0
+    prior_wait_keyframes: int = 30
 
     def __post_init__(self) -> None:
         optional_positive = (self.local_bearing_sigma_rad, self.local_range_sigma_m)
@@ -225,6 +244,11 @@ class AssociationSettings:
                 (self.prior_ambiguity_margin >= 0, "prior_ambiguity_margin must be >= 0"),
                 (self.prior_search_keyframes >= 1, "prior_search_keyframes must be >= 1"),
                 (self.pose_hint_min_gain >= 1, "pose_hint_min_gain must be >= 1"),
+                (
+                    (self.prior_wait_sigma_m is None or self.prior_wait_sigma_m > 0) and self.prior_wait_sigma_deg > 0,
+                    "prior_wait_sigma_m (or None) and prior_wait_sigma_deg must be > 0",
+                ),
+                (self.prior_wait_keyframes >= 0, "prior_wait_keyframes must be >= 0"),
                 (
                     self.pose_hint_disagreement_probability is None or 0 < self.pose_hint_disagreement_probability < 1,
                     "pose_hint_disagreement_probability must be within (0, 1) (or None)",
@@ -276,8 +300,13 @@ class AssociationDiagnostics:
     pose_hints_apart: int = 0  # keyframes whose pose hint and the graph's prediction disagreed
     # keyframes whose detections were assigned from the pose hint (a particle filter's) rather
     # than the graph's prediction: more of them fitted there unambiguously, or, the two apart,
-    # they fitted the map better from there
+    # they fitted the map better from there, or at a start known only roughly (prior_wait_*)
+    # the graph's prediction still too wide
     pose_hints_taken: int = 0
+    # keyframes whose detections waited for the pose (a start known only roughly), and of
+    # those detections the ones assigned to the prior map afterwards (_backfill)
+    prior_waits: int = 0
+    prior_backfilled: int = 0
 
 
 # why a track never became a trunk (AssociationDiagnostics.dropped_detections_by_reason's keys),
@@ -291,6 +320,7 @@ DROP_REASONS = {
     "ambiguous": "several mapped trunks fit",
     "late": "rays meet only at a later estimate than its last try",
     "not_in_map": "fits no trunk of the prior map (prior_map.new_trunks is off)",
+    "waited": "seen while the start was too uncertain (association.prior_wait_sigma_m), fits no trunk of the prior map from the pose found after",
 }
 
 
@@ -740,6 +770,13 @@ class AssociatingSlam:
         self._failed_searches = 0  # in a row
         self._next_search = 0  # the keyframe the next search may be at
         self._pose_hint: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None  # observe's
+        # a start known only roughly (prior_wait_*): over once a detection is assigned to the
+        # prior map or the wait runs out; till then the waited keyframes' (pose id, detections)
+        # and each pose's (previous pose id, odometry increment, its (3, 3) covariance)
+        self._wait_over = True
+        self._start_cov = np.zeros((3, 3))  # the first pose's prior (add_first_pose)
+        self._waited: list[tuple[int, list[Measurement]]] = []
+        self._wait_odometry: dict[int, tuple[int, gtsam.Pose2, NDArray[np.float64]]] = {}
 
     @property
     def has_prior_map(self) -> bool:
@@ -771,6 +808,7 @@ class AssociatingSlam:
         self._prior_index = {int(t): k for k, t in enumerate(ids)}
         self._prior_move_m = _PRIOR_MOVE_M + _PRIOR_MOVE_SIGMAS * np.sqrt(np.linalg.eigvalsh(self._prior_cov)[:, -1])
         self._prior_new_trunks = new_trunks
+        self._wait_over = self.settings.prior_wait_sigma_m is None or self.settings.prior_wait_keyframes == 0
         self._next_trunk_id = int(ids.max()) + 1 if len(ids) else 0
 
     def _activate_prior_near(self, pose: NDArray[np.float64]) -> None:
@@ -796,10 +834,16 @@ class AssociatingSlam:
     # ---- the LandmarkSlam side ---------------------------------------------------------------
     def add_first_pose(self, pose_id: int, pose_xyyaw=(0.0, 0.0, 0.0), covariance=None) -> None:
         self.slam.add_first_pose(pose_id, pose_xyyaw, covariance)
+        sigmas = np.asarray(self.slam.settings.first_pose_sigmas, float)
+        self._start_cov = np.diag(sigmas**2) if covariance is None else np.asarray(covariance, float)
 
     def add_odometry(self, pose_id: int, increment_xyyaw, covariance) -> None:
+        previous = None if self._wait_over else self.slam.latest_pose_id
         self.slam.add_odometry(pose_id, increment_xyyaw, covariance)
-        self._odo_since_update.append((pose2(increment_xyyaw), np.asarray(covariance, float)))
+        increment = (pose2(increment_xyyaw), np.asarray(covariance, float))
+        self._odo_since_update.append(increment)
+        if previous is not None:
+            self._wait_odometry[pose_id] = (previous, *increment)
 
     def update(self) -> None:
         self._activate_prior_near(self.slam.latest_pose_xyyaw)
@@ -809,12 +853,15 @@ class AssociatingSlam:
         self._keyframe += 1
         self._odo_since_update.clear()
         self._drop_stale_tracks()
+        if not self._wait_over and self._keyframe >= self.settings.prior_wait_keyframes:
+            self._end_wait()  # never fixed on the map in time: what waited is dropped
 
     def estimate(self, polish: bool = True):
         return self.slam.estimate(polish)
 
     def finish(self) -> None:
         """Drop the tracks that never became trunks (call before reading ``associations``)."""
+        self._end_wait()
         for obj in [o for o in self._objects if o.trunk_id is None]:
             self._drop(obj)
         for obj in list(self._dormant):
@@ -843,9 +890,11 @@ class AssociatingSlam:
         against the prior map, ``slam.particle_filter``): where ``pose_hint_min_gain`` more detections fit a
         prior map's trunks unambiguously from it than from the graph's prediction, or, the two apart
         beyond ``pose_hint_disagreement_probability``, where they fit the map better from it,
-        they are assigned from it (the graph's estimate, once lost, does not come back by itself)."""
+        they are assigned from it (the graph's estimate, once lost, does not come back by itself).
+        From a start known only roughly, while both are too uncertain, the detections wait
+        (``prior_wait_sigma_m``) and are assigned once a later keyframe's pose is fixed."""
         self._pose_hint = pose_hint
-        if not measurements:
+        if not measurements or self._waits(measurements):
             return
         pose_id = self.slam.latest_pose_id
         pose = self.slam.latest_pose_xyyaw
@@ -1150,24 +1199,17 @@ class AssociatingSlam:
         (their correlation with the pose left out)."""
         self._search_window.append((self._keyframe, self.slam.latest_pose_id, measurements))
         trunks = self._candidates(pose, seen_now, prior_only=True)
-        base = self.slam.last_optimised_pose_id
-        if not trunks or base is None:
+        cov = self._predicted_cov()
+        if not trunks or cov is None:
             return []
-        jac, q_acc = self._pose_chain()
-        cov = jac @ self.slam.isam.marginalCovariance(pose_key(base)) @ jac.T + q_acc  # the latest pose's
         points = np.array([self._landmark(t) for t in trunks])
         point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
-        by_dof = {d: gate_chi2(self.settings.gate_probability, d) for d in (1, 2)}
+        gates_of = self._prior_gates
         margin = self.settings.prior_ambiguity_margin
         width_model = self._width_model(trunks)  # once per keyframe: each assignment below uses it
 
-        def gates_of(ms: list[Measurement]) -> NDArray[np.float64]:
-            return np.array([by_dof[2 if m.range_m is not None else 1] for m in ms])
-
         def unambiguous(ms: list[Measurement], at_pose, at_cov, by: float = margin) -> list[tuple[int, int]]:
-            costs = predicted_d2(ms, at_pose, at_cov, points, point_covs)
-            costs += self._width_costs(ms, at_pose, points, width_model)
-            return [(i, j) for i, j, gap in assign_with_margins(costs, gates_of(ms)) if gap >= by]
+            return self._prior_fits(ms, at_pose, at_cov, points, point_covs, width_model, by)
 
         gates = gates_of(measurements)
 
@@ -1181,7 +1223,11 @@ class AssociatingSlam:
         first = unambiguous(measurements, pose, cov)
         if self._pose_hint is not None:
             hint, hint_cov = self._pose_hint
-            if self._apart(pose, cov, hint, hint_cov):
+            if not self._wait_over and self._too_uncertain(cov):
+                # a start known only roughly, the filter narrowed and the graph not (_waits): the
+                # graph's wide prediction aliases along the rows, the hint's does far less
+                take, hinted = True, unambiguous(measurements, hint, hint_cov)
+            elif self._apart(pose, cov, hint, hint_cov):
                 # the graph, lost, claims centimetres where it is off by decimetres, and its
                 # wrong fits can be as many as the hint's right ones: the better fit decides
                 self.diagnostics.pose_hints_apart += 1
@@ -1210,11 +1256,143 @@ class AssociatingSlam:
             self._failed_searches = 0
             self.diagnostics.pose_searches_fitted += 1
             pose, cov = found
-        fitted_margin = self.settings.prior_fitted_ambiguity_margin
-        return [
-            (i, trunks[j])
-            for i, j in unambiguous(measurements, pose, cov, margin if fitted_margin is None else fitted_margin)
+        out = [(i, trunks[j]) for i, j in unambiguous(measurements, pose, cov, self._fitted_margin())]
+        if out and not self._wait_over:
+            self._backfill(pose, cov)
+        return out
+
+    def _fitted_margin(self) -> float:
+        """The ambiguity margin of the assignment from a fixed pose (d2)."""
+        fitted = self.settings.prior_fitted_ambiguity_margin
+        return self.settings.prior_ambiguity_margin if fitted is None else fitted
+
+    def _predicted_cov(self) -> NDArray[np.float64] | None:
+        """The latest pose's (3, 3) covariance in its tangent: the last optimised pose's
+        marginal carried along the odometry since (None before the first update)."""
+        base = self.slam.last_optimised_pose_id
+        if base is None:
+            return None
+        jac, q_acc = self._pose_chain()
+        return jac @ self.slam.isam.marginalCovariance(pose_key(base)) @ jac.T + q_acc
+
+    def _prior_gates(self, measurements: list[Measurement]) -> NDArray[np.float64]:
+        """(N,) each detection's chi-square gate (2 dof with a range, 1 without)."""
+        p = self.settings.gate_probability
+        return np.array([gate_chi2(p, 2 if m.range_m is not None else 1) for m in measurements])
+
+    def _prior_fits(
+        self,
+        measurements: list[Measurement],
+        pose: NDArray[np.float64],
+        cov: NDArray[np.float64],
+        points: NDArray[np.float64],
+        point_covs: NDArray[np.float64],
+        width_model: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+        margin: float,
+    ) -> list[tuple[int, int]]:
+        """(detection index, point index) of the detections that fit one of the prior map's
+        trunks (``points`` (T, 2), ``point_covs`` (T, 2, 2), ``width_model``: ``_width_model``'s)
+        from ``pose`` (x, y, yaw) with its (3, 3) ``cov`` unambiguously: the best assignment with
+        such a detection on another trunk costs ``margin`` (d2) more (``assign_with_margins``)."""
+        costs = predicted_d2(measurements, pose, cov, points, point_covs)
+        costs += self._width_costs(measurements, pose, points, width_model)
+        return [(i, j) for i, j, gap in assign_with_margins(costs, self._prior_gates(measurements)) if gap >= margin]
+
+    # ---- a start known only roughly ----------------------------------------------------------
+    def _waits(self, measurements: list[Measurement]) -> bool:
+        """Whether this keyframe's detections wait for the pose (kept for ``_backfill``): the
+        wait not over (``prior_wait_*``), and both the pose hint and the graph's prediction (before
+        the first update, the start's prior) too uncertain (``_too_uncertain``)."""
+        if self._wait_over or self._pose_hint is None or not self._too_uncertain(self._pose_hint[1]):
+            return False
+        cov = self._predicted_cov()
+        if not self._too_uncertain(self._start_cov if cov is None else cov):
+            return False
+        pose_id = self.slam.latest_pose_id
+        self._waited.append((pose_id, measurements))
+        self._search_window.append((self._keyframe, pose_id, measurements))
+        self.diagnostics.prior_waits += 1
+        return True
+
+    def _too_uncertain(self, cov: NDArray[np.float64]) -> bool:
+        """Whether a pose's (3, 3) covariance is wider than ``prior_wait_sigma_m`` (the larger
+        sigma of its x-y) or ``prior_wait_sigma_deg``."""
+        s = self.settings
+        assert s.prior_wait_sigma_m is not None  # else the wait is over from the start
+        xy_sigma = math.sqrt(float(np.linalg.eigvalsh(cov[:2, :2])[-1]))
+        return xy_sigma > s.prior_wait_sigma_m or math.sqrt(float(cov[2, 2])) > math.radians(s.prior_wait_sigma_deg)
+
+    def _backfill(self, pose: NDArray[np.float64], cov: NDArray[np.float64]) -> None:
+        """The waited keyframes' detections assigned to the prior map backwards from the latest
+        pose (x, y, yaw), just fixed on the map, with its (3, 3) covariance: each earlier pose
+        is the later one moved back along the odometry between them (its covariance grown by
+        the odometry's), then updated by its own keyframe's unambiguous fits
+        (``_assign_waited``). Then the wait is over."""
+        waited = dict(self._waited)
+        at, at_cov = pose2(pose), cov
+        pose_id = self.slam.latest_pose_id
+        while waited and pose_id in self._wait_odometry:
+            pose_id, increment, q = self._wait_odometry[pose_id]
+            ad = increment.AdjointMap()  # the later pose's tangent into the earlier's
+            at, at_cov = at.compose(increment.inverse()), ad @ (at_cov + q) @ ad.T
+            measurements = waited.pop(pose_id, None)
+            if measurements:
+                at, at_cov = self._assign_waited(pose_id, measurements, at, at_cov)
+        self._end_wait()
+
+    def _assign_waited(
+        self, pose_id: int, measurements: list[Measurement], at: gtsam.Pose2, cov: NDArray[np.float64]
+    ) -> tuple[gtsam.Pose2, NDArray[np.float64]]:
+        """A waited keyframe's detections assigned to the prior map from its pose ``at`` with
+        the (3, 3) ``cov`` (``_backfill``'s), as the latest keyframe's are: its unambiguous fits
+        update the pose (``fit_pose``, the propagated pose its prior: even one or two, for the
+        odometry slips as the robot sets off), and from there every detection is assigned again
+        (on the fitted margin where ``_MIN_POSE_FIT`` or more fitted); the pose and its
+        covariance after."""
+        pose = xyyaw_of(at)
+        self._activate_prior_near(pose)
+        reach = self.settings.max_range_m + self.settings.prior_activation_margin_m
+        trunks = [
+            t
+            for t in self._prior_near(pose, reach)
+            if self._prior_active[self._prior_index[t]] and math.hypot(*(self._landmark(t) - pose[:2])) <= reach
         ]
+        if not trunks:
+            return at, cov
+        points = np.array([self._landmark(t) for t in trunks])
+        point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
+        width_model = self._width_model(trunks)
+        margin = self.settings.prior_ambiguity_margin
+        first = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
+        if first:
+            matches = [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
+            pose, cov = fit_pose(pose, cov, matches)
+            if len(first) >= _MIN_POSE_FIT:
+                margin = self._fitted_margin()
+        for i, j in self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin):
+            m, trunk = measurements[i], self._trunks[trunks[j]]
+            assert trunk.trunk_id is not None
+            self.slam.add_observations(
+                trunk.trunk_id, [(pose_id, m.bearing_rad, m.sigma_rad, m.range_m, m.range_sigma_m)]
+            )
+            self.associations[m.index] = trunk.trunk_id
+            trunk.sightings.append((pose_id, m))
+            trunk.sightings.sort(key=lambda sighting: sighting[0])
+            self.diagnostics.prior_backfilled += 1
+        return pose2(pose), cov
+
+    def _end_wait(self) -> None:
+        """The wait over: the waited detections not assigned dropped (as "waited")."""
+        left = [m for _pose_id, ms in self._waited for m in ms if self.associations.get(m.index) is None]
+        for m in left:
+            self.associations[m.index] = None
+        if left:
+            by_reason = self.diagnostics.dropped_detections_by_reason
+            by_reason["waited"] = by_reason.get("waited", 0) + len(left)
+            self.diagnostics.dropped_detections += len(left)
+        self._wait_over = True
+        self._waited.clear()
+        self._wait_odometry.clear()
 
     def _apart(
         self,

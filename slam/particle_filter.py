@@ -59,6 +59,17 @@ class ParticleSettings:
     kld_confidence: float = 0.99
     kld_bin_m: float = 0.2
     kld_bin_deg: float = 5.0
+    # a start known only roughly needs more particles than count to hold the pose at all (3 m
+    # and 20 deg: lost with 1000, found with 5000; docs/benchmarks.md, session 25): the start's
+    # cloud has count particles per start_spread_m x start_spread_m x start_spread_deg of the
+    # start's sigmas (their product; the default start, 0.2 m and 2 deg, far below: count; 2 m
+    # and 10 deg: 4000, 3 m and 20 deg: 18000; with 2 m per count a start 2 m off settled one
+    # row over, session 26), at most start_max_count, and keeps that many at most until
+    # KLD-sampling first asks for no more than count (the cloud has narrowed).
+    # start_max_count at count: never more
+    start_spread_m: float = 1.0
+    start_spread_deg: float = 10.0
+    start_max_count: int = 20000
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -80,6 +91,11 @@ class ParticleSettings:
                 (0 < self.kld_error < 1, "kld_error must be in (0, 1)"),
                 (0.5 < self.kld_confidence < 1, "kld_confidence must be in (0.5, 1)"),
                 (self.kld_bin_m > 0 and self.kld_bin_deg > 0, "kld_bin_m and kld_bin_deg must be > 0"),
+                (
+                    self.start_spread_m > 0 and self.start_spread_deg > 0,
+                    "start_spread_m and start_spread_deg must be > 0",
+                ),
+                (self.start_max_count >= self.count, "start_max_count must be >= count (particles)"),
             ),
         )
 
@@ -110,15 +126,31 @@ class ParticleLocalizer:
         self.poses = np.zeros((settings.count, 3))
         self.log_weights = np.zeros(settings.count)
         self.resamples = 0
+        self._most = settings.count  # the most particles a resampling draws (start_count's, then count)
 
     def start(self, pose_xyyaw: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
         """Draw the cloud about ``pose_xyyaw`` (3,) with ``covariance`` (3, 3) in the pose's
-        tangent (its own frame, as GTSAM's: x ahead, y to the left, then yaw)."""
+        tangent (its own frame, as GTSAM's: x ahead, y to the left, then yaw): ``start_count``
+        particles."""
         pose = np.asarray(pose_xyyaw, np.float64)
-        noise = self.rng.multivariate_normal(np.zeros(3), turned(covariance, float(pose[2])), self.settings.count)
+        self._most = n = self.start_count(covariance)
+        noise = self.rng.multivariate_normal(np.zeros(3), turned(covariance, float(pose[2])), n)
         self.poses = pose[None, :] + noise
         self.poses[:, 2] = wrap_angle_rad(self.poses[:, 2])
-        self.log_weights = np.zeros(self.settings.count)
+        self.log_weights = np.zeros(n)
+
+    def start_count(self, covariance: NDArray[np.float64]) -> int:
+        """The particles of a start with this (3, 3) covariance: ``count`` per
+        ``start_spread_m`` x ``start_spread_m`` x ``start_spread_deg`` of the product of its
+        sigmas (x-y: its (2, 2) block's determinant's root), within [``count``,
+        ``start_max_count``]."""
+        s = self.settings
+        cov = np.asarray(covariance, np.float64)
+        xy_area = math.sqrt(max(float(np.linalg.det(cov[:2, :2])), 0.0))
+        spread = (
+            xy_area * math.sqrt(max(float(cov[2, 2]), 0.0)) / (s.start_spread_m**2 * math.radians(s.start_spread_deg))
+        )
+        return int(min(max(math.ceil(s.count * spread), s.count), s.start_max_count))
 
     def predict(self, increment_xyyaw: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
         """Move every particle by the odometry's ``increment_xyyaw`` (3,) (in its own frame)
@@ -195,24 +227,28 @@ class ParticleLocalizer:
     def _resample(self, weights: NDArray[np.float64]) -> None:
         """Draw the cloud again from its normalised ``weights`` (P,): systematic resampling, one
         random offset for all (the least variance of the usual schemes), as many particles as
-        ``kld_count`` asks of a draw of ``count``; the weights even after."""
+        ``kld_count`` asks of a draw of ``count`` (of the start's count, till it first asks
+        for no more than ``count``); the weights even after."""
         cumulative = np.cumsum(weights)
         offset = self.rng.random()
-        index = _systematic(cumulative, offset, self.settings.count)
-        if self.settings.min_count is not None:
-            n = self.kld_count(self.poses[index])
-            if n < len(index):
-                index = _systematic(cumulative, offset, n)
+        index = _systematic(cumulative, offset, self._most)
+        s = self.settings
+        n = s.count if s.min_count is None else self.kld_count(self.poses[index], self._most)
+        if n <= s.count:
+            self._most = s.count
+        if n < len(index):
+            index = _systematic(cumulative, offset, n)
         self.poses = self.poses[index]
         self.log_weights = np.zeros(len(index))
         self.resamples += 1
 
-    def kld_count(self, poses: NDArray[np.float64]) -> int:
+    def kld_count(self, poses: NDArray[np.float64], most: int | None = None) -> int:
         """The particles KLD-sampling asks for a cloud of ``poses`` (P, 3): from k, the bins
         they occupy, (k - 1) / (2 e) (1 - 2 / (9 (k - 1)) + sqrt(2 / (9 (k - 1))) z)^3 (the
         Wilson-Hilferty chi-square quantile; e ``kld_error``, z the normal quantile of
-        ``kld_confidence``), within [``min_count``, ``count``]."""
+        ``kld_confidence``), within [``min_count``, ``most``] (None: ``count``)."""
         s = self.settings
+        most = s.count if most is None else most
         low = s.count if s.min_count is None else min(s.min_count, s.count)
         bins = np.floor(poses / [s.kld_bin_m, s.kld_bin_m, math.radians(s.kld_bin_deg)]).astype(np.int64)
         k = len(np.unique(bins, axis=0))
@@ -220,7 +256,7 @@ class ParticleLocalizer:
             return low
         a = 2.0 / (9.0 * (k - 1))
         n = (k - 1) / (2.0 * s.kld_error) * (1.0 - a + math.sqrt(a) * self._kld_z) ** 3
-        return int(min(max(math.ceil(n), low), s.count))
+        return int(min(max(math.ceil(n), low), most))
 
     def estimate(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The cloud's weighted mean pose (3,) (yaw the circular mean) and its (3, 3) covariance

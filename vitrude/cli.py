@@ -617,6 +617,12 @@ def localize(
                 if "particle_resamples" in p
                 else ""
             )
+            + (
+                f"; {a['prior_waits']} keyframes at the start waited for the pose "
+                f"({a['prior_backfilled']} of their bearings assigned once it was found)"
+                if a["prior_waits"]
+                else ""
+            )
         )
     if summary["diameters_camera_unread"]:
         _echo(

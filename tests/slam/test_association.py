@@ -78,6 +78,7 @@ def _drive(
     narrow_fraction=0.0,
     slip=None,
     pose_hint=None,
+    odometry_cov_factor=1.0,
     **assoc,
 ):
     """Drive down the alley; returns (AssociatingSlam, true ids per detection index, truth
@@ -89,8 +90,9 @@ def _drive(
     trunks are seen within ``seen_within_m``; a ``narrow_fraction`` of the widths are 2-6
     times too narrow (as a detector's, of a trunk partly hidden); ``slip`` ((step, metres)):
     at that step the wheels read that much more; ``pose_hint(step, true pose)`` gives
-    ``observe`` its pose hint; ``slam_overrides`` and ``assoc`` override slam and association
-    settings."""
+    ``observe`` its pose hint; the odometry is said ``odometry_cov_factor`` times looser than
+    it is (in covariance, as ``vitrude localize`` against a map); ``slam_overrides`` and
+    ``assoc`` override slam and association settings."""
     rng = np.random.default_rng(seed)
     width_rng = np.random.default_rng([seed, 1])  # the same bearings with widths or without
     settings = SlamSettings(
@@ -119,7 +121,7 @@ def _drive(
             inc[:2] *= odometry_scale
             if slip is not None and i == slip[0]:
                 inc[0] += slip[1]
-            front.add_odometry(i, inc, np.diag(odo_sigma**2))
+            front.add_odometry(i, inc, np.diag(odo_sigma**2) * odometry_cov_factor)
         measurements = []
         x, y, yaw = poses[i]
         for j, (tx, ty) in enumerate(trunks):
@@ -677,3 +679,52 @@ def test_the_graphs_pose_and_the_hint_are_compared_in_the_poses_own_frame():
     hint_cov = np.diag([0.02**2, 0.02**2, math.radians(0.5) ** 2])
     assert not front._apart(pose, cov, pose + [0.0, 0.3, 0.0], hint_cov)
     assert front._apart(pose, cov, pose + [-0.3, 0.0, 0.0], hint_cov)
+
+
+def _rough_start(**overrides):
+    """Bearings only, set down 1.5 m and 8 deg off, said to within 2 m and 10 deg; the pose
+    hint (a filter's cloud) as uncertain for the first 25 keyframes, then right to 5 cm; the
+    odometry said 30 times looser (in covariance, as ``vitrude localize`` against a map):
+    the pose errors (m) at each step, and the AssociatingSlam."""
+    trunks = _irregular_rows()
+    offset = np.array([1.5, 0.4, math.radians(8.0)])
+    wide = np.diag([2.0**2, 2.0**2, math.radians(10.0) ** 2])
+    tight = np.diag([0.05**2, 0.05**2, math.radians(0.5) ** 2])
+
+    def hint(i, pose):
+        return (pose + offset, wide) if i < 25 else (pose.copy(), tight)
+
+    front, _truth, poses = _drive(
+        trunks,
+        False,
+        prior_map=_survey(trunks),
+        n_steps=60,
+        seen_within_m=12.0,
+        max_range_m=8.0,
+        start_offset=tuple(offset),
+        slam_overrides={"first_pose_sigmas": (2.0, 2.0, math.radians(10.0))},
+        pose_hint=hint,
+        odometry_cov_factor=30.0,
+        **overrides,
+    )
+    return _pose_errors_m(front, poses), front
+
+
+def test_from_a_start_known_to_metres_the_map_waits_for_the_filter_then_assigns_the_waited_keyframes():
+    """Waiting for the pose (no detection assigned to the map while both the hint and the
+    graph's prediction are that uncertain), then assigning the waited keyframes' detections
+    backwards from the first fixed pose along the odometry, the whole run ends within 10 cm
+    (measured 6.4 cm at most). Waiting without that (their detections dropped), the first
+    keyframes keep part of the start's error: the start's prior and the loose odometry hold
+    them (measured 0.17-0.21 m over the first five). Not waiting, the fits made from the wrong
+    start hold it: the first keyframes end about a metre off (measured 0.88-1.18 m over the
+    first 24)."""
+    errors, front = _rough_start()
+    d = front.diagnostics
+    assert errors.max() < 0.1, np.round(errors[:30], 3)
+    assert d.prior_waits == 25 and d.prior_backfilled > 100, d  # keyframes 0-24; measured 307 of their 599
+    # the waited detections that fit nothing from the pose found (far trunks, clutter) dropped, counted
+    assert d.dropped_detections_by_reason["waited"] > 0
+    assert sum(d.dropped_detections_by_reason.values()) == d.dropped_detections
+    held_errors, held = _rough_start(prior_wait_sigma_m=None)
+    assert held_errors[:20].min() > 0.5 and held.diagnostics.prior_waits == 0

@@ -161,6 +161,59 @@ def test_kld_sampling_draws_many_particles_while_the_cloud_is_spread_and_few_onc
     assert np.all(fixed == 1000)
 
 
+def _from_a_wide_start(seed, **settings):
+    """Started 2.5 m, 1 m and 15 deg off, said to within 3 m and 20 deg, then 40 keyframes
+    of 0.3 m along the alley: the start's cloud size, and the final position error (m)."""
+    points, diameters = _rows()
+    rng = np.random.default_rng(seed)
+    pf = ParticleLocalizer(points, diameters, ParticleSettings(seed=seed, **settings))
+    truth = np.zeros(3)
+    pf.start(truth + [2.5, -1.0, math.radians(15.0)], np.diag([3.0**2, 3.0**2, math.radians(20.0) ** 2]))
+    size = len(pf.poses)
+    for k in range(40):
+        if k:
+            truth = truth + [0.3, 0.0, 0.0]
+            pf.predict(np.array([0.3, 0.0, 0.0]), np.diag([0.03**2, 0.02**2, math.radians(0.5) ** 2]))
+        pf.correct(*_detections(truth, points, diameters, rng))
+    pose, _cov = pf.estimate()
+    return size, len(pf.poses), math.hypot(*(pose[:2] - truth[:2]))
+
+
+def test_a_start_known_to_metres_gets_a_cloud_as_big_as_its_spread_and_is_found():
+    """With 1000 particles per 2 m x 2 m x 10 deg of the start's sigmas, 3 m and 20 deg get
+    4501, and on six seeds the pose is found (measured 0.5-3.7 cm), the cloud back to
+    min_count's 250 by the end; with the start's 1000 alone three of the six are lost (measured
+    4.9-6.2 m off)."""
+    sized = [_from_a_wide_start(seed, start_spread_m=2.0) for seed in range(6)]
+    assert all(size == 4501 and end <= 1000 and error < 0.1 for size, end, error in sized), sized
+    alone = [_from_a_wide_start(seed, start_max_count=1000) for seed in range(6)]
+    assert all(size == 1000 for size, _end, _error in alone)
+    assert sum(error > 1.0 for _size, _end, error in alone) >= 2, alone
+
+
+def test_the_start_count_follows_the_starts_spread_within_its_bounds():
+    pf = ParticleLocalizer(*_rows(), ParticleSettings(count=1000, start_max_count=8000, start_spread_m=2.0))
+
+    def sigmas(m, deg):
+        return np.diag([m**2, m**2, math.radians(deg) ** 2])
+
+    assert pf.start_count(sigmas(0.2, 2.0)) == 1000  # the default start: far below the spread
+    assert pf.start_count(sigmas(2.0, 10.0)) == 1000
+    assert pf.start_count(sigmas(4.0, 10.0)) == 4000
+    assert pf.start_count(sigmas(10.0, 30.0)) == 8000  # at most start_max_count
+    pf.start(np.zeros(3), sigmas(4.0, 10.0))
+    assert len(pf.poses) == len(pf.log_weights) == 4000
+    by_default = ParticleLocalizer(*_rows())  # 1000 per 1 m x 1 m x 10 deg, at most 20000
+    assert [
+        by_default.start_count(sigmas(m, deg)) for m, deg in ((0.2, 2.0), (2.0, 10.0), (3.0, 20.0), (5.0, 20.0))
+    ] == [
+        1000,
+        4000,
+        18001,
+        20000,
+    ]
+
+
 def test_kld_count_grows_with_the_bins_the_cloud_occupies():
     pf = ParticleLocalizer(*_rows(), ParticleSettings(count=2000, min_count=100))
     rng = np.random.default_rng(0)
@@ -211,6 +264,8 @@ def test_one_sided_a_narrow_width_is_no_evidence_against_a_near_trunk_and_a_wide
         ("false_probability", 1.0, "false_probability"),
         ("min_bearing_sigma_deg", 0, "sigma"),
         ("width_narrow_cost_cap", -1.0, "width_narrow_cost_cap"),
+        ("start_max_count", 500, "start_max_count"),
+        ("start_spread_deg", 0.0, "start_spread"),
     ],
 )
 def test_bad_particle_settings_say_which(field, value, says):

@@ -474,3 +474,16 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     assert "particle filter" not in without.stdout and "particle_resamples" not in summary["diagnostics"]["prior_map"]
     last = (tmp_path / "nopf" / "trajectory.tum").read_text().splitlines()[-1].split()
     assert float(last[1]) == pytest.approx(start[0] + 19.9, abs=0.1)
+    # set down 0.4 m aside and 4 deg off, said to within 0.5 m and 5 deg: the first keyframes wait
+    # for the filter's pose, and their bearings are assigned from it afterwards
+    rough = run(
+        *command, str(tmp_path / "rough"), "--prior-map", str(survey), "--prior-map-sigma-m", "0.02",
+        "--start-pose", "-1,0.6,4", "--set", "prior_map.start_sigma_m=0.5", "--set", "prior_map.start_sigma_deg=5",
+    )  # fmt: skip
+    assert rough.returncode == 0, rough.stderr
+    waited = json.loads((tmp_path / "rough" / "summary.json").read_text())["diagnostics"]["association"]
+    assert waited["prior_waits"] > 0 and waited["prior_backfilled"] > 0, waited
+    said = f"{waited['prior_waits']} keyframes at the start waited for the pose ({waited['prior_backfilled']} of"
+    assert said in rough.stdout
+    last = (tmp_path / "rough" / "trajectory.tum").read_text().splitlines()[-1].split()
+    assert float(last[1]) == pytest.approx(start[0] + 19.9, abs=0.1)

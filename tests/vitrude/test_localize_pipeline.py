@@ -143,7 +143,7 @@ def test_the_settings_the_drop_reasons_name_are_the_ones_set_changes():
     from vitrude.pipeline import localize_settings
 
     named = [m for text in DROP_REASONS.values() for m in re.findall(r"\b((?:association|prior_map)\.\w+)", text)]
-    assert len(named) == 4
+    assert len(named) == 5
     settings = localize_settings()
     for path in named:
         section, name = path.split(".")
