@@ -532,6 +532,7 @@ def localize(
         detect_to_folder,
         localize_settings,
         localize_to_folder,
+        lost_on_map_line,
         unassociated_line,
     )
 
@@ -624,6 +625,9 @@ def localize(
                 else ""
             )
         )
+    lost = lost_on_map_line(summary)
+    if lost is not None:
+        logging.getLogger("vitrude.localize").warning(lost)
     if summary["diameters_camera_unread"]:
         _echo(
             f"trunk diameters from every width, seen from base_link (no camera from the bag: "

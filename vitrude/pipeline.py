@@ -751,6 +751,32 @@ def unassociated_line(diagnostics: dict) -> str:
     )
 
 
+# against a prior map, the graph's pose and the particle filter's disagree (beyond
+# association.pose_hint_disagreement_probability) at 0-2 of about 730 keyframes on the eighteen
+# simulator draws and ten detector vineyards that end within 10 cm, and at 189-365 on the runs
+# lost for good (a start off by more than its sigmas say; docs/benchmarks.md, session 26)
+LOST_APART_FRACTION = 0.05
+LOST_APART_MIN = 10
+
+
+def lost_on_map_line(summary: dict) -> str | None:
+    """A warning when a run against a prior map is likely lost (``localize_to_folder``'s
+    summary): the graph's pose and the particle filter's disagreed at more than
+    ``LOST_APART_FRACTION`` of the keyframes (and ``LOST_APART_MIN``); None otherwise."""
+    if "particle_resamples" not in summary["diagnostics"].get("prior_map", {}):
+        return None  # no prior map, or no filter
+    apart, keyframes = summary["diagnostics"]["association"]["pose_hints_apart"], summary["keyframes"]
+    if apart < max(LOST_APART_MIN, LOST_APART_FRACTION * keyframes):
+        return None
+    p = summary["settings"]["prior_map"]
+    return (
+        f"the graph's pose and the particle filter's disagreed at {apart} of {keyframes} keyframes: the run is "
+        f"likely lost on the prior map. Is --start-pose right, in the map's frame? It is said to within "
+        f"{p['start_sigma_m']:g} m and {p['start_sigma_deg']:g} deg; a start known only roughly: --set "
+        "prior_map.start_sigma_m=... --set prior_map.start_sigma_deg=..."
+    )
+
+
 def heading_error_deg(trajectory, truth, delta_m: float = RPE_DELTA_M) -> float | None:
     """The heading error over ``delta_m`` of path (RPE rotation RMSE, deg): how well the estimate
     keeps its shape locally, whatever the passes it links; None on a shorter run."""

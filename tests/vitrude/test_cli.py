@@ -464,6 +464,7 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     assert f"its cloud {cloud['particles_median']} particles, median of the keyframes, at most " in done.stdout
     assert 250 <= cloud["particles_median"] <= cloud["particles_max"] <= 1000
     assert summary["diagnostics"]["isam2_optimizer"] == "gauss-newton"  # against a map
+    assert "likely lost" not in done.stderr  # the graph and the filter agree (lost_on_map_line)
     without = run(
         *command, str(tmp_path / "nopf"), "--prior-map", str(survey), "--prior-map-sigma-m", "0.02",
         "--start-pose", "-1,0.2,0", "--no-particle-filter",

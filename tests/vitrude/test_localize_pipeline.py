@@ -234,3 +234,27 @@ def test_known_trunk_ids_are_given_to_the_back_end_instead_of_its_association(tm
     with pytest.raises(VitrudeError, match=f"{len(ids)} rows, but {len(ids) - 1} known trunk ids"):
         localize_to_folder(bag, tmp_path / "no", csv, prior_map=prior, known_trunk_ids=given[1:])
     assert not (tmp_path / "no").exists()
+
+
+def test_a_run_whose_graph_and_filter_disagree_at_many_keyframes_is_said_to_be_lost():
+    """The eighteen draws and ten vineyards that end within 10 cm disagree at 0-2 of ~730
+    keyframes, the runs lost for good at 189-365 (session 26): only the latter are warned of,
+    with the start's sigmas and how to widen them; without a filter nothing is said."""
+    from vitrude.pipeline import lost_on_map_line
+
+    def summary(apart, keyframes=736, with_filter=True):
+        prior = {"trunks_seen": 300, **({"particle_resamples": 600} if with_filter else {})}
+        return {
+            "keyframes": keyframes,
+            "diagnostics": {"association": {"pose_hints_apart": apart}, "prior_map": prior},
+            "settings": {"prior_map": {"start_sigma_m": 0.2, "start_sigma_deg": 2.0}},
+        }
+
+    assert lost_on_map_line(summary(2)) is None
+    assert lost_on_map_line(summary(36)) is None  # 4.9 % of the keyframes
+    line = lost_on_map_line(summary(338))
+    assert line is not None and line.startswith("the graph's pose and the particle filter's disagreed at 338 of 736")
+    assert "said to within 0.2 m and 2 deg" in line and "--set prior_map.start_sigma_m=" in line
+    assert lost_on_map_line(summary(9, keyframes=20)) is None  # a short run: at least 10
+    assert lost_on_map_line(summary(338, with_filter=False)) is None
+    assert lost_on_map_line({"keyframes": 736, "diagnostics": {"association": {"pose_hints_apart": 0}}}) is None
