@@ -63,7 +63,7 @@ class ParticleSettings:
     # and 20 deg: lost with 1000, found with 5000; docs/benchmarks.md, session 25): the start's
     # cloud has count particles per start_spread_m x start_spread_m x start_spread_deg of the
     # start's sigmas (their product; the default start, 0.2 m and 2 deg, far below: count; 2 m
-    # and 10 deg: 4000, 3 m and 20 deg: 18000; with 2 m per count a start 2 m off settled one
+    # and 10 deg: 4000, 3 m and 20 deg: 18001; with 2 m per count a start 2 m off settled one
     # row over, session 26), at most start_max_count, and keeps that many at most until
     # KLD-sampling first asks for no more than count (the cloud has narrowed).
     # start_max_count at count: never more

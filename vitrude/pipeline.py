@@ -761,8 +761,8 @@ LOST_APART_MIN = 10
 
 def lost_on_map_line(summary: dict) -> str | None:
     """A warning when a run against a prior map is likely lost (``localize_to_folder``'s
-    summary): the graph's pose and the particle filter's disagreed at more than
-    ``LOST_APART_FRACTION`` of the keyframes (and ``LOST_APART_MIN``); None otherwise."""
+    summary): the graph's pose and the particle filter's disagreed at ``LOST_APART_FRACTION``
+    of the keyframes or more (and at least ``LOST_APART_MIN``); None otherwise."""
     if "particle_resamples" not in summary["diagnostics"].get("prior_map", {}):
         return None  # no prior map, or no filter
     apart, keyframes = summary["diagnostics"]["association"]["pose_hints_apart"], summary["keyframes"]
