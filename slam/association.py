@@ -1346,7 +1346,7 @@ class AssociatingSlam:
         """A waited keyframe's detections assigned to the prior map from its pose ``at`` with
         the (3, 3) ``cov`` (``_backfill``'s), as the latest keyframe's are: its unambiguous fits
         update the pose (``fit_pose``, the propagated pose its prior: even one or two, for the
-        odometry slips as the robot sets off), and from there every detection is assigned again
+        wheels may slip beyond the odometry's covariance), and from there every detection is assigned again
         (on the fitted margin where ``_MIN_POSE_FIT`` or more fitted); the pose and its
         covariance after."""
         pose = xyyaw_of(at)
