@@ -1202,11 +1202,9 @@ class AssociatingSlam:
         cov = self._predicted_cov()
         if not trunks or cov is None:
             return []
-        points = np.array([self._landmark(t) for t in trunks])
-        point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
+        points, point_covs, width_model = self._prior_arrays(trunks)  # once per keyframe
         gates_of = self._prior_gates
         margin = self.settings.prior_ambiguity_margin
-        width_model = self._width_model(trunks)  # once per keyframe: each assignment below uses it
 
         def unambiguous(ms: list[Measurement], at_pose, at_cov, by: float = margin) -> list[tuple[int, int]]:
             return self._prior_fits(ms, at_pose, at_cov, points, point_covs, width_model, by)
@@ -1274,6 +1272,13 @@ class AssociatingSlam:
             return None
         jac, q_acc = self._pose_chain()
         return jac @ self.slam.isam.marginalCovariance(pose_key(base)) @ jac.T + q_acc
+
+    def _prior_arrays(self, trunks: list[int]):
+        """The prior map's candidate ``trunks`` as the assignment takes them: (T, 2) their
+        current estimates, (T, 2, 2) the map's covariances, and ``_width_model``'s."""
+        points = np.array([self._landmark(t) for t in trunks])
+        point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
+        return points, point_covs, self._width_model(trunks)
 
     def _prior_gates(self, measurements: list[Measurement]) -> NDArray[np.float64]:
         """(N,) each detection's chi-square gate (2 dof with a range, 1 without)."""
@@ -1359,9 +1364,7 @@ class AssociatingSlam:
         ]
         if not trunks:
             return at, cov
-        points = np.array([self._landmark(t) for t in trunks])
-        point_covs = np.array([self._prior_cov[self._prior_index[t]] for t in trunks])
-        width_model = self._width_model(trunks)
+        points, point_covs, width_model = self._prior_arrays(trunks)
         margin = self.settings.prior_ambiguity_margin
         first = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
         if first:
