@@ -12,7 +12,11 @@ start pose) its trunks enter the graph with their covariances as the robot comes
 the detections are tested against them first: the map holds the scale and the drift that
 bearings alone cannot (``PriorMapSettings``); a particle filter against the map
 (``slam.particle_filter``) runs beside the graph, and its pose is taken where more detections
-fit from it (a graph lost in a turn comes back).
+fit from it (a graph lost in a turn comes back). Where the filter re-seeds within the first
+``prior_map.restart_within_keyframes`` keyframes (the start was not where it was said to be),
+the run is solved again from the start the filter's new pose gives, moved back along the
+odometry (the graph's first keyframes were assigned from the wrong place), at most
+``prior_map.max_restarts`` times.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
@@ -82,11 +87,19 @@ class PriorMapSettings:
     # simulator's 18 draws against a survey the same to the millimetre, the five detector
     # vineyards too (docs/benchmarks.md, session 24)
     isam2_optimizer: Literal["dogleg", "gauss-newton"] | None = "gauss-newton"
+    # where the particle filter re-seeds within restart_within_keyframes of the start
+    # (particles.reseed_*), the run is solved again from the start it gives, at most
+    # max_restarts times (0: never): a start 2.2 m and 10 deg off, said to 0.2 m and 2 deg,
+    # 7.19 m -> 0.34 m by the re-seed alone (docs/benchmarks.md, session 27)
+    restart_within_keyframes: int = 100
+    max_restarts: int = 3
 
     def __post_init__(self) -> None:
         check_settings(
             "prior map settings",
             (
+                (self.restart_within_keyframes >= 1, "restart_within_keyframes must be >= 1"),
+                (self.max_restarts >= 0, "max_restarts must be >= 0"),
                 (
                     self.isam2_optimizer in (None, "dogleg", "gauss-newton"),
                     "isam2_optimizer must be dogleg, gauss-newton or None",
@@ -148,7 +161,7 @@ def localize(
     prior = None if prior_map is None else _prior_covariances(prior_map, settings.prior_map)
     if prior is not None and settings.loop_closure is not None:
         raise RecordError("a prior map and the post-run loop closure (loop_closure) together are not supported")
-    result = _solve(odometry, observations, settings, start_pose_xyyaw, known_ids, prior, sensor_xy_m)
+    result = _solve_restarting(odometry, observations, settings, start_pose_xyyaw, known_ids, prior, sensor_xy_m)
     if known_ids is not None or settings.loop_closure is None:
         return result
     association = result.diagnostics["association"]
@@ -164,7 +177,9 @@ def localize(
         if not pairs:
             break
         merged = merge_ids(result.trunk_ids, pairs)
-        result = _solve(odometry, observations, settings, start_pose_xyyaw, merged, None, sensor_xy_m)
+        closed = _solve(odometry, observations, settings, start_pose_xyyaw, merged, None, sensor_xy_m)
+        assert isinstance(closed, SlamResult)  # restart off
+        result = closed
         rebuilds += result.diagnostics["isam2_rebuilds"]
     result.diagnostics["association"] = association
     result.diagnostics["isam2_rebuilds"] = rebuilds
@@ -236,10 +251,12 @@ def _solve(
     known_ids: Sequence[int] | NDArray[np.int64] | None,
     prior_map: TrunkMap | None,
     sensor_xy_m: tuple[float, float],
-) -> SlamResult:
+    restart: bool = False,
+) -> SlamResult | _Restart:
     """One pass of the back end over the run: associated by the front end, or ``known_ids``;
     ``prior_map`` (with the covariances to use) known before it; the graph's poses those of
-    the sensor at ``sensor_xy_m``."""
+    the sensor at ``sensor_xy_m``. With ``restart``, a ``_Restart`` as soon as the particle
+    filter re-seeds within ``prior_map.restart_within_keyframes`` keyframes."""
     t0 = time.perf_counter()
     track = OdometryTrack(odometry)
     by_stamp: dict[int, list[int]] = {}
@@ -270,6 +287,8 @@ def _solve(
     particles = None if known_ids is not None else _particle_filter(prior_map, settings.prior_map)  # ids: no use
     particle_counts: list[int] = []  # the cloud's size after each keyframe's correction (KLD-sampling)
     kf_stamps: list[int] = []
+    sensor_increments: list[NDArray[np.float64]] = []  # into each keyframe after the first
+    restart_within = settings.prior_map.restart_within_keyframes if restart else 0
     last_pose = last_cov = None
     skipped = 0
     for stamp in stamps:
@@ -289,6 +308,7 @@ def _solve(
             increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
             sensor_inc = sensor_increment(increment, inc_cov * odometry_scale, sensor_xy_m)
             front.add_odometry(n, *sensor_inc)
+            sensor_increments.append(sensor_inc[0])
             if particles is not None:
                 particles.predict(*sensor_inc)
         if known_ids is None:
@@ -298,6 +318,9 @@ def _solve(
                 particles.correct(*_particle_inputs(measurements))
                 hint = particles.estimate()
                 particle_counts.append(len(particles.poses))
+                if particles.reseeds and n < restart_within:
+                    back = _moved_back(hint[0], sensor_increments)
+                    return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0)
             front.observe(measurements, hint)
         else:
             for k in by_stamp[stamp]:
@@ -349,11 +372,68 @@ def _solve(
         }
         if particles is not None:
             diagnostics["prior_map"]["particle_resamples"] = particles.resamples
+            gains = [g for _, g in particles.reseed_checks]
+            diagnostics["prior_map"]["particle_reseeds"] = list(particles.reseeds)  # at these keyframes
+            diagnostics["prior_map"]["particle_reseed_checks"] = len(gains)
+            diagnostics["prior_map"]["particle_reseed_gain_max"] = max(gains) if gains else None
             sizes = particle_counts or [particles.settings.count]
             diagnostics["prior_map"]["particles_median"] = int(np.median(sizes))  # of the keyframes'
             diagnostics["prior_map"]["particles_max"] = int(max(sizes))
     trajectory = trajectory_at_odometry(track, kf.stamps_ns, kf.poses_xyyaw)
     return SlamResult(trajectory, kf, trunk_map, trunk_ids, diagnostics)
+
+
+def _solve_restarting(
+    odometry: Sequence[Odometry],
+    observations: Sequence[BearingObservation],
+    settings: LocalizeSettings,
+    start_pose_xyyaw,
+    known_ids: Sequence[int] | NDArray[np.int64] | None,
+    prior_map: TrunkMap | None,
+    sensor_xy_m: tuple[float, float],
+) -> SlamResult:
+    """``_solve``, again from the start the particle filter found each time it re-seeds near
+    the start (at most ``prior_map.max_restarts`` times: a re-seed can take a look-alike place,
+    and a later check of the next pass finds the right one); the passes given up in the
+    diagnostics (``prior_map.restarts``)."""
+    restarts: list[dict] = []
+    while True:
+        restart = len(restarts) < settings.prior_map.max_restarts
+        solved = _solve(odometry, observations, settings, start_pose_xyyaw, known_ids, prior_map, sensor_xy_m, restart)
+        if isinstance(solved, SlamResult):
+            break
+        start_pose_xyyaw = solved.start_pose_xyyaw
+        restarts.append(
+            {
+                "reseeded_at_keyframe": solved.keyframe,
+                "start_pose_xyyaw": [float(v) for v in start_pose_xyyaw],
+                "pass_s": solved.seconds,
+            }
+        )
+    if restarts:
+        solved.diagnostics["prior_map"]["restarts"] = restarts
+        solved.diagnostics["total_s"] += sum(r["pass_s"] for r in restarts)
+    return solved
+
+
+@dataclass(frozen=True)
+class _Restart:
+    """A pass given up: the particle filter re-seeded at ``keyframe``; the start (base, map
+    frame) its pose gives (the next pass's, said to the settings' sigmas as the first), and the
+    pass's time (s)."""
+
+    start_pose_xyyaw: NDArray[np.float64]
+    keyframe: int
+    seconds: float
+
+
+def _moved_back(pose_xyyaw: NDArray[np.float64], increments: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """(3,) the first keyframe's pose from the latest's ``pose_xyyaw`` (3,) and the odometry
+    ``increments`` (3,) into each keyframe after the first, undone from the latest."""
+    at = gtsam.Pose2(*pose_xyyaw)
+    for increment in reversed(increments):
+        at = at.compose(gtsam.Pose2(*increment).inverse())
+    return np.array([at.x(), at.y(), at.theta()])
 
 
 def _particle_filter(prior_map: TrunkMap | None, settings: PriorMapSettings) -> ParticleLocalizer | None:

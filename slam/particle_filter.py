@@ -14,11 +14,25 @@ narrower than the trunk would look costs nothing, a wider one its d2), floored b
 a false detection or a trunk the map lacks: ``f + (1 - f) exp(-d2 / 2)``. Bearings are taken
 at least ``min_bearing_sigma_deg`` wide, as filters must be (a likelihood sharper than the
 particles' spacing empties the cloud).
+
+A cloud started where the robot is not (a start said tighter than it is known), or left behind
+by a slip beyond the motion noise, never comes back by itself: every particle is wrong. So every
+``reseed_every_keyframes`` keyframes the filter looks about it (sensor resetting, Lenser and
+Veloso, ICRA 2000, over a window of keyframes rather than one): poses scattered within
+``reseed_search_m`` and ``reseed_search_deg`` of the cloud's mean are scored on the last
+``reseed_window_keyframes`` keyframes' detections (the keyframes placed behind each pose along
+the odometry), first with bearings ``reseed_coarse_sigma_deg`` wide (wide basins, few poses
+needed), the best refined at the filter's own sigmas; where the best fits the window by
+``reseed_min_gain`` (log likelihood) more than the cloud's best particle, the cloud is drawn
+anew about it. Over ten keyframes one row or one vine along fits nearly as well as the truth,
+so a gain as large is rare where the cloud has the pose (docs/benchmarks.md, session 27). The
+search draws on its own random stream: a run that never re-seeds is the same as without it.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from statistics import NormalDist
 
@@ -70,6 +84,26 @@ class ParticleSettings:
     start_spread_m: float = 1.0
     start_spread_deg: float = 10.0
     start_max_count: int = 20000
+    # re-seeding (see the module; None: never). Measured on the default run: the best pose
+    # within 3 m beat a cloud that had the pose by at most 6 nats over ten keyframes, and a
+    # cloud 2.8 m off by 28 (docs/benchmarks.md, session 27)
+    reseed_every_keyframes: int | None = 10
+    # the last keyframe checked (None: the whole run): a check costs about 30 keyframes of the
+    # filter, and on the runs measured only starts needed it (a slip the motion noise does
+    # not cover mid-run would: set None)
+    reseed_until_keyframe: int | None = 100
+    reseed_window_keyframes: int = 10
+    reseed_search_m: float = 3.0
+    reseed_search_deg: float = 15.0
+    reseed_scouts: int = 1500  # poses scattered about the cloud's mean
+    reseed_kept: int = 40  # the best of them refined
+    # the scouts are first ranked on every other keyframe of the window, bearings at least
+    # reseed_coarse_sigma_deg wide, trunks within reseed_coarse_range_m (a third of the cost; a
+    # ranking only: nearer than the detections reach, a shifted pose explains far detections
+    # by the next row's trunks, so the gain is the full likelihood's, session 27)
+    reseed_coarse_sigma_deg: float = 3.0
+    reseed_coarse_range_m: float = 8.0
+    reseed_min_gain: float = 15.0  # log likelihood over the window above the cloud's best particle
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -96,6 +130,26 @@ class ParticleSettings:
                     "start_spread_m and start_spread_deg must be > 0",
                 ),
                 (self.start_max_count >= self.count, "start_max_count must be >= count (particles)"),
+                (
+                    self.reseed_every_keyframes is None or self.reseed_every_keyframes >= 1,
+                    "reseed_every_keyframes must be >= 1 (or None)",
+                ),
+                (self.reseed_window_keyframes >= 1, "reseed_window_keyframes must be >= 1"),
+                (
+                    self.reseed_until_keyframe is None or self.reseed_until_keyframe >= 0,
+                    "reseed_until_keyframe must be >= 0 (or None)",
+                ),
+                (self.reseed_coarse_range_m > 0, "reseed_coarse_range_m must be > 0"),
+                (
+                    self.reseed_search_m > 0 and self.reseed_search_deg > 0,
+                    "reseed_search_m and reseed_search_deg must be > 0",
+                ),
+                (
+                    self.reseed_scouts >= self.reseed_kept >= 1,
+                    "reseed_scouts >= reseed_kept >= 1 (poses) is needed",
+                ),
+                (self.reseed_coarse_sigma_deg > 0, "reseed_coarse_sigma_deg must be > 0"),
+                (self.reseed_min_gain > 0, "reseed_min_gain must be > 0"),
             ),
         )
 
@@ -127,6 +181,15 @@ class ParticleLocalizer:
         self.log_weights = np.zeros(settings.count)
         self.resamples = 0
         self._most = settings.count  # the most particles a resampling draws (start_count's, then count)
+        # re-seeding: the last keyframes' odometry increments (into each) and detections, the
+        # keyframes so far, each check's (keyframe, gain), the keyframes re-seeded at
+        self._window: deque[tuple[NDArray[np.float64], _Detections | None]] = deque(
+            maxlen=settings.reseed_window_keyframes
+        )
+        self.keyframes = 0
+        self.reseed_checks: list[tuple[int, float]] = []
+        self.reseeds: list[int] = []
+        self._reseed_rng = np.random.default_rng([settings.seed, 1])  # its own stream (see the module)
 
     def start(self, pose_xyyaw: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
         """Draw the cloud about ``pose_xyyaw`` (3,) with ``covariance`` (3, 3) in the pose's
@@ -138,6 +201,9 @@ class ParticleLocalizer:
         self.poses = pose[None, :] + noise
         self.poses[:, 2] = wrap_angle_rad(self.poses[:, 2])
         self.log_weights = np.zeros(n)
+        self._window.clear()
+        self._window.append((np.zeros(3), None))
+        self.keyframes = 1
 
     def start_count(self, covariance: NDArray[np.float64]) -> int:
         """The particles of a start with this (3, 3) covariance: ``count`` per
@@ -163,6 +229,8 @@ class ParticleLocalizer:
         self.poses[:, 0] += c * inc[:, 0] - s * inc[:, 1]
         self.poses[:, 1] += s * inc[:, 0] + c * inc[:, 1]
         self.poses[:, 2] = wrap_angle_rad(self.poses[:, 2] + inc[:, 2])
+        self._window.append((np.asarray(increment_xyyaw, np.float64).copy(), None))
+        self.keyframes += 1
 
     def correct(
         self,
@@ -172,22 +240,95 @@ class ParticleLocalizer:
     ) -> None:
         """Weigh the particles by the detections (D,) bearings and sigmas (rad), and their
         apparent widths (rad; NaN or None: none), then resample if the weights have narrowed
-        (systematic resampling, below ``resample_fraction`` effective particles)."""
+        (systematic resampling, below ``resample_fraction`` effective particles); every
+        ``reseed_every_keyframes`` keyframes, re-seed where the window's detections say the cloud
+        is elsewhere (see the module)."""
         bearings = np.asarray(bearings_rad, np.float64)
-        if not len(bearings):
-            return
-        self.log_weights += self._log_likelihood(bearings, np.asarray(sigmas_rad, np.float64), widths_rad)
-        self.log_weights -= self.log_weights.max()
-        w = np.exp(self.log_weights)
-        w /= w.sum()
-        if 1.0 / np.sum(w**2) < self.settings.resample_fraction * len(w):
-            self._resample(w)
+        sigmas = np.asarray(sigmas_rad, np.float64)
+        if self._window:
+            self._window[-1] = (self._window[-1][0], (bearings, sigmas, widths_rad))
+        if len(bearings):
+            self.log_weights += self._log_likelihood(bearings, sigmas, widths_rad)
+            self.log_weights -= self.log_weights.max()
+            w = np.exp(self.log_weights)
+            w /= w.sum()
+            if 1.0 / np.sum(w**2) < self.settings.resample_fraction * len(w):
+                self._resample(w)
+        if self._reseed_due():
+            self._check_reseed()
 
-    def _nearby(self) -> NDArray[np.intp]:
-        """The trunks within ``max_range_m`` of some particle (indices into ``points``)."""
-        lo, hi = self.poses[:, :2].min(axis=0), self.poses[:, :2].max(axis=0)
-        r = self.settings.max_range_m
-        inside = np.all((self.points >= lo - r) & (self.points <= hi + r), axis=1)
+    def _reseed_due(self) -> bool:
+        """Whether this keyframe is one to check for a re-seed (see the settings)."""
+        s, latest = self.settings, self.keyframes - 1
+        return (
+            s.reseed_every_keyframes is not None
+            and self.keyframes % s.reseed_every_keyframes == 0
+            and len(self._window) == self._window.maxlen
+            and (s.reseed_until_keyframe is None or latest <= s.reseed_until_keyframe)
+        )
+
+    def _check_reseed(self) -> None:
+        """Score poses about the cloud's mean on the window's detections and re-seed the cloud
+        about the best where it beats the cloud's best particle by ``reseed_min_gain``."""
+        s = self.settings
+        rng, n = self._reseed_rng, s.reseed_scouts
+        mean, _ = self.estimate()
+        radius, angle = s.reseed_search_m * np.sqrt(rng.random(n)), 2.0 * math.pi * rng.random(n)
+        scouts = mean + np.column_stack(
+            [
+                radius * np.cos(angle),
+                radius * np.sin(angle),
+                math.radians(s.reseed_search_deg) * (2 * rng.random(n) - 1),
+            ]
+        )
+        coarse = self._window_log_likelihood(
+            scouts, math.radians(s.reseed_coarse_sigma_deg), s.reseed_coarse_range_m, stride=2
+        )
+        fine_sigma = math.radians(s.min_bearing_sigma_deg)
+        kept = scouts[np.argsort(-coarse, kind="stable")[: s.reseed_kept]]
+        fits = self._window_log_likelihood(kept, fine_sigma, s.max_range_m)
+        for step_m, step_deg in RESEED_STEPS:
+            for _ in range(2):
+                moved = kept + rng.standard_normal(kept.shape) * [step_m, step_m, math.radians(step_deg)]
+                moved_fits = self._window_log_likelihood(moved, fine_sigma, s.max_range_m)
+                better = moved_fits > fits
+                kept[better], fits[better] = moved[better], moved_fits[better]
+        heaviest = np.unique(self.poses[np.argsort(-self.log_weights, kind="stable")[: 4 * RESEED_CLOUD_POSES]], axis=0)
+        cloud = self._window_log_likelihood(heaviest[:RESEED_CLOUD_POSES], fine_sigma, s.max_range_m)
+        gain = float(fits.max() - cloud.max())
+        self.reseed_checks.append((self.keyframes - 1, gain))
+        if gain < s.reseed_min_gain:
+            return
+        weights = np.exp(fits - fits.max())
+        pick = rng.choice(len(kept), size=s.count, p=weights / weights.sum())
+        last_m, last_deg = RESEED_STEPS[-1]
+        self.poses = kept[pick] + rng.standard_normal((s.count, 3)) * [last_m, last_m, math.radians(last_deg)]
+        self.poses[:, 2] = wrap_angle_rad(self.poses[:, 2])
+        self.log_weights = np.zeros(s.count)
+        self._most = s.count
+        self.reseeds.append(self.keyframes - 1)
+
+    def _window_log_likelihood(
+        self, poses: NDArray[np.float64], min_sigma_rad: float, max_range_m: float, stride: int = 1
+    ) -> NDArray[np.float64]:
+        """(N,) the log likelihood of the window's detections were the latest keyframe at each
+        of ``poses`` (N, 3): each earlier keyframe placed behind it along the odometry's
+        increments; bearings at least ``min_sigma_rad`` wide, trunks within ``max_range_m``;
+        every ``stride``-th keyframe from the latest."""
+        total = np.zeros(len(poses))
+        behind = np.zeros(3)  # the keyframe's pose in the latest's frame
+        for k, (increment, detections) in enumerate(reversed(self._window)):
+            if k % stride == 0 and detections is not None and len(detections[0]):
+                at = _composed(poses, behind)
+                total += self._log_likelihood_at(at, *detections, min_sigma_rad, max_range_m)
+            behind = _composed(behind[None, :], _inverse(increment))[0]
+        return total
+
+    def _nearby(self, poses: NDArray[np.float64], max_range_m: float) -> NDArray[np.intp]:
+        """The trunks within ``max_range_m`` of some pose of ``poses`` (N, 3) (indices into
+        ``points``)."""
+        lo, hi = poses[:, :2].min(axis=0), poses[:, :2].max(axis=0)
+        inside = np.all((self.points >= lo - max_range_m) & (self.points <= hi + max_range_m), axis=1)
         return np.flatnonzero(inside)
 
     def _log_likelihood(
@@ -195,11 +336,27 @@ class ParticleLocalizer:
     ) -> NDArray[np.float64]:
         """(P,) the log likelihood of the detections at each particle (see the module)."""
         s = self.settings
+        return self._log_likelihood_at(
+            self.poses, bearings, sigmas, widths, math.radians(s.min_bearing_sigma_deg), s.max_range_m
+        )
+
+    def _log_likelihood_at(
+        self,
+        poses: NDArray[np.float64],
+        bearings: NDArray[np.float64],
+        sigmas: NDArray[np.float64],
+        widths: NDArray[np.float64] | None,
+        min_sigma_rad: float,
+        max_range_m: float,
+    ) -> NDArray[np.float64]:
+        """(N,) the log likelihood of the detections at each of ``poses`` (N, 3), bearings at
+        least ``min_sigma_rad`` wide, trunks within ``max_range_m`` (see the module)."""
+        s = self.settings
         floor = s.false_probability
-        trunks = self._nearby()
+        trunks = self._nearby(poses, max_range_m)
         if not len(trunks):
-            return np.full(len(self.poses), len(bearings) * math.log(floor))
-        sig = np.maximum(sigmas, math.radians(s.min_bearing_sigma_deg))
+            return np.full(len(poses), len(bearings) * math.log(floor))
+        sig = np.maximum(sigmas, min_sigma_rad)
         log_w = np.full(len(bearings), np.nan)  # NaN: no width
         inverse_variance = 0.0
         if widths is not None and s.width_log_sigma is not None:
@@ -208,7 +365,7 @@ class ParticleLocalizer:
             with np.errstate(divide="ignore", invalid="ignore"):
                 log_w = np.log(np.where(w > 0, w, np.nan))
         best = _best_d2(
-            self.poses,
+            poses,
             self.points[trunks],  # fancy indexing: fresh contiguous copies
             self.log_diameters[trunks],
             np.asarray(bearings, np.float64),
@@ -217,9 +374,9 @@ class ParticleLocalizer:
             inverse_variance,
             uncapped(s.width_narrow_cost_cap),
             uncapped(s.width_wide_cost_cap),
-            s.max_range_m,
-        )  # (P, D)
-        total = np.zeros(len(self.poses))
+            max_range_m,
+        )  # (N, D)
+        total = np.zeros(len(poses))
         for i in range(len(bearings)):  # in the detections' order, as summed before
             total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best[:, i]))
         return total
@@ -268,6 +425,27 @@ class ParticleLocalizer:
         dev = self.poses - mean
         dev[:, 2] = wrap_angle_rad(dev[:, 2])
         return mean, turned((dev * w[:, None]).T @ dev, -yaw)
+
+
+# the re-seeding search's refinement: steps (m, deg) of random moves kept where they fit better
+RESEED_STEPS = ((0.3, 3.0), (0.15, 1.5), (0.07, 0.7), (0.03, 0.3))
+RESEED_CLOUD_POSES = 30  # the cloud's best: that of its heaviest particles (distinct) fitting the window best
+_Detections = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]  # bearings, sigmas, widths
+
+
+def _composed(poses: NDArray[np.float64], other: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 3) each of ``poses`` (N, 3) composed with ``other`` (3,) (in its own frame)."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    x, y, yaw = other
+    return np.column_stack(
+        [poses[:, 0] + c * x - s * y, poses[:, 1] + s * x + c * y, wrap_angle_rad(poses[:, 2] + yaw)]
+    )
+
+
+def _inverse(pose: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(3,) the inverse of a pose (3,): the frame it came from, seen from it."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.array([-c * pose[0] - s * pose[1], s * pose[0] - c * pose[1], -pose[2]])
 
 
 def turned(covariance: NDArray[np.float64], yaw_rad: float) -> NDArray[np.float64]:

@@ -533,6 +533,7 @@ def localize(
         localize_settings,
         localize_to_folder,
         lost_on_map_line,
+        restarted_line,
         unassociated_line,
     )
 
@@ -619,15 +620,21 @@ def localize(
                 else ""
             )
             + (
+                f"; the filter seeded again at keyframes {', '.join(map(str, p['particle_reseeds']))} "
+                "(its cloud elsewhere than the bearings fit)"
+                if p.get("particle_reseeds")
+                else ""
+            )
+            + (
                 f"; {a['prior_waits']} keyframes at the start waited for the pose "
                 f"({a['prior_backfilled']} of their bearings assigned once it was found)"
                 if a["prior_waits"]
                 else ""
             )
         )
-    lost = lost_on_map_line(summary)
-    if lost is not None:
-        logging.getLogger("vitrude.localize").warning(lost)
+    for warning in (restarted_line(summary), lost_on_map_line(summary)):
+        if warning is not None:
+            logging.getLogger("vitrude.localize").warning(warning)
     if summary["diameters_camera_unread"]:
         _echo(
             f"trunk diameters from every width, seen from base_link (no camera from the bag: "

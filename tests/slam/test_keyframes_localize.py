@@ -75,13 +75,13 @@ def test_trajectory_at_every_odometry_stamp_follows_the_corrected_keyframes():
         track.at(int(stamps[-1]) + 1)
 
 
-def _alley_run():
-    """Two rows of trunks 1 m apart, 28 m driven at 20 Hz, bearings at 5 Hz (0.5 deg noise, 10 %
-    false, widths exact as seen from a camera 0.6 m ahead), odometry with a yaw-rate bias:
-    (odometry, observations, their true trunk (-1: false), true poses, stamps, trunks,
-    diameters, settings)."""
+def _alley_run(xs=None):
+    """Two rows of trunks 1 m apart (at ``xs`` along the row, m: an irregular row), 28 m
+    driven at 20 Hz, bearings at 5 Hz (0.5 deg noise, 10 % false, widths exact as seen from a
+    camera 0.6 m ahead), odometry with a yaw-rate bias: (odometry, observations, their true
+    trunk (-1: false), true poses, stamps, trunks, diameters, settings)."""
     rng = np.random.default_rng(3)
-    xs = np.arange(0.0, 30.0, 1.0)
+    xs = np.arange(0.0, 30.0, 1.0) if xs is None else np.asarray(xs, np.float64)
     trunks = np.vstack(
         [np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs + 0.5, np.full(len(xs), -1.4)])]
     )
@@ -252,6 +252,49 @@ def test_localize_against_a_prior_map_keeps_its_ids_and_leaves_out_the_trunks_ne
     own = [(t, j) for t, j in zip(result.trunk_ids, obs_truth, strict=True) if j >= 0 and 500 <= t < 500 + len(trunks)]
     assert np.mean([t == 500 + j for t, j in own]) >= 0.97, len(own)
     assert result.diagnostics["isam2_optimizer"] == "gauss-newton"  # against a map (prior_map.isam2_optimizer)
+
+
+@pytest.mark.parametrize(
+    ("row_seed", "offset", "restarts"),
+    [(6, (2.0, 0.8, 8.0), 1), (5, (-1.5, -0.9, -6.0), 2)],
+)
+def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again_from_it(row_seed, offset, restarts):
+    """An irregular alley (vines 0.6-1.4 m apart) against a 2 cm survey, the start 2.2 m and
+    8 deg off (or 1.7 m and 6 deg) but said to the default 0.2 m and 2 deg: the particle
+    filter re-seeds where the last ten keyframes' bearings fit the map, and the run is solved
+    again from the start that gives, within 6 cm of the truth throughout (measured 0.040-0.057
+    m); the second case's first re-seed took a look-alike place 1.3 m along the row and the
+    next pass's check found the right one. Solved once, the first keyframes assigned from the
+    wrong place pull the trajectory (measured 0.24-0.45 m RMS); without re-seeding it is lost
+    (1.12-1.30 m)."""
+    from dataclasses import replace
+
+    from slam.particle_filter import ParticleSettings
+
+    xs = np.cumsum(np.random.default_rng(row_seed).uniform(0.6, 1.4, 40))
+    odometry, observations, _obs_truth, truth, stamps, trunks, _d, settings = _alley_run(xs[xs < 30.0])
+    survey = _survey_of(trunks, 0.02)
+    reference = Trajectory2D(stamps, truth)
+    start = (truth[0, 0] + offset[0], truth[0, 1] + offset[1], truth[0, 2] + math.radians(offset[2]))
+    result = localize(odometry, observations, settings, start, prior_map=survey)
+    assert ate(result.trajectory, reference, align=False).max_m < 0.06
+    found = result.diagnostics["prior_map"]["restarts"]
+    assert len(found) == restarts and all(r["reseeded_at_keyframe"] < 30 for r in found), found
+    # moved back along the biased odometry from its keyframe (measured 0.21 and 0.39 m off)
+    assert np.hypot(*(np.array(found[-1]["start_pose_xyyaw"][:2]) - truth[0, :2])) < 0.5, found
+    once = replace(settings, prior_map=replace(settings.prior_map, max_restarts=0))
+    solved_once = localize(odometry, observations, once, start, prior_map=survey)
+    assert ate(solved_once.trajectory, reference, align=False).rmse_m > 0.2
+    assert (
+        "restarts" not in solved_once.diagnostics["prior_map"]
+        and solved_once.diagnostics["prior_map"]["particle_reseeds"]
+    )
+    never = replace(
+        settings, prior_map=replace(settings.prior_map, particles=ParticleSettings(reseed_every_keyframes=None))
+    )
+    lost = localize(odometry, observations, never, start, prior_map=survey)
+    assert ate(lost.trajectory, reference, align=False).rmse_m > 1.0
+    assert lost.diagnostics["prior_map"]["particle_reseed_checks"] == 0
 
 
 def test_against_a_prior_map_the_graph_steps_by_prior_maps_optimizer_or_by_slams():

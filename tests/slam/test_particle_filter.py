@@ -36,13 +36,15 @@ def _detections(pose, points, diameters, rng, false_fraction=0.2, sigma_deg=0.5)
     return b, np.full(len(b), sigma_rad), w
 
 
-def _drive(points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=True, seed=2, over_read=(), **settings):
+def _drive(
+    points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=True, seed=2, over_read=(), kept=None, **settings
+):
     """Drive along the alley (y = 0) 0.3 m a keyframe with exact odometry, the filter started
     ``start_offset`` (3,) from the truth with a 0.3 m / 3 deg spread; at keyframe ``slip_at``
     the odometry says ``slip_m`` more than was driven, and at the keyframes ``over_read`` a
     quarter more (the wheels spinning on loose soil, as the simulator's slip bursts). The world
     is turned by 35 deg (the heading matters); ``settings``: ParticleSettings' besides count
-    and seed. The filter's error (m, rad) at each keyframe."""
+    and seed. The filter's error (m, rad) at each keyframe; the filter appended to ``kept``."""
     rng = np.random.default_rng(seed)
     turn = math.radians(35.0)
     c, s = math.cos(turn), math.sin(turn)
@@ -61,6 +63,8 @@ def _drive(points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=Tr
             pf.correct(*_detections(truth, points, diameters, rng))
         pose, _cov = pf.estimate()
         errors.append((math.hypot(*(pose[:2] - truth[:2])), abs(math.remainder(pose[2] - truth[2], math.tau))))
+    if kept is not None:
+        kept.append(pf)
     return np.array(errors)
 
 
@@ -91,14 +95,49 @@ def test_the_cloud_follows_wheels_that_over_read_for_six_metres():
     """Twenty keyframes of wheels reading a quarter too far (1.5 m over 6 m, as on seed 14's
     vineyard): the default motion noise (4 times the odometry's covariance) keeps particles
     where the robot is and the trunks keep the cloud there; with the odometry's covariance
-    alone the cloud runs ahead and settles a trunk along the row (1.1-1.4 m, seeds 2-4)."""
+    alone (and no re-seeding) the cloud runs ahead and settles a trunk along the row (1.1-1.4
+    m, seeds 2-4); re-seeding brings that cloud back (measured 0.05 m from keyframe 60)."""
     points, diameters = _rows()
     slipping = range(30, 50)
     errors = _drive(points, diameters, np.zeros(3), over_read=slipping)
     assert np.all(errors[30:55, 0] < 0.2), errors[30:55, 0].max()  # measured 0.11
     assert np.all(errors[60:, 0] < 0.08), errors[60:, 0].max()
-    narrow = _drive(points, diameters, np.zeros(3), over_read=slipping, motion_noise_scale=1.0)
+    narrow = _drive(
+        points, diameters, np.zeros(3), over_read=slipping, motion_noise_scale=1.0, reseed_every_keyframes=None
+    )
     assert np.all(narrow[60:, 0] > 0.8), narrow[60:, 0].min()
+    kept: list[ParticleLocalizer] = []
+    reseeded = _drive(points, diameters, np.zeros(3), over_read=slipping, motion_noise_scale=1.0, kept=kept)
+    assert np.all(reseeded[60:, 0] < 0.1), reseeded[60:, 0].max()
+    assert kept[0].reseeds and all(30 <= k < 60 for k in kept[0].reseeds), kept[0].reseeds
+
+
+def test_a_cloud_started_where_the_robot_is_not_is_seeded_again_where_the_bearings_fit():
+    """Started 2.15 m and 8 deg off with a spread of 0.3 m and 3 deg (a start said tighter
+    than it is known): every particle is wrong, and without re-seeding the cloud settles on a
+    look-alike place (measured 2.31 and 0.85 m off, seeds 2 and 3); re-seeded at a check of
+    the last ten keyframes (at keyframe 9), within 8 cm from keyframe 30 on (measured 0.06 m)."""
+    points, diameters = _rows()
+    offset = np.array([2.0, 0.8, math.radians(8.0)])
+    for seed in (2, 3):
+        kept: list[ParticleLocalizer] = []
+        errors = _drive(points, diameters, offset, seed=seed, kept=kept)
+        assert np.all(errors[30:, 0] < 0.08), (seed, errors[30:, 0].max())
+        assert kept[0].reseeds and kept[0].reseeds[0] < 30, kept[0].reseeds
+        stuck = _drive(points, diameters, offset, seed=seed, reseed_every_keyframes=None)
+        assert np.all(stuck[30:, 0] > 0.5), (seed, stuck[30:, 0].min())
+
+
+def test_a_cloud_that_has_the_pose_is_not_seeded_again_and_the_checks_stop_when_told():
+    """From the true start the checks find nothing better by the gain (none re-seeds, the
+    best gain measured -0.9 on seeds 2-4), every tenth keyframe up to reseed_until_keyframe."""
+    points, diameters = _rows()
+    kept: list[ParticleLocalizer] = []
+    errors = _drive(points, diameters, np.zeros(3), kept=kept, reseed_until_keyframe=50)
+    pf = kept[0]
+    assert not pf.reseeds and np.all(errors[10:, 0] < 0.08)
+    assert [k for k, _gain in pf.reseed_checks] == [9, 19, 29, 39, 49]
+    assert max(gain for _k, gain in pf.reseed_checks) < pf.settings.reseed_min_gain
 
 
 def test_without_detections_the_cloud_spreads_with_the_odometry():
@@ -266,6 +305,9 @@ def test_one_sided_a_narrow_width_is_no_evidence_against_a_near_trunk_and_a_wide
         ("width_narrow_cost_cap", -1.0, "width_narrow_cost_cap"),
         ("start_max_count", 500, "start_max_count"),
         ("start_spread_deg", 0.0, "start_spread"),
+        ("reseed_every_keyframes", 0, "reseed_every_keyframes"),
+        ("reseed_kept", 5000, "reseed_scouts"),
+        ("reseed_min_gain", 0.0, "reseed_min_gain"),
     ],
 )
 def test_bad_particle_settings_say_which(field, value, says):
@@ -285,7 +327,7 @@ def _reference_log_likelihood(pf, bearings, sigmas, widths):
 
     s = pf.settings
     floor = s.false_probability
-    trunks = pf._nearby()
+    trunks = pf._nearby(pf.poses, s.max_range_m)
     if not len(trunks):
         return np.full(len(pf.poses), len(bearings) * math.log(floor))
     d = pf.points[trunks][None, :, :] - pf.poses[:, None, :2]

@@ -258,3 +258,25 @@ def test_a_run_whose_graph_and_filter_disagree_at_many_keyframes_is_said_to_be_l
     assert lost_on_map_line(summary(9, keyframes=20)) is None  # a short run: at least 10
     assert lost_on_map_line(summary(338, with_filter=False)) is None
     assert lost_on_map_line({"keyframes": 736, "diagnostics": {"association": {"pose_hints_apart": 0}}}) is None
+
+
+def test_a_run_solved_again_from_the_start_the_filter_found_is_one_warning_line():
+    from vitrude.pipeline import restarted_line
+
+    def summary(*restarts):
+        return {
+            "start_pose_xyyaw": [1.0, 2.0, 0.1],
+            "diagnostics": {"prior_map": {"restarts": list(restarts)}},
+            "settings": {"prior_map": {"start_sigma_m": 0.2, "start_sigma_deg": 2.0}},
+        }
+
+    found = {"reseeded_at_keyframe": 19, "start_pose_xyyaw": [4.0, 6.0, 0.1 - math.radians(10.0)], "pass_s": 1.0}
+    line = restarted_line(summary(found))
+    assert line is not None and "\n" not in line
+    assert line.startswith("the start was not where --start-pose says: at keyframe 19 the particle filter")
+    assert "5.00 m and 10.0 deg from it, at (4.000, 6.000, -0.0745)" in line and "found 2 times" not in line
+    assert "said to within 0.2 m and 2 deg" in line.lower() and "--set prior_map.start_sigma_m=" in line
+    twice = restarted_line(summary({**found, "start_pose_xyyaw": [0.0, 0.0, 0.0]}, found))
+    assert twice is not None and "(the start found 2 times)" in twice and "5.00 m" in twice  # the last found
+    assert restarted_line(summary()) is None
+    assert restarted_line({"diagnostics": {"association": {}}}) is None  # no prior map
