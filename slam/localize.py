@@ -14,9 +14,9 @@ bearings alone cannot (``PriorMapSettings``); a particle filter against the map
 (``slam.particle_filter``) runs beside the graph, and its pose is taken where more detections
 fit from it (a graph lost in a turn comes back). Where the filter re-seeds within the first
 ``prior_map.restart_within_keyframes`` keyframes (the start was not where it was said to be),
-the run is solved again from the start the filter's new pose gives, moved back along the
-odometry (the graph's first keyframes were assigned from the wrong place), at most
-``prior_map.max_restarts`` times.
+or its pose moved back along the odometry to the start lies beyond the start's sigmas (it found
+the robot by itself), the run is solved again from that start (the graph's first keyframes were
+assigned from the wrong place), at most ``prior_map.max_restarts`` times.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from slam.association import AssociatingSlam, AssociationSettings, Measurement
+from slam.association import AssociatingSlam, AssociationSettings, Measurement, gate_chi2
 from slam.errors import RecordError, check_settings
 from slam.keyframes import (
     KeyframeSettings,
@@ -87,11 +87,16 @@ class PriorMapSettings:
     # simulator's 18 draws against a survey the same to the millimetre, the five detector
     # vineyards too (docs/benchmarks.md, session 24)
     isam2_optimizer: Literal["dogleg", "gauss-newton"] | None = "gauss-newton"
-    # where the particle filter re-seeds within restart_within_keyframes of the start
-    # (particles.reseed_*), the run is solved again from the start it gives, at most
-    # max_restarts times (0: never): a start 2.2 m and 10 deg off, said to 0.2 m and 2 deg,
-    # 7.19 m -> 0.34 m by the re-seed alone (docs/benchmarks.md, session 27)
+    # where, at a check of the particle filter (particles.reseed_*) within
+    # restart_within_keyframes of the start, it re-seeds, or its pose moved back along the
+    # odometry to the start lies beyond restart_probability of the start said (chi-square, 3
+    # dof, the start's covariance and the moved pose's summed: the filter found the robot by
+    # itself, and the graph's first keyframes were assigned from the wrong place), the run is
+    # solved again from that start, at most max_restarts times (0: never): a start 2.2 m and
+    # 10 deg off, said to 0.2 m and 2 deg, 7.19 m -> 0.34 m by the re-seed alone
+    # (docs/benchmarks.md, session 27)
     restart_within_keyframes: int = 100
+    restart_probability: float = 0.999
     max_restarts: int = 3
 
     def __post_init__(self) -> None:
@@ -100,6 +105,7 @@ class PriorMapSettings:
             (
                 (self.restart_within_keyframes >= 1, "restart_within_keyframes must be >= 1"),
                 (self.max_restarts >= 0, "max_restarts must be >= 0"),
+                (0 < self.restart_probability < 1, "restart_probability must be within (0, 1)"),
                 (
                     self.isam2_optimizer in (None, "dogleg", "gauss-newton"),
                     "isam2_optimizer must be dogleg, gauss-newton or None",
@@ -256,7 +262,8 @@ def _solve(
     """One pass of the back end over the run: associated by the front end, or ``known_ids``;
     ``prior_map`` (with the covariances to use) known before it; the graph's poses those of
     the sensor at ``sensor_xy_m``. With ``restart``, a ``_Restart`` as soon as the particle
-    filter re-seeds within ``prior_map.restart_within_keyframes`` keyframes."""
+    filter re-seeds, or finds the start elsewhere, within ``prior_map.restart_within_keyframes``
+    keyframes (see ``PriorMapSettings``)."""
     t0 = time.perf_counter()
     track = OdometryTrack(odometry)
     by_stamp: dict[int, list[int]] = {}
@@ -287,8 +294,9 @@ def _solve(
     particles = None if known_ids is not None else _particle_filter(prior_map, settings.prior_map)  # ids: no use
     particle_counts: list[int] = []  # the cloud's size after each keyframe's correction (KLD-sampling)
     kf_stamps: list[int] = []
-    sensor_increments: list[NDArray[np.float64]] = []  # into each keyframe after the first
+    sensor_increments: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []  # into each keyframe after the first
     restart_within = settings.prior_map.restart_within_keyframes if restart else 0
+    restart_gate = gate_chi2(settings.prior_map.restart_probability, 3)
     last_pose = last_cov = None
     skipped = 0
     for stamp in stamps:
@@ -308,7 +316,7 @@ def _solve(
             increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
             sensor_inc = sensor_increment(increment, inc_cov * odometry_scale, sensor_xy_m)
             front.add_odometry(n, *sensor_inc)
-            sensor_increments.append(sensor_inc[0])
+            sensor_increments.append(sensor_inc)
             if particles is not None:
                 particles.predict(*sensor_inc)
         if known_ids is None:
@@ -318,9 +326,11 @@ def _solve(
                 particles.correct(*_particle_inputs(measurements))
                 hint = particles.estimate()
                 particle_counts.append(len(particles.poses))
-                if particles.reseeds and n < restart_within:
-                    back = _moved_back(hint[0], sensor_increments)
-                    return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0)
+                checked = particles.reseed_checks and particles.reseed_checks[-1][0] == n
+                if checked and n < restart_within:
+                    back, back_cov = _moved_back(*hint, sensor_increments)
+                    if particles.reseeds or _apart_from(start, start_cov, back, back_cov, restart_gate):
+                        return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0)
             front.observe(measurements, hint)
         else:
             for k in by_stamp[stamp]:
@@ -392,10 +402,10 @@ def _solve_restarting(
     prior_map: TrunkMap | None,
     sensor_xy_m: tuple[float, float],
 ) -> SlamResult:
-    """``_solve``, again from the start the particle filter found each time it re-seeds near
-    the start (at most ``prior_map.max_restarts`` times: a re-seed can take a look-alike place,
-    and a later check of the next pass finds the right one); the passes given up in the
-    diagnostics (``prior_map.restarts``)."""
+    """``_solve``, again from the start the particle filter found each time it re-seeds, or
+    finds the start elsewhere, near the start (at most ``prior_map.max_restarts`` times: a
+    re-seed can take a look-alike place, and a later check of the next pass finds the right
+    one); the passes given up in the diagnostics (``prior_map.restarts``)."""
     restarts: list[dict] = []
     while True:
         restart = len(restarts) < settings.prior_map.max_restarts
@@ -405,7 +415,7 @@ def _solve_restarting(
         start_pose_xyyaw = solved.start_pose_xyyaw
         restarts.append(
             {
-                "reseeded_at_keyframe": solved.keyframe,
+                "found_at_keyframe": solved.keyframe,
                 "start_pose_xyyaw": [float(v) for v in start_pose_xyyaw],
                 "pass_s": solved.seconds,
             }
@@ -418,8 +428,8 @@ def _solve_restarting(
 
 @dataclass(frozen=True)
 class _Restart:
-    """A pass given up: the particle filter re-seeded at ``keyframe``; the start (base, map
-    frame) its pose gives (the next pass's, said to the settings' sigmas as the first), and the
+    """A pass given up: at ``keyframe`` the particle filter re-seeded or found the start
+    elsewhere; the start (base, map frame) its pose gives (the next pass's, said to the settings' sigmas as the first), and the
     pass's time (s)."""
 
     start_pose_xyyaw: NDArray[np.float64]
@@ -427,13 +437,34 @@ class _Restart:
     seconds: float
 
 
-def _moved_back(pose_xyyaw: NDArray[np.float64], increments: list[NDArray[np.float64]]) -> NDArray[np.float64]:
-    """(3,) the first keyframe's pose from the latest's ``pose_xyyaw`` (3,) and the odometry
-    ``increments`` (3,) into each keyframe after the first, undone from the latest."""
+def _moved_back(
+    pose_xyyaw: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    increments: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The first keyframe's pose (3,) and (3, 3) covariance (its tangent) from the latest's
+    ``pose_xyyaw`` and ``cov``, and the odometry's (increment (3,), covariance (3, 3)) into
+    each keyframe after the first, undone from the latest: each step back the covariance plus
+    the step's, carried into the earlier pose's tangent (as the association's back-fill)."""
     at = gtsam.Pose2(*pose_xyyaw)
-    for increment in reversed(increments):
-        at = at.compose(gtsam.Pose2(*increment).inverse())
-    return np.array([at.x(), at.y(), at.theta()])
+    for increment, q in reversed(increments):
+        step = gtsam.Pose2(*increment)
+        ad = step.AdjointMap()  # the later pose's tangent into the earlier's
+        at, cov = at.compose(step.inverse()), ad @ (cov + q) @ ad.T
+    return np.array([at.x(), at.y(), at.theta()]), cov
+
+
+def _apart_from(
+    start: NDArray[np.float64],
+    start_cov: NDArray[np.float64],
+    found: NDArray[np.float64],
+    found_cov: NDArray[np.float64],
+    gate: float,
+) -> bool:
+    """Whether the pose ``found`` (3,) lies beyond ``gate`` (chi-square, 3 dof) of ``start``
+    (3,), their (3, 3) covariances (each its pose's tangent) summed."""
+    delta = gtsam.Pose2(*start).localCoordinates(gtsam.Pose2(*found))
+    return float(delta @ np.linalg.solve(start_cov + found_cov, delta)) > gate
 
 
 def _particle_filter(prior_map: TrunkMap | None, settings: PriorMapSettings) -> ParticleLocalizer | None:

@@ -780,8 +780,9 @@ def lost_on_map_line(summary: dict) -> str | None:
 
 def restarted_line(summary: dict) -> str | None:
     """A warning when a run against a prior map was solved again from another start
-    (``slam.localize``'s restarts: the particle filter re-seeded near the start): where it
-    found the start last against ``--start-pose``; None otherwise."""
+    (``slam.localize``'s restarts: the particle filter re-seeded, or found the start
+    elsewhere, near the start): where it found the start last against ``--start-pose``; None
+    otherwise."""
     restarts = summary["diagnostics"].get("prior_map", {}).get("restarts")
     if not restarts:
         return None
@@ -790,11 +791,10 @@ def restarted_line(summary: dict) -> str | None:
     turn = math.degrees(abs(math.remainder(found[2] - given[2], 2 * math.pi)))
     p = summary["settings"]["prior_map"]
     return (
-        f"the start was not where --start-pose says: at keyframe {restarted['reseeded_at_keyframe']} the particle "
-        f"filter found the bearings fit the map {math.hypot(*(found[:2] - given[:2])):.2f} m and {turn:.1f} deg "
-        f"from it, at ({found[0]:.3f}, {found[1]:.3f}, {found[2]:.4f}), and the run was solved again from there"
-        + (f" (the start found {len(restarts)} times)" if len(restarts) > 1 else "")
-        + ". "
+        f"the start was not where --start-pose says: by keyframe {restarted['found_at_keyframe']} the particle "
+        f"filter found the robot where the bearings fit the map, a start {math.hypot(*(found[:2] - given[:2])):.2f} m "
+        f"and {turn:.1f} deg from it, at ({found[0]:.3f}, {found[1]:.3f}, {found[2]:.4f}), and the run was solved "
+        "again from there" + (f" (the start found {len(restarts)} times)" if len(restarts) > 1 else "") + ". "
         f"Said to within {p['start_sigma_m']:g} m and {p['start_sigma_deg']:g} deg; check the start, or say it "
         "to its real sigmas: --set prior_map.start_sigma_m=... --set prior_map.start_sigma_deg=..."
     )

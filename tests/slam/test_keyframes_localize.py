@@ -279,7 +279,7 @@ def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again
     result = localize(odometry, observations, settings, start, prior_map=survey)
     assert ate(result.trajectory, reference, align=False).max_m < 0.06
     found = result.diagnostics["prior_map"]["restarts"]
-    assert len(found) == restarts and all(r["reseeded_at_keyframe"] < 30 for r in found), found
+    assert len(found) == restarts and all(r["found_at_keyframe"] < 30 for r in found), found
     # moved back along the biased odometry from its keyframe (measured 0.21 and 0.39 m off)
     assert np.hypot(*(np.array(found[-1]["start_pose_xyyaw"][:2]) - truth[0, :2])) < 0.5, found
     once = replace(settings, prior_map=replace(settings.prior_map, max_restarts=0))

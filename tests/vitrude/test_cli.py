@@ -488,3 +488,54 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     assert said in rough.stdout
     last = (tmp_path / "rough" / "trajectory.tum").read_text().splitlines()[-1].split()
     assert float(last[1]) == pytest.approx(start[0] + 19.9, abs=0.1)
+
+
+def test_localize_from_a_start_said_tighter_than_it_is_known_finds_it_and_warns(tmp_path):
+    """An irregular alley (vines 0.6-1.4 m apart), bearings only, against a survey; the start
+    given 2.15 m and 8 deg from where the robot is, said to the default 0.2 m and 2 deg: the
+    particle filter is seeded again where the bearings fit the map, the run solved again from
+    the start that gives, and one warning line says where it was found; the files are written
+    and the run ends where the robot did (exit 0)."""
+    import math
+
+    import numpy as np
+
+    from vitrude.bags import BagWriter
+
+    rng = np.random.default_rng(5)
+    xs = np.cumsum(rng.uniform(0.6, 1.4, 40)) - 1.0
+    xs = xs[xs < 24.0]
+    trunks = np.vstack([np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs, np.full(len(xs), -1.4)])])
+    trunks[len(xs) :, 0] += rng.uniform(0.2, 0.6, len(xs))  # the other row not opposite
+    bag, rows = tmp_path / "robot.mcap", []
+    start = np.array([-1.0, 0.2, 0.0])
+    with BagWriter(bag, "mcap") as writer:
+        for k in range(200):  # 20 m along x at 1 m/s
+            stamp, x = k * 100_000_000, start[0] + 0.1 * k
+            writer.write_odometry(
+                "/odom", stamp, np.array([0.1 * k, 0.0, 0.0]), np.eye(3) * 1e-4 * (1 + k), (1.0, 0.0), "odom"
+            )
+            for tx, ty in trunks:
+                b = math.atan2(ty - start[1], tx - x)
+                if 1.0 < math.hypot(tx - x, ty - start[1]) < 10.0 and abs(b) < 0.8:
+                    rows.append(f"/cam,{stamp},0.0,,1.0,{b + rng.normal(0, 0.008):.6f},0.008,,,,,,\n")
+    csv = tmp_path / "detections.csv"
+    header = "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,width_rad,v_px,width_px,"
+    csv.write_text(header + "u_base_px\n" + "".join(rows))
+    survey = tmp_path / "survey.csv"
+    survey.write_text("id,x_m,y_m\n" + "".join(f"{k},{x:.3f},{y:.3f}\n" for k, (x, y) in enumerate(trunks)))
+    out = tmp_path / "loc"
+    done = run(
+        "--quiet", "localize", str(bag), "--detections", str(csv), "--out", str(out), "--prior-map", str(survey),
+        "--prior-map-sigma-m", "0.02", "--start-pose", "1.0,1.0,8",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    warned = [line for line in done.stderr.splitlines() if "the start was not where --start-pose says" in line]
+    assert len(warned) == 1 and "the run was solved again from there" in warned[0], done.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    found = summary["diagnostics"]["prior_map"]["restarts"][-1]["start_pose_xyyaw"]
+    assert math.hypot(found[0] - start[0], found[1] - start[1]) < 0.3, found
+    assert "likely lost" not in done.stderr
+    last = (out / "trajectory.tum").read_text().splitlines()[-1].split()
+    assert float(last[1]) == pytest.approx(start[0] + 19.9, abs=0.1) and float(last[2]) == pytest.approx(0.2, abs=0.1)
+    assert (out / "map.png").exists() and (out / "trunks.csv").exists()

@@ -270,11 +270,11 @@ def test_a_run_solved_again_from_the_start_the_filter_found_is_one_warning_line(
             "settings": {"prior_map": {"start_sigma_m": 0.2, "start_sigma_deg": 2.0}},
         }
 
-    found = {"reseeded_at_keyframe": 19, "start_pose_xyyaw": [4.0, 6.0, 0.1 - math.radians(10.0)], "pass_s": 1.0}
+    found = {"found_at_keyframe": 19, "start_pose_xyyaw": [4.0, 6.0, 0.1 - math.radians(10.0)], "pass_s": 1.0}
     line = restarted_line(summary(found))
     assert line is not None and "\n" not in line
-    assert line.startswith("the start was not where --start-pose says: at keyframe 19 the particle filter")
-    assert "5.00 m and 10.0 deg from it, at (4.000, 6.000, -0.0745)" in line and "found 2 times" not in line
+    assert line.startswith("the start was not where --start-pose says: by keyframe 19 the particle filter found")
+    assert "a start 5.00 m and 10.0 deg from it, at (4.000, 6.000, -0.0745)" in line and "found 2 times" not in line
     assert "said to within 0.2 m and 2 deg" in line.lower() and "--set prior_map.start_sigma_m=" in line
     twice = restarted_line(summary({**found, "start_pose_xyyaw": [0.0, 0.0, 0.0]}, found))
     assert twice is not None and "(the start found 2 times)" in twice and "5.00 m" in twice  # the last found
