@@ -88,14 +88,18 @@ class PriorMapSettings:
     # vineyards too (docs/benchmarks.md, session 24)
     isam2_optimizer: Literal["dogleg", "gauss-newton"] | None = "gauss-newton"
     # where, at a check of the particle filter (particles.reseed_*) within
-    # restart_within_keyframes of the start, it re-seeds, or its pose moved back along the
-    # odometry to the start lies beyond restart_probability of the start said (chi-square, 3
-    # dof, the start's covariance and the moved pose's summed: the filter found the robot by
-    # itself, and the graph's first keyframes were assigned from the wrong place), the run is
-    # solved again from that start, at most max_restarts times (0: never): a start 2.2 m and
-    # 10 deg off, said to 0.2 m and 2 deg, 7.19 m -> 0.34 m by the re-seed alone
-    # (docs/benchmarks.md, session 27)
+    # restart_within_keyframes of the start, it re-seeds, or (within
+    # restart_found_within_keyframes) its pose moved back along the odometry to the start lies
+    # beyond restart_probability of the start said (chi-square, 3 dof, the start's covariance
+    # and the moved pose's summed: the filter found the robot by itself, and the graph's first
+    # keyframes were assigned from the wrong place), the run is solved again from that start,
+    # at most max_restarts times (0: never): a start 2.2 m and 10 deg off, said to 0.2 m and
+    # 2 deg, 7.19 m -> 0.34 m by the re-seed alone (docs/benchmarks.md, session 27). The
+    # odometry's systematic errors (its scale) are not in its covariance: moved back from 60-100
+    # keyframes on, the default run's true start was 1.3-1.6 m beyond the gate, so it is
+    # tested only on the first keyframes
     restart_within_keyframes: int = 100
+    restart_found_within_keyframes: int = 30
     restart_probability: float = 0.999
     max_restarts: int = 3
 
@@ -103,7 +107,10 @@ class PriorMapSettings:
         check_settings(
             "prior map settings",
             (
-                (self.restart_within_keyframes >= 1, "restart_within_keyframes must be >= 1"),
+                (
+                    self.restart_within_keyframes >= 1 and self.restart_found_within_keyframes >= 0,
+                    "restart_within_keyframes must be >= 1 and restart_found_within_keyframes >= 0",
+                ),
                 (self.max_restarts >= 0, "max_restarts must be >= 0"),
                 (0 < self.restart_probability < 1, "restart_probability must be within (0, 1)"),
                 (
@@ -262,8 +269,7 @@ def _solve(
     """One pass of the back end over the run: associated by the front end, or ``known_ids``;
     ``prior_map`` (with the covariances to use) known before it; the graph's poses those of
     the sensor at ``sensor_xy_m``. With ``restart``, a ``_Restart`` as soon as the particle
-    filter re-seeds, or finds the start elsewhere, within ``prior_map.restart_within_keyframes``
-    keyframes (see ``PriorMapSettings``)."""
+    filter re-seeds, or finds the start elsewhere, near the start (see ``PriorMapSettings``)."""
     t0 = time.perf_counter()
     track = OdometryTrack(odometry)
     by_stamp: dict[int, list[int]] = {}
@@ -296,6 +302,7 @@ def _solve(
     kf_stamps: list[int] = []
     sensor_increments: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []  # into each keyframe after the first
     restart_within = settings.prior_map.restart_within_keyframes if restart else 0
+    found_within = settings.prior_map.restart_found_within_keyframes if restart else 0
     restart_gate = gate_chi2(settings.prior_map.restart_probability, 3)
     last_pose = last_cov = None
     skipped = 0
@@ -329,7 +336,8 @@ def _solve(
                 checked = particles.reseed_checks and particles.reseed_checks[-1][0] == n
                 if checked and n < restart_within:
                     back, back_cov = _moved_back(*hint, sensor_increments)
-                    if particles.reseeds or _apart_from(start, start_cov, back, back_cov, restart_gate):
+                    found = n < found_within and _apart_from(start, start_cov, back, back_cov, restart_gate)
+                    if particles.reseeds or found:
                         return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0)
             front.observe(measurements, hint)
         else:

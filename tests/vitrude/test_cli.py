@@ -391,29 +391,25 @@ def test_model_and_dataset_errors_are_one_line(tmp_path):
     assert result.returncode == 2 and "no such bag, image or folder" in result.stderr
 
 
-def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_saw(tmp_path):
-    """Wheels reading 10 % short down an alley of trunks, bearings only: against a survey of
-    the trunks (id, x_m, y_m; one sigma given), started where the survey's frame says, the
-    trajectory ends where the robot did, not where the wheels say; bad prior-map options are
-    one line each, nothing written."""
+def _alley_drive(tmp_path, trunks, rng, wheel_scale=1.0):
+    """A robot driving 20 m along x at 1 m/s from (-1, 0.2), past ``trunks`` (T, 2): a bag of
+    its wheel odometry (reading ``wheel_scale`` of the way), the bearings (0.46 deg noise) of the
+    trunks 1-10 m away and within 0.8 rad of the heading as a detections.csv, and a survey of
+    the trunks (id, x_m, y_m): (bag, detections, survey, the true start (3,))."""
     import math
 
     import numpy as np
 
     from vitrude.bags import BagWriter
 
-    rng = np.random.default_rng(2)
-    xs = np.arange(0.0, 24.0, 1.0)
-    trunks = np.vstack(
-        [np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs + 0.5, np.full(len(xs), -1.4)])]
-    )
     bag, rows = tmp_path / "robot.mcap", []
     start = np.array([-1.0, 0.2, 0.0])
     with BagWriter(bag, "mcap") as writer:
-        for k in range(200):  # 20 m along x at 1 m/s
+        for k in range(200):
             stamp, x = k * 100_000_000, start[0] + 0.1 * k
-            wheels = np.array([0.09 * k, 0.0, 0.0])  # in the odometry frame, from (0, 0, 0)
-            writer.write_odometry("/odom", stamp, wheels, np.eye(3) * 1e-4 * (1 + k), (0.9, 0.0), "odom")  # grows
+            wheels = np.array([0.1 * wheel_scale * k, 0.0, 0.0])  # in the odometry frame, from (0, 0, 0)
+            covariance = np.eye(3) * 1e-4 * (1 + k)  # grows
+            writer.write_odometry("/odom", stamp, wheels, covariance, (wheel_scale, 0.0), "odom")
             for tx, ty in trunks:
                 b = math.atan2(ty - start[1], tx - x)
                 if 1.0 < math.hypot(tx - x, ty - start[1]) < 10.0 and abs(b) < 0.8:
@@ -423,6 +419,23 @@ def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_sa
     csv.write_text(header + "u_base_px\n" + "".join(rows))
     survey = tmp_path / "survey.csv"
     survey.write_text("id,x_m,y_m\n" + "".join(f"{k},{x:.3f},{y:.3f}\n" for k, (x, y) in enumerate(trunks)))
+    return bag, csv, survey, start
+
+
+def test_localize_against_a_prior_map_holds_the_wheels_scale_and_says_what_it_saw(tmp_path):
+    """Wheels reading 10 % short down an alley of trunks, bearings only: against a survey of
+    the trunks (id, x_m, y_m; one sigma given), started where the survey's frame says, the
+    trajectory ends where the robot did, not where the wheels say; bad prior-map options are
+    one line each, nothing written."""
+
+    import numpy as np
+
+    rng = np.random.default_rng(2)
+    xs = np.arange(0.0, 24.0, 1.0)
+    trunks = np.vstack(
+        [np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs + 0.5, np.full(len(xs), -1.4)])]
+    )
+    bag, csv, survey, start = _alley_drive(tmp_path, trunks, rng, wheel_scale=0.9)  # the wheels read 10 % short
     command = ("--quiet", "localize", str(bag), "--detections", str(csv), "--out")
     for bad, said in (
         (("--prior-map", str(tmp_path / "none.csv")), "no such trunk map (--prior-map)"),
@@ -500,30 +513,12 @@ def test_localize_from_a_start_said_tighter_than_it_is_known_finds_it_and_warns(
 
     import numpy as np
 
-    from vitrude.bags import BagWriter
-
     rng = np.random.default_rng(5)
     xs = np.cumsum(rng.uniform(0.6, 1.4, 40)) - 1.0
     xs = xs[xs < 24.0]
     trunks = np.vstack([np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs, np.full(len(xs), -1.4)])])
     trunks[len(xs) :, 0] += rng.uniform(0.2, 0.6, len(xs))  # the other row not opposite
-    bag, rows = tmp_path / "robot.mcap", []
-    start = np.array([-1.0, 0.2, 0.0])
-    with BagWriter(bag, "mcap") as writer:
-        for k in range(200):  # 20 m along x at 1 m/s
-            stamp, x = k * 100_000_000, start[0] + 0.1 * k
-            writer.write_odometry(
-                "/odom", stamp, np.array([0.1 * k, 0.0, 0.0]), np.eye(3) * 1e-4 * (1 + k), (1.0, 0.0), "odom"
-            )
-            for tx, ty in trunks:
-                b = math.atan2(ty - start[1], tx - x)
-                if 1.0 < math.hypot(tx - x, ty - start[1]) < 10.0 and abs(b) < 0.8:
-                    rows.append(f"/cam,{stamp},0.0,,1.0,{b + rng.normal(0, 0.008):.6f},0.008,,,,,,\n")
-    csv = tmp_path / "detections.csv"
-    header = "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,width_rad,v_px,width_px,"
-    csv.write_text(header + "u_base_px\n" + "".join(rows))
-    survey = tmp_path / "survey.csv"
-    survey.write_text("id,x_m,y_m\n" + "".join(f"{k},{x:.3f},{y:.3f}\n" for k, (x, y) in enumerate(trunks)))
+    bag, csv, survey, start = _alley_drive(tmp_path, trunks, rng)
     out = tmp_path / "loc"
     done = run(
         "--quiet", "localize", str(bag), "--detections", str(csv), "--out", str(out), "--prior-map", str(survey),
