@@ -437,8 +437,8 @@ def _solve_restarting(
 @dataclass(frozen=True)
 class _Restart:
     """A pass given up: at ``keyframe`` the particle filter re-seeded or found the start
-    elsewhere; the start (base, map frame) its pose gives (the next pass's, said to the settings' sigmas as the first), and the
-    pass's time (s)."""
+    elsewhere; the start (base, map frame) its pose gives (the next pass's, said to the
+    settings' sigmas as the first), and the pass's time (s)."""
 
     start_pose_xyyaw: NDArray[np.float64]
     keyframe: int

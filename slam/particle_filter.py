@@ -88,9 +88,9 @@ class ParticleSettings:
     # within 3 m beat a cloud that had the pose by at most 6 nats over ten keyframes, and a
     # cloud 2.8 m off by 28 (docs/benchmarks.md, session 27)
     reseed_every_keyframes: int | None = 10
-    # the last keyframe checked (None: the whole run): a check costs about 30 keyframes of the
-    # filter, and on the runs measured only starts needed it (a slip the motion noise does
-    # not cover mid-run would: set None)
+    # the last keyframe checked (None: the whole run): a check costs about 0.18 s (ten made the
+    # default run 5 % slower), and on the runs measured only starts needed it (a slip the
+    # motion noise does not cover mid-run would: set None)
     reseed_until_keyframe: int | None = 100
     reseed_window_keyframes: int = 10
     reseed_search_m: float = 3.0
@@ -269,7 +269,8 @@ class ParticleLocalizer:
 
     def _check_reseed(self) -> None:
         """Score poses about the cloud's mean on the window's detections and re-seed the cloud
-        about the best where it beats the cloud's best particle by ``reseed_min_gain``."""
+        about the best where it beats the cloud's best particle (``RESEED_CLOUD_POSES``) by
+        ``reseed_min_gain``."""
         s = self.settings
         rng, n = self._reseed_rng, s.reseed_scouts
         mean, _ = self.estimate()
@@ -429,7 +430,10 @@ class ParticleLocalizer:
 
 # the re-seeding search's refinement: steps (m, deg) of random moves kept where they fit better
 RESEED_STEPS = ((0.3, 3.0), (0.15, 1.5), (0.07, 0.7), (0.03, 0.3))
-RESEED_CLOUD_POSES = 30  # the cloud's best: that of its heaviest particles (distinct) fitting the window best
+# the cloud's best: the best fit of the window among 30 of its particles, the first 30 in
+# np.unique's (lexicographic) order of the distinct ones among its 120 heaviest, not the 30
+# heaviest (as measured in session 27; a subset of the heaviest either way)
+RESEED_CLOUD_POSES = 30
 _Detections = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]  # bearings, sigmas, widths
 
 
