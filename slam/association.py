@@ -75,7 +75,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from slam.errors import SlamError, check_settings
-from slam.graph import landmark_from_observation, landmark_key, pose2, pose_key, xyyaw_of
+from slam.graph import landmark_from_observation, landmark_key, moved_back, pose2, pose_key, xyyaw_of
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 from slam.smoother import LandmarkSlam
 from slam.types import wrap_angle_rad
@@ -1338,8 +1338,7 @@ class AssociatingSlam:
         pose_id = self.slam.latest_pose_id
         while waited and pose_id in self._wait_odometry:
             pose_id, increment, q = self._wait_odometry[pose_id]
-            ad = increment.AdjointMap()  # the later pose's tangent into the earlier's
-            at, at_cov = at.compose(increment.inverse()), ad @ (at_cov + q) @ ad.T
+            at, at_cov = moved_back(at, at_cov, increment, q)
             measurements = waited.pop(pose_id, None)
             if measurements:
                 at, at_cov = self._assign_waited(pose_id, measurements, at, at_cov)

@@ -58,6 +58,17 @@ def xyyaw_of(p: gtsam.Pose2) -> NDArray[np.float64]:
     return np.array([p.x(), p.y(), p.theta()])
 
 
+def moved_back(
+    at: gtsam.Pose2, cov: NDArray[np.float64], increment: gtsam.Pose2, increment_cov: NDArray[np.float64]
+) -> tuple[gtsam.Pose2, NDArray[np.float64]]:
+    """The earlier pose and its (3, 3) covariance (its tangent) from the later pose ``at`` with
+    ``cov`` (its tangent) and the odometry's ``increment`` between them with ``increment_cov``:
+    the increment undone, the covariance plus the increment's carried into the earlier
+    pose's tangent."""
+    ad = increment.AdjointMap()  # the later pose's tangent into the earlier's
+    return at.compose(increment.inverse()), ad @ (cov + increment_cov) @ ad.T
+
+
 def between_factor(i: int, j: int, increment_xyyaw, covariance) -> gtsam.BetweenFactorPose2:
     return gtsam.BetweenFactorPose2(
         pose_key(i), pose_key(j), pose2(increment_xyyaw), gaussian_from_covariance(covariance)

@@ -21,9 +21,10 @@ assigned from the wrong place), at most ``prior_map.max_restarts`` times.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -33,6 +34,7 @@ from numpy.typing import NDArray
 
 from slam.association import AssociatingSlam, AssociationSettings, Measurement, gate_chi2
 from slam.errors import RecordError, check_settings
+from slam.graph import moved_back, pose2, xyyaw_of
 from slam.keyframes import (
     KeyframeSettings,
     OdometryTrack,
@@ -174,7 +176,10 @@ def localize(
     prior = None if prior_map is None else _prior_covariances(prior_map, settings.prior_map)
     if prior is not None and settings.loop_closure is not None:
         raise RecordError("a prior map and the post-run loop closure (loop_closure) together are not supported")
-    result = _solve_restarting(odometry, observations, settings, start_pose_xyyaw, known_ids, prior, sensor_xy_m)
+    solve = functools.partial(
+        _solve, odometry, observations, settings, known_ids=known_ids, prior_map=prior, sensor_xy_m=sensor_xy_m
+    )
+    result = _solve_restarting(solve, start_pose_xyyaw, settings.prior_map.max_restarts)
     if known_ids is not None or settings.loop_closure is None:
         return result
     association = result.diagnostics["association"]
@@ -300,7 +305,9 @@ def _solve(
     particles = None if known_ids is not None else _particle_filter(prior_map, settings.prior_map)  # ids: no use
     particle_counts: list[int] = []  # the cloud's size after each keyframe's correction (KLD-sampling)
     kf_stamps: list[int] = []
-    sensor_increments: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []  # into each keyframe after the first
+    sensor_increments: list[
+        tuple[NDArray[np.float64], NDArray[np.float64]]
+    ] = []  # into each keyframe after the first, while a restart may come
     restart_within = settings.prior_map.restart_within_keyframes if restart else 0
     found_within = settings.prior_map.restart_found_within_keyframes if restart else 0
     restart_gate = gate_chi2(settings.prior_map.restart_probability, 3)
@@ -323,7 +330,8 @@ def _solve(
             increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
             sensor_inc = sensor_increment(increment, inc_cov * odometry_scale, sensor_xy_m)
             front.add_odometry(n, *sensor_inc)
-            sensor_increments.append(sensor_inc)
+            if n < restart_within:
+                sensor_increments.append(sensor_inc)
             if particles is not None:
                 particles.predict(*sensor_inc)
         if known_ids is None:
@@ -334,8 +342,8 @@ def _solve(
                 hint = particles.estimate()
                 particle_counts.append(len(particles.poses))
                 checked = particles.reseed_checks and particles.reseed_checks[-1][0] == n
-                if checked and n < restart_within:
-                    back, back_cov = _moved_back(*hint, sensor_increments)
+                if checked and n < restart_within and (particles.reseeds or n < found_within):
+                    back, back_cov = _back_to_first(*hint, sensor_increments)
                     found = n < found_within and _apart_from(start, start_cov, back, back_cov, restart_gate)
                     if particles.reseeds or found:
                         return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0)
@@ -401,23 +409,15 @@ def _solve(
     return SlamResult(trajectory, kf, trunk_map, trunk_ids, diagnostics)
 
 
-def _solve_restarting(
-    odometry: Sequence[Odometry],
-    observations: Sequence[BearingObservation],
-    settings: LocalizeSettings,
-    start_pose_xyyaw,
-    known_ids: Sequence[int] | NDArray[np.int64] | None,
-    prior_map: TrunkMap | None,
-    sensor_xy_m: tuple[float, float],
-) -> SlamResult:
-    """``_solve``, again from the start the particle filter found each time it re-seeds, or
-    finds the start elsewhere, near the start (at most ``prior_map.max_restarts`` times: a
-    re-seed can take a look-alike place, and a later check of the next pass finds the right
-    one); the passes given up in the diagnostics (``prior_map.restarts``)."""
+def _solve_restarting(solve: Callable[..., SlamResult | _Restart], start_pose_xyyaw, max_restarts: int) -> SlamResult:
+    """``solve`` (``_solve`` but for the start and ``restart``), again from the start the
+    particle filter found each time it re-seeds, or finds the start elsewhere, near the start
+    (at most ``max_restarts`` times: a re-seed can take a look-alike place, and a later check of
+    the next pass finds the right one); the passes given up in the diagnostics
+    (``prior_map.restarts``)."""
     restarts: list[dict] = []
     while True:
-        restart = len(restarts) < settings.prior_map.max_restarts
-        solved = _solve(odometry, observations, settings, start_pose_xyyaw, known_ids, prior_map, sensor_xy_m, restart)
+        solved = solve(start_pose_xyyaw=start_pose_xyyaw, restart=len(restarts) < max_restarts)
         if isinstance(solved, SlamResult):
             break
         start_pose_xyyaw = solved.start_pose_xyyaw
@@ -445,7 +445,7 @@ class _Restart:
     seconds: float
 
 
-def _moved_back(
+def _back_to_first(
     pose_xyyaw: NDArray[np.float64],
     cov: NDArray[np.float64],
     increments: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
@@ -454,12 +454,10 @@ def _moved_back(
     ``pose_xyyaw`` and ``cov``, and the odometry's (increment (3,), covariance (3, 3)) into
     each keyframe after the first, undone from the latest: each step back the covariance plus
     the step's, carried into the earlier pose's tangent (as the association's back-fill)."""
-    at = gtsam.Pose2(*pose_xyyaw)
+    at = pose2(pose_xyyaw)
     for increment, q in reversed(increments):
-        step = gtsam.Pose2(*increment)
-        ad = step.AdjointMap()  # the later pose's tangent into the earlier's
-        at, cov = at.compose(step.inverse()), ad @ (cov + q) @ ad.T
-    return np.array([at.x(), at.y(), at.theta()]), cov
+        at, cov = moved_back(at, cov, pose2(increment), q)
+    return xyyaw_of(at), cov
 
 
 def _apart_from(

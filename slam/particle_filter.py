@@ -23,9 +23,11 @@ Veloso, ICRA 2000, over a window of keyframes rather than one): poses scattered 
 ``reseed_window_keyframes`` keyframes' detections (the keyframes placed behind each pose along
 the odometry), first with bearings ``reseed_coarse_sigma_deg`` wide (wide basins, few poses
 needed), the best refined at the filter's own sigmas; where the best fits the window by
-``reseed_min_gain`` (log likelihood) more than the cloud's best particle, the cloud is drawn
-anew about it. Over ten keyframes one row or one vine along fits nearly as well as the truth,
-so a gain as large is rare where the cloud has the pose (docs/benchmarks.md, session 27). The
+``reseed_min_gain`` (log likelihood) more than the cloud's best particles, refined alike (else
+the search's refinement, fitting the detections' noise, beats a cloud on the truth), the cloud
+is drawn anew about it. Over ten keyframes one row or one vine along fits nearly as well as the
+truth, so a gain as large is rare where the cloud has the pose (docs/benchmarks.md, sessions
+27-28). The
 search draws on its own random stream: a run that never re-seeds is the same as without it.
 """
 
@@ -42,7 +44,7 @@ from numpy.typing import NDArray
 
 from slam.association import uncapped
 from slam.errors import RecordError, check_settings
-from slam.types import wrap_angle_rad
+from slam.types import Pose2D, wrap_angle_rad
 
 
 @dataclass(frozen=True)
@@ -103,7 +105,9 @@ class ParticleSettings:
     # by the next row's trunks, so the gain is the full likelihood's, session 27)
     reseed_coarse_sigma_deg: float = 3.0
     reseed_coarse_range_m: float = 8.0
-    reseed_min_gain: float = 15.0  # log likelihood over the window above the cloud's best particle
+    # log likelihood over the window above the cloud's best, refined alike: 10 (the default
+    # start's checks at most 2.8, a start 2.2 m off found at 13.4; docs/benchmarks.md, session 28)
+    reseed_min_gain: float = 10.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -269,8 +273,8 @@ class ParticleLocalizer:
 
     def _check_reseed(self) -> None:
         """Score poses about the cloud's mean on the window's detections and re-seed the cloud
-        about the best where it beats the cloud's best particle (``RESEED_CLOUD_POSES``) by
-        ``reseed_min_gain``."""
+        about the best where it beats the cloud's best particles (``RESEED_CLOUD_POSES``),
+        refined alike, by ``reseed_min_gain``."""
         s = self.settings
         rng, n = self._reseed_rng, s.reseed_scouts
         mean, _ = self.estimate()
@@ -287,6 +291,8 @@ class ParticleLocalizer:
         )
         fine_sigma = math.radians(s.min_bearing_sigma_deg)
         kept = scouts[np.argsort(-coarse, kind="stable")[: s.reseed_kept]]
+        scouted = len(kept)  # then the cloud's best, refined as the scouts are: a fair match for them
+        kept = np.vstack([kept, self._heaviest_distinct(RESEED_CLOUD_POSES)])
         fits = self._window_log_likelihood(kept, fine_sigma, s.max_range_m)
         for step_m, step_deg in RESEED_STEPS:
             for _ in range(2):
@@ -294,8 +300,7 @@ class ParticleLocalizer:
                 moved_fits = self._window_log_likelihood(moved, fine_sigma, s.max_range_m)
                 better = moved_fits > fits
                 kept[better], fits[better] = moved[better], moved_fits[better]
-        heaviest = np.unique(self.poses[np.argsort(-self.log_weights, kind="stable")[: 4 * RESEED_CLOUD_POSES]], axis=0)
-        cloud = self._window_log_likelihood(heaviest[:RESEED_CLOUD_POSES], fine_sigma, s.max_range_m)
+        kept, fits, cloud = kept[:scouted], fits[:scouted], fits[scouted:]
         gain = float(fits.max() - cloud.max())
         self.reseed_checks.append((self.keyframes - 1, gain))
         if gain < s.reseed_min_gain:
@@ -308,6 +313,13 @@ class ParticleLocalizer:
         self.log_weights = np.zeros(s.count)
         self._most = s.count
         self.reseeds.append(self.keyframes - 1)
+
+    def _heaviest_distinct(self, count: int) -> NDArray[np.float64]:
+        """(<= count, 3) the heaviest distinct particles, heaviest first (a resampled cloud
+        holds copies; only the ``4 * count`` heaviest are looked at)."""
+        heaviest = self.poses[np.argsort(-self.log_weights, kind="stable")[: 4 * count]]
+        _, first = np.unique(heaviest, axis=0, return_index=True)
+        return heaviest[np.sort(first)[:count]]
 
     def _window_log_likelihood(
         self, poses: NDArray[np.float64], min_sigma_rad: float, max_range_m: float, stride: int = 1
@@ -322,7 +334,7 @@ class ParticleLocalizer:
             if k % stride == 0 and detections is not None and len(detections[0]):
                 at = _composed(poses, behind)
                 total += self._log_likelihood_at(at, *detections, min_sigma_rad, max_range_m)
-            behind = _composed(behind[None, :], _inverse(increment))[0]
+            behind = _composed(behind[None, :], Pose2D(*increment).inverse().as_array())[0]
         return total
 
     def _nearby(self, poses: NDArray[np.float64], max_range_m: float) -> NDArray[np.intp]:
@@ -430,9 +442,8 @@ class ParticleLocalizer:
 
 # the re-seeding search's refinement: steps (m, deg) of random moves kept where they fit better
 RESEED_STEPS = ((0.3, 3.0), (0.15, 1.5), (0.07, 0.7), (0.03, 0.3))
-# the cloud's best: the best fit of the window among 30 of its particles, the first 30 in
-# np.unique's (lexicographic) order of the distinct ones among its 120 heaviest, not the 30
-# heaviest (as measured in session 27; a subset of the heaviest either way)
+# the cloud's best: the best fit of the window among its 30 heaviest distinct particles, each
+# refined as the scouts are
 RESEED_CLOUD_POSES = 30
 _Detections = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]  # bearings, sigmas, widths
 
@@ -444,12 +455,6 @@ def _composed(poses: NDArray[np.float64], other: NDArray[np.float64]) -> NDArray
     return np.column_stack(
         [poses[:, 0] + c * x - s * y, poses[:, 1] + s * x + c * y, wrap_angle_rad(poses[:, 2] + yaw)]
     )
-
-
-def _inverse(pose: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(3,) the inverse of a pose (3,): the frame it came from, seen from it."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return np.array([-c * pose[0] - s * pose[1], s * pose[0] - c * pose[1], -pose[2]])
 
 
 def turned(covariance: NDArray[np.float64], yaw_rad: float) -> NDArray[np.float64]:

@@ -96,7 +96,8 @@ def test_the_cloud_follows_wheels_that_over_read_for_six_metres():
     vineyard): the default motion noise (4 times the odometry's covariance) keeps particles
     where the robot is and the trunks keep the cloud there; with the odometry's covariance
     alone (and no re-seeding) the cloud runs ahead and settles a trunk along the row (1.1-1.4
-    m, seeds 2-4); re-seeding brings that cloud back (measured 0.05 m from keyframe 60)."""
+    m, seeds 2-4); re-seeding brings that cloud back (at keyframe 49, gain 13.3; measured
+    0.06 m from keyframe 60)."""
     points, diameters = _rows()
     slipping = range(30, 50)
     errors = _drive(points, diameters, np.zeros(3), over_read=slipping)
@@ -116,7 +117,8 @@ def test_a_cloud_started_where_the_robot_is_not_is_seeded_again_where_the_bearin
     """Started 2.15 m and 8 deg off with a spread of 0.3 m and 3 deg (a start said tighter
     than it is known): every particle is wrong, and without re-seeding the cloud settles on a
     look-alike place (measured 2.31 and 0.85 m off, seeds 2 and 3); re-seeded at a check of
-    the last ten keyframes (at keyframe 9), within 8 cm from keyframe 30 on (measured 0.06 m)."""
+    the last ten keyframes (at keyframe 9, gains 10.6 and 28.7), within 8 cm from keyframe 30
+    on (measured 0.06 m)."""
     points, diameters = _rows()
     offset = np.array([2.0, 0.8, math.radians(8.0)])
     for seed in (2, 3):
@@ -130,7 +132,7 @@ def test_a_cloud_started_where_the_robot_is_not_is_seeded_again_where_the_bearin
 
 def test_a_cloud_that_has_the_pose_is_not_seeded_again_and_the_checks_stop_when_told():
     """From the true start the checks find nothing better by the gain (none re-seeds, the
-    best gain measured -0.9 on seeds 2-4), every tenth keyframe up to reseed_until_keyframe."""
+    best gain measured 0.1 on seeds 2-4), every tenth keyframe up to reseed_until_keyframe."""
     points, diameters = _rows()
     kept: list[ParticleLocalizer] = []
     errors = _drive(points, diameters, np.zeros(3), kept=kept, reseed_until_keyframe=50)
@@ -138,6 +140,22 @@ def test_a_cloud_that_has_the_pose_is_not_seeded_again_and_the_checks_stop_when_
     assert not pf.reseeds and np.all(errors[10:, 0] < 0.08)
     assert [k for k, _gain in pf.reseed_checks] == [9, 19, 29, 39, 49]
     assert max(gain for _k, gain in pf.reseed_checks) < pf.settings.reseed_min_gain
+
+
+def test_on_a_look_alike_alley_a_cloud_that_has_the_pose_keeps_it_against_the_refined_search():
+    """Trunks evenly 1 m apart (a look-alike place every metre), the cloud started on the
+    truth: the search's refined best beats the cloud's best, refined alike, by at most 5
+    (measured at most 1.6 over seeds 2-7; with the cloud's particles taken as they are, up to
+    9.6: the search's refinement fits the detections' noise, the cloud's did not)."""
+    xs = np.arange(0.0, 40.0, 1.0)
+    points = np.vstack(
+        [np.column_stack([xs, np.full(len(xs), 1.4)]), np.column_stack([xs + 0.5, np.full(len(xs), -1.4)])]
+    )
+    for seed in range(2, 8):
+        kept: list[ParticleLocalizer] = []
+        errors = _drive(points, np.full(len(points), 0.1), np.zeros(3), seed=seed, kept=kept)
+        assert not kept[0].reseeds and np.all(errors[10:, 0] < 0.08), (seed, kept[0].reseeds)
+        assert max(gain for _k, gain in kept[0].reseed_checks) < 5.0, (seed, kept[0].reseed_checks)
 
 
 def test_without_detections_the_cloud_spreads_with_the_odometry():
