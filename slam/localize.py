@@ -305,9 +305,8 @@ def _solve(
     particles = None if known_ids is not None else _particle_filter(prior_map, settings.prior_map)  # ids: no use
     particle_counts: list[int] = []  # the cloud's size after each keyframe's correction (KLD-sampling)
     kf_stamps: list[int] = []
-    sensor_increments: list[
-        tuple[NDArray[np.float64], NDArray[np.float64]]
-    ] = []  # into each keyframe after the first, while a restart may come
+    # the odometry into each keyframe after the first, while a restart may come
+    sensor_increments: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []
     restart_within = settings.prior_map.restart_within_keyframes if restart else 0
     found_within = settings.prior_map.restart_found_within_keyframes if restart else 0
     restart_gate = gate_chi2(settings.prior_map.restart_probability, 3)

@@ -27,8 +27,8 @@ needed), the best refined at the filter's own sigmas; where the best fits the wi
 the search's refinement, fitting the detections' noise, beats a cloud on the truth), the cloud
 is drawn anew about it. Over ten keyframes one row or one vine along fits nearly as well as the
 truth, so a gain as large is rare where the cloud has the pose (docs/benchmarks.md, sessions
-27-28). The
-search draws on its own random stream: a run that never re-seeds is the same as without it.
+27-28). The search draws on its own random stream: a run that never re-seeds is the same as
+without it.
 """
 
 from __future__ import annotations
@@ -105,8 +105,9 @@ class ParticleSettings:
     # by the next row's trunks, so the gain is the full likelihood's, session 27)
     reseed_coarse_sigma_deg: float = 3.0
     reseed_coarse_range_m: float = 8.0
-    # log likelihood over the window above the cloud's best, refined alike: 10 (the default
-    # start's checks at most 2.8, a start 2.2 m off found at 13.4; docs/benchmarks.md, session 28)
+    # log likelihood over the window above the cloud's best, refined alike: 10 (from starts
+    # said right the checks measured at most 7.2, 2.8 at the default start; a start 2.2 m off
+    # said to 0.2 m was found at 13.4; docs/benchmarks.md, session 28)
     reseed_min_gain: float = 10.0
     seed: int = 0
 
