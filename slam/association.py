@@ -75,7 +75,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from slam.errors import SlamError, check_settings
-from slam.graph import landmark_from_observation, landmark_key, moved_back, pose2, pose_key, xyyaw_of
+from slam.graph import landmark_from_observation, landmark_key, moved_back, pose2, pose_key, poses_apart, xyyaw_of
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 from slam.smoother import LandmarkSlam
 from slam.types import wrap_angle_rad
@@ -1409,8 +1409,7 @@ class AssociatingSlam:
         probability = self.settings.pose_hint_disagreement_probability
         if probability is None:
             return False
-        diff = pose2(pose).localCoordinates(pose2(hint))
-        return float(diff @ np.linalg.solve(cov + hint_cov, diff)) > gate_chi2(probability, 3)
+        return poses_apart(pose, cov, hint, hint_cov, gate_chi2(probability, 3))
 
     def _search_pose(
         self,

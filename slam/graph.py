@@ -69,6 +69,16 @@ def moved_back(
     return at.compose(increment.inverse()), ad @ (cov + increment_cov) @ ad.T
 
 
+def poses_apart(
+    a: NDArray[np.float64], a_cov: NDArray[np.float64], b: NDArray[np.float64], b_cov: NDArray[np.float64], gate: float
+) -> bool:
+    """Whether pose ``b`` (3,) lies beyond ``gate`` (chi-square, 3 dof) of pose ``a`` (3,),
+    their (3, 3) covariances (each in its pose's tangent) summed, ``b`` taken in ``a``'s
+    tangent."""
+    delta = pose2(a).localCoordinates(pose2(b))
+    return float(delta @ np.linalg.solve(a_cov + b_cov, delta)) > gate
+
+
 def between_factor(i: int, j: int, increment_xyyaw, covariance) -> gtsam.BetweenFactorPose2:
     return gtsam.BetweenFactorPose2(
         pose_key(i), pose_key(j), pose2(increment_xyyaw), gaussian_from_covariance(covariance)

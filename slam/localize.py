@@ -28,13 +28,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
-import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
 from slam.association import AssociatingSlam, AssociationSettings, Measurement, gate_chi2
 from slam.errors import RecordError, check_settings
-from slam.graph import moved_back, pose2, xyyaw_of
+from slam.graph import moved_back, pose2, poses_apart, xyyaw_of
 from slam.keyframes import (
     KeyframeSettings,
     OdometryTrack,
@@ -343,7 +342,7 @@ def _solve(
                 checked = particles.reseed_checks and particles.reseed_checks[-1][0] == n
                 if checked and n < restart_within and (particles.reseeds or n < found_within):
                     back, back_cov = _back_to_first(*hint, sensor_increments)
-                    found = n < found_within and _apart_from(start, start_cov, back, back_cov, restart_gate)
+                    found = n < found_within and poses_apart(start, start_cov, back, back_cov, restart_gate)
                     if particles.reseeds or found:
                         return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0)
             front.observe(measurements, hint)
@@ -457,19 +456,6 @@ def _back_to_first(
     for increment, q in reversed(increments):
         at, cov = moved_back(at, cov, pose2(increment), q)
     return xyyaw_of(at), cov
-
-
-def _apart_from(
-    start: NDArray[np.float64],
-    start_cov: NDArray[np.float64],
-    found: NDArray[np.float64],
-    found_cov: NDArray[np.float64],
-    gate: float,
-) -> bool:
-    """Whether the pose ``found`` (3,) lies beyond ``gate`` (chi-square, 3 dof) of ``start``
-    (3,), their (3, 3) covariances (each its pose's tangent) summed."""
-    delta = gtsam.Pose2(*start).localCoordinates(gtsam.Pose2(*found))
-    return float(delta @ np.linalg.solve(start_cov + found_cov, delta)) > gate
 
 
 def _particle_filter(prior_map: TrunkMap | None, settings: PriorMapSettings) -> ParticleLocalizer | None:
