@@ -19,16 +19,19 @@ A cloud started where the robot is not (a start said tighter than it is known), 
 by a slip beyond the motion noise, never comes back by itself: every particle is wrong. So every
 ``reseed_every_keyframes`` keyframes the filter looks about it (sensor resetting, Lenser and
 Veloso, ICRA 2000, over a window of keyframes rather than one): poses scattered within
-``reseed_search_m`` and ``reseed_search_deg`` of the cloud's mean are scored on the last
-``reseed_window_keyframes`` keyframes' detections (the keyframes placed behind each pose along
-the odometry), first with bearings ``reseed_coarse_sigma_deg`` wide (wide basins, few poses
-needed), the best refined at the filter's own sigmas; where the best fits the window by
-``reseed_min_gain`` (log likelihood) more than the cloud's best particles, refined alike (else
-the search's refinement, fitting the detections' noise, beats a cloud on the truth), the cloud
-is drawn anew about it. Over ten keyframes one row or one vine along fits nearly as well as the
-truth, so a gain as large is rare where the cloud has the pose (docs/benchmarks.md, sessions
-27-28). The search draws on its own random stream: a run that never re-seeds is the same as
-without it.
+``reseed_search_m`` and ``reseed_search_deg`` of the cloud's mean (at the first
+``reseed_wide_checks`` after a start within ``reseed_wide_search_m`` and
+``reseed_wide_search_deg``: a start said wrongly can be off by metres and tens of degrees) are
+scored on the last ``reseed_window_keyframes`` keyframes' detections (the keyframes placed
+behind each pose along the odometry), first with bearings ``reseed_coarse_sigma_deg`` wide
+(wide basins, few poses needed), the best refined at the filter's own sigmas; where the best
+fits the window by ``reseed_min_gain`` (log likelihood) more than the cloud's best particles,
+refined alike (else the search's refinement, fitting the detections' noise, beats a cloud on
+the truth), the cloud is drawn anew about it. Over ten keyframes one row or one vine along
+fits nearly as well as the truth, so a gain as large is rare where the cloud has the pose, and
+a re-seed can take a look-alike place: the next wide check finds the truth from there
+(docs/benchmarks.md, sessions 27-29). The search draws on its own random stream: a run that
+never re-seeds is the same as without it.
 """
 
 from __future__ import annotations
@@ -90,24 +93,34 @@ class ParticleSettings:
     # within 3 m beat a cloud that had the pose by at most 6 nats over ten keyframes, and a
     # cloud 2.8 m off by 28 (docs/benchmarks.md, session 27)
     reseed_every_keyframes: int | None = 10
-    # the last keyframe checked (None: the whole run): a check costs about 0.18 s (ten made the
-    # default run 5 % slower), and on the runs measured only starts needed it (a slip the
+    # the last keyframe checked (None: the whole run): a check costs 0.10-0.15 s, a wide one
+    # 0.36-0.51 s (below; the three made the default run's own association 11 % slower than
+    # narrow ones, session 29), and on the runs measured only starts needed them (a slip the
     # motion noise does not cover mid-run would: set None)
     reseed_until_keyframe: int | None = 100
     reseed_window_keyframes: int = 10
     reseed_search_m: float = 3.0
     reseed_search_deg: float = 15.0
     reseed_scouts: int = 1500  # poses scattered about the cloud's mean
+    # the first reseed_wide_checks checks after a start search wider instead, as many scouts per
+    # m^2 deg: a start said tighter than it is known can be off by metres and tens of degrees,
+    # and the cloud turns further off before the first check (3.6 m and 20 deg off: 32 deg by
+    # keyframe 9), or the first takes a look-alike place (session 29)
+    reseed_wide_checks: int = 3
+    reseed_wide_search_m: float = 5.0
+    reseed_wide_search_deg: float = 45.0
+    reseed_wide_scouts: int = 12000
     reseed_kept: int = 40  # the best of them refined
     # the scouts are first ranked on every other keyframe of the window, bearings at least
-    # reseed_coarse_sigma_deg wide, trunks within reseed_coarse_range_m (a third of the cost; a
-    # ranking only: nearer than the detections reach, a shifted pose explains far detections
-    # by the next row's trunks, so the gain is the full likelihood's, session 27)
+    # reseed_coarse_sigma_deg wide, trunks within reseed_coarse_range_m (None: max_range_m; a
+    # ranking only, the gain is the full likelihood's). Nearer than the detections reach, the
+    # ranking fails: poses off by rows explain the far detections by other trunks, the truth
+    # cannot (8 m: the truth ranked 54th-1432nd of 12000 scouts, at 14 m first; session 29)
     reseed_coarse_sigma_deg: float = 3.0
-    reseed_coarse_range_m: float = 8.0
+    reseed_coarse_range_m: float | None = None
     # log likelihood over the window above the cloud's best, refined alike: 10 (from starts
-    # said right the checks measured at most 7.2, 2.8 at the default start; a start 2.2 m off
-    # said to 0.2 m was found at 13.4; docs/benchmarks.md, session 28)
+    # said right the checks measured at most 4.3 with the wide first checks, 7.2 without; a
+    # start 2.2 m off said to 0.2 m was found at 13.4; docs/benchmarks.md, sessions 28-29)
     reseed_min_gain: float = 10.0
     seed: int = 0
 
@@ -144,15 +157,20 @@ class ParticleSettings:
                     self.reseed_until_keyframe is None or self.reseed_until_keyframe >= 0,
                     "reseed_until_keyframe must be >= 0 (or None)",
                 ),
-                (self.reseed_coarse_range_m > 0, "reseed_coarse_range_m must be > 0"),
                 (
-                    self.reseed_search_m > 0 and self.reseed_search_deg > 0,
-                    "reseed_search_m and reseed_search_deg must be > 0",
+                    self.reseed_coarse_range_m is None or self.reseed_coarse_range_m > 0,
+                    "reseed_coarse_range_m must be > 0 (or None)",
                 ),
                 (
-                    self.reseed_scouts >= self.reseed_kept >= 1,
-                    "reseed_scouts >= reseed_kept >= 1 (poses) is needed",
+                    min(self.reseed_search_m, self.reseed_search_deg) > 0
+                    and min(self.reseed_wide_search_m, self.reseed_wide_search_deg) > 0,
+                    "reseed_search_m, reseed_search_deg, reseed_wide_search_m and reseed_wide_search_deg must be > 0",
                 ),
+                (
+                    min(self.reseed_scouts, self.reseed_wide_scouts) >= self.reseed_kept >= 1,
+                    "reseed_scouts, reseed_wide_scouts >= reseed_kept >= 1 (poses) is needed",
+                ),
+                (self.reseed_wide_checks >= 0, "reseed_wide_checks must be >= 0"),
                 (self.reseed_coarse_sigma_deg > 0, "reseed_coarse_sigma_deg must be > 0"),
                 (self.reseed_min_gain > 0, "reseed_min_gain must be > 0"),
             ),
@@ -195,6 +213,7 @@ class ParticleLocalizer:
         self.reseed_checks: list[tuple[int, float]] = []
         self.reseeds: list[int] = []
         self._reseed_rng = np.random.default_rng([settings.seed, 1])  # its own stream (see the module)
+        self._checks_since_start = 0  # the first reseed_wide_checks look wider
 
     def start(self, pose_xyyaw: NDArray[np.float64], covariance: NDArray[np.float64]) -> None:
         """Draw the cloud about ``pose_xyyaw`` (3,) with ``covariance`` (3, 3) in the pose's
@@ -209,6 +228,7 @@ class ParticleLocalizer:
         self._window.clear()
         self._window.append((np.zeros(3), None))
         self.keyframes = 1
+        self._checks_since_start = 0
 
     def start_count(self, covariance: NDArray[np.float64]) -> int:
         """The particles of a start with this (3, 3) covariance: ``count`` per
@@ -277,19 +297,15 @@ class ParticleLocalizer:
         about the best where it beats the cloud's best particles (``RESEED_CLOUD_POSES``),
         refined alike, by ``reseed_min_gain``."""
         s = self.settings
-        rng, n = self._reseed_rng, s.reseed_scouts
+        rng = self._reseed_rng
         mean, _ = self.estimate()
-        radius, angle = s.reseed_search_m * np.sqrt(rng.random(n)), 2.0 * math.pi * rng.random(n)
-        scouts = mean + np.column_stack(
-            [
-                radius * np.cos(angle),
-                radius * np.sin(angle),
-                math.radians(s.reseed_search_deg) * (2 * rng.random(n) - 1),
-            ]
-        )
-        coarse = self._window_log_likelihood(
-            scouts, math.radians(s.reseed_coarse_sigma_deg), s.reseed_coarse_range_m, stride=2
-        )
+        if self._checks_since_start < s.reseed_wide_checks:
+            scouts = _scattered(rng, mean, s.reseed_wide_scouts, s.reseed_wide_search_m, s.reseed_wide_search_deg)
+        else:
+            scouts = _scattered(rng, mean, s.reseed_scouts, s.reseed_search_m, s.reseed_search_deg)
+        self._checks_since_start += 1
+        coarse_range_m = s.max_range_m if s.reseed_coarse_range_m is None else s.reseed_coarse_range_m
+        coarse = self._window_log_likelihood(scouts, math.radians(s.reseed_coarse_sigma_deg), coarse_range_m, stride=2)
         fine_sigma = math.radians(s.min_bearing_sigma_deg)
         kept = scouts[np.argsort(-coarse, kind="stable")[: s.reseed_kept]]
         scouted = len(kept)  # then the cloud's best, refined as the scouts are: a fair match for them
@@ -447,6 +463,16 @@ RESEED_STEPS = ((0.3, 3.0), (0.15, 1.5), (0.07, 0.7), (0.03, 0.3))
 # refined as the scouts are
 RESEED_CLOUD_POSES = 30
 _Detections = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]  # bearings, sigmas, widths
+
+
+def _scattered(
+    rng: np.random.Generator, center_xyyaw: NDArray[np.float64], n: int, radius_m: float, half_angle_deg: float
+) -> NDArray[np.float64]:
+    """(n, 3) poses uniform within ``radius_m`` of ``center_xyyaw`` (3,) and ``half_angle_deg``
+    of its heading."""
+    radius, angle = radius_m * np.sqrt(rng.random(n)), 2.0 * math.pi * rng.random(n)
+    turn = math.radians(half_angle_deg) * (2 * rng.random(n) - 1)
+    return center_xyyaw + np.column_stack([radius * np.cos(angle), radius * np.sin(angle), turn])
 
 
 def _composed(poses: NDArray[np.float64], other: NDArray[np.float64]) -> NDArray[np.float64]:

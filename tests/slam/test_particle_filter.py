@@ -96,8 +96,8 @@ def test_the_cloud_follows_wheels_that_over_read_for_six_metres():
     vineyard): the default motion noise (4 times the odometry's covariance) keeps particles
     where the robot is and the trunks keep the cloud there; with the odometry's covariance
     alone (and no re-seeding) the cloud runs ahead and settles a trunk along the row (1.1-1.4
-    m, seeds 2-4); re-seeding brings that cloud back (at keyframe 49, gain 13.3; measured
-    0.06 m from keyframe 60)."""
+    m, seeds 2-4); re-seeding brings that cloud back (at keyframe 49, gain 14.4; measured
+    0.05 m from keyframe 60)."""
     points, diameters = _rows()
     slipping = range(30, 50)
     errors = _drive(points, diameters, np.zeros(3), over_read=slipping)
@@ -117,8 +117,8 @@ def test_a_cloud_started_where_the_robot_is_not_is_seeded_again_where_the_bearin
     """Started 2.15 m and 8 deg off with a spread of 0.3 m and 3 deg (a start said tighter
     than it is known): every particle is wrong, and without re-seeding the cloud settles on a
     look-alike place (measured 2.31 and 0.85 m off, seeds 2 and 3); re-seeded at a check of
-    the last ten keyframes (at keyframe 9, gains 10.6 and 28.7), within 8 cm from keyframe 30
-    on (measured 0.06 m)."""
+    the last ten keyframes (at keyframe 9, gains 38.9 and 37.8; session 28's narrow first check
+    10.6 and 28.7), within 8 cm from keyframe 30 on (measured 0.052-0.057 m)."""
     points, diameters = _rows()
     offset = np.array([2.0, 0.8, math.radians(8.0)])
     for seed in (2, 3):
@@ -130,9 +130,28 @@ def test_a_cloud_started_where_the_robot_is_not_is_seeded_again_where_the_bearin
         assert np.all(stuck[30:, 0] > 0.5), (seed, stuck[30:, 0].min())
 
 
+def test_a_start_off_by_tens_of_degrees_is_found_by_the_first_checks_wide_search():
+    """Started 2-3 m and 30 deg off, said to 0.3 m and 3 deg: by the first check the cloud is
+    beyond the later checks' search (3 m, 15 deg about its mean); the first checks' wide one
+    (5 m, 45 deg) re-seeds it at keyframe 9 (gains 65-101 measured, seeds 2-4), within 8 cm
+    from keyframe 30 (measured 0.055-0.063 m, seeds 2 and 3). Searching as the later checks from the first, it stays
+    lost (measured 6.3-26 m at worst after keyframe 30, seeds 2 and 3)."""
+    points, diameters = _rows()
+    for offset_deg in ((-3.0, -0.5, -30.0), (2.0, 0.8, 30.0)):
+        offset = np.array([offset_deg[0], offset_deg[1], math.radians(offset_deg[2])])
+        for seed in (2, 3):
+            kept: list[ParticleLocalizer] = []
+            errors = _drive(points, diameters, offset, seed=seed, kept=kept)
+            assert np.all(errors[30:, 0] < 0.08), (offset_deg, seed, errors[30:, 0].max())
+            assert kept[0].reseeds == [9], kept[0].reseeds
+            narrow = _drive(points, diameters, offset, seed=seed, reseed_wide_checks=0)
+            assert np.any(narrow[30:, 0] > 1.0), (offset_deg, seed, narrow[30:, 0].max())
+
+
 def test_a_cloud_that_has_the_pose_is_not_seeded_again_and_the_checks_stop_when_told():
     """From the true start the checks find nothing better by the gain (none re-seeds, the
-    best gain measured 0.1 on seeds 2-4), every tenth keyframe up to reseed_until_keyframe."""
+    best gain measured 1.5 on seeds 2-4, the first three checks wide), every tenth keyframe up to
+    reseed_until_keyframe."""
     points, diameters = _rows()
     kept: list[ParticleLocalizer] = []
     errors = _drive(points, diameters, np.zeros(3), kept=kept, reseed_until_keyframe=50)
@@ -325,6 +344,7 @@ def test_one_sided_a_narrow_width_is_no_evidence_against_a_near_trunk_and_a_wide
         ("start_spread_deg", 0.0, "start_spread"),
         ("reseed_every_keyframes", 0, "reseed_every_keyframes"),
         ("reseed_kept", 5000, "reseed_scouts"),
+        ("reseed_wide_checks", -1, "reseed_wide_checks"),
         ("reseed_min_gain", 0.0, "reseed_min_gain"),
     ],
 )
