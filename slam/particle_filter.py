@@ -305,16 +305,19 @@ class ParticleLocalizer:
             scouts = _scattered(rng, mean, s.reseed_scouts, s.reseed_search_m, s.reseed_search_deg)
         self._checks_since_start += 1
         coarse_range_m = s.max_range_m if s.reseed_coarse_range_m is None else s.reseed_coarse_range_m
-        coarse = self._window_log_likelihood(scouts, math.radians(s.reseed_coarse_sigma_deg), coarse_range_m, stride=2)
+        views = self._window_views()
+        coarse = self._window_log_likelihood(
+            views, scouts, math.radians(s.reseed_coarse_sigma_deg), coarse_range_m, stride=2
+        )
         fine_sigma = math.radians(s.min_bearing_sigma_deg)
         kept = scouts[np.argsort(-coarse, kind="stable")[: s.reseed_kept]]
         scouted = len(kept)  # then the cloud's best, refined as the scouts are: a fair match for them
         kept = np.vstack([kept, self._heaviest_distinct(RESEED_CLOUD_POSES)])
-        fits = self._window_log_likelihood(kept, fine_sigma, s.max_range_m)
+        fits = self._window_log_likelihood(views, kept, fine_sigma, s.max_range_m)
         for step_m, step_deg in RESEED_STEPS:
             for _ in range(2):
                 moved = kept + rng.standard_normal(kept.shape) * [step_m, step_m, math.radians(step_deg)]
-                moved_fits = self._window_log_likelihood(moved, fine_sigma, s.max_range_m)
+                moved_fits = self._window_log_likelihood(views, moved, fine_sigma, s.max_range_m)
                 better = moved_fits > fits
                 kept[better], fits[better] = moved[better], moved_fits[better]
         kept, fits, cloud = kept[:scouted], fits[:scouted], fits[scouted:]
@@ -338,20 +341,33 @@ class ParticleLocalizer:
         _, first = np.unique(heaviest, axis=0, return_index=True)
         return heaviest[np.sort(first)[:count]]
 
-    def _window_log_likelihood(
-        self, poses: NDArray[np.float64], min_sigma_rad: float, max_range_m: float, stride: int = 1
-    ) -> NDArray[np.float64]:
-        """(N,) the log likelihood of the window's detections were the latest keyframe at each
-        of ``poses`` (N, 3): each earlier keyframe placed behind it along the odometry's
-        increments; bearings at least ``min_sigma_rad`` wide, trunks within ``max_range_m``;
-        every ``stride``-th keyframe from the latest."""
-        total = np.zeros(len(poses))
+    def _window_views(self) -> list[tuple[int, NDArray[np.float64], _Detections]]:
+        """The window's keyframes with detections, latest first: (k, its keyframes back from the
+        latest; its pose (3,) in the latest's frame, placed behind it along the odometry's
+        increments; its detections). Once per check: the check's ~11 likelihoods share them."""
+        views = []
         behind = np.zeros(3)  # the keyframe's pose in the latest's frame
         for k, (increment, detections) in enumerate(reversed(self._window)):
-            if k % stride == 0 and detections is not None and len(detections[0]):
-                at = _composed(poses, behind)
-                total += self._log_likelihood_at(at, *detections, min_sigma_rad, max_range_m)
+            if detections is not None and len(detections[0]):
+                views.append((k, behind, detections))
             behind = _composed(behind[None, :], Pose2D(*increment).inverse().as_array())[0]
+        return views
+
+    def _window_log_likelihood(
+        self,
+        views: list[tuple[int, NDArray[np.float64], _Detections]],
+        poses: NDArray[np.float64],
+        min_sigma_rad: float,
+        max_range_m: float,
+        stride: int = 1,
+    ) -> NDArray[np.float64]:
+        """(N,) the log likelihood of the window's detections (``_window_views``) were the
+        latest keyframe at each of ``poses`` (N, 3); bearings at least ``min_sigma_rad`` wide,
+        trunks within ``max_range_m``; every ``stride``-th keyframe from the latest."""
+        total = np.zeros(len(poses))
+        for k, behind, detections in views:
+            if k % stride == 0:
+                total += self._log_likelihood_at(_composed(poses, behind), *detections, min_sigma_rad, max_range_m)
         return total
 
     def _nearby(self, poses: NDArray[np.float64], max_range_m: float) -> NDArray[np.intp]:
