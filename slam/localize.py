@@ -13,10 +13,11 @@ the detections are tested against them first: the map holds the scale and the dr
 bearings alone cannot (``PriorMapSettings``); a particle filter against the map
 (``slam.particle_filter``) runs beside the graph, and its pose is taken where more detections
 fit from it (a graph lost in a turn comes back). Where the filter re-seeds within the first
-``prior_map.restart_within_keyframes`` keyframes (the start was not where it was said to be),
-or its pose moved back along the odometry to the start lies beyond the start's sigmas (it found
-the robot by itself), the run is solved again from that start (the graph's first keyframes were
-assigned from the wrong place), at most ``prior_map.max_restarts`` times.
+``prior_map.restart_within_keyframes`` keyframes (the start was not where it was said to be;
+once its cloud has settled on one place), or its pose moved back along the odometry to the
+start lies beyond the start's sigmas (it found the robot by itself), the run is solved again
+from that start (the graph's first keyframes were assigned from the wrong place), at most
+``prior_map.max_restarts`` times.
 """
 
 from __future__ import annotations
@@ -103,6 +104,13 @@ class PriorMapSettings:
     restart_found_within_keyframes: int = 30
     restart_probability: float = 0.999
     max_restarts: int = 3
+    # a re-seeded cloud can hold two places, a look-alike beside the truth, its mean between
+    # them (spread 0.86-3.1 m where a re-seed took a look-alike, 0.035-0.081 m where it took
+    # the truth; docs/benchmarks.md, session 30): after a re-seed the restart waits till the
+    # cloud's spread (its x-y covariance's largest sigma) is at most restart_settled_sigma_m,
+    # and the filter has told the places apart, or restart_settle_keyframes keyframes
+    restart_settled_sigma_m: float = 0.3
+    restart_settle_keyframes: int = 20
 
     def __post_init__(self) -> None:
         check_settings(
@@ -113,6 +121,10 @@ class PriorMapSettings:
                     "restart_within_keyframes must be >= 1 and restart_found_within_keyframes >= 0",
                 ),
                 (self.max_restarts >= 0, "max_restarts must be >= 0"),
+                (
+                    self.restart_settled_sigma_m > 0 and self.restart_settle_keyframes >= 0,
+                    "restart_settled_sigma_m must be > 0 and restart_settle_keyframes >= 0",
+                ),
                 (0 < self.restart_probability < 1, "restart_probability must be within (0, 1)"),
                 (
                     self.isam2_optimizer in (None, "dogleg", "gauss-newton"),
@@ -309,6 +321,7 @@ def _solve(
     restart_within = settings.prior_map.restart_within_keyframes if restart else 0
     found_within = settings.prior_map.restart_found_within_keyframes if restart else 0
     restart_gate = gate_chi2(settings.prior_map.restart_probability, 3)
+    reseeded_at: int | None = None  # the keyframe of this pass's first re-seed, while its cloud settles
     last_pose = last_cov = None
     skipped = 0
     for stamp in stamps:
@@ -328,7 +341,7 @@ def _solve(
             increment, inc_cov = odometry_increment(last_pose, last_cov, pose, cov)
             sensor_inc = sensor_increment(increment, inc_cov * odometry_scale, sensor_xy_m)
             front.add_odometry(n, *sensor_inc)
-            if n < restart_within:
+            if n < restart_within or reseeded_at is not None:
                 sensor_increments.append(sensor_inc)
             if particles is not None:
                 particles.predict(*sensor_inc)
@@ -340,11 +353,18 @@ def _solve(
                 hint = particles.estimate()
                 particle_counts.append(len(particles.poses))
                 checked = particles.reseed_checks and particles.reseed_checks[-1][0] == n
-                if checked and n < restart_within and (particles.reseeds or n < found_within):
+                if checked and n < restart_within and reseeded_at is None and particles.reseeds:
+                    reseeded_at = n
+                if reseeded_at is not None:
+                    if n - reseeded_at >= settings.prior_map.restart_settle_keyframes or (
+                        _spread_m(hint[1]) <= settings.prior_map.restart_settled_sigma_m
+                    ):
+                        back, _ = _back_to_first(*hint, sensor_increments)
+                        return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0, reseeded_at)
+                elif checked and n < found_within:
                     back, back_cov = _back_to_first(*hint, sensor_increments)
-                    found = n < found_within and poses_apart(start, start_cov, back, back_cov, restart_gate)
-                    if particles.reseeds or found:
-                        return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0)
+                    if poses_apart(start, start_cov, back, back_cov, restart_gate):
+                        return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0, None)
             front.observe(measurements, hint)
         else:
             for k in by_stamp[stamp]:
@@ -422,6 +442,7 @@ def _solve_restarting(solve: Callable[..., SlamResult | _Restart], start_pose_xy
         restarts.append(
             {
                 "found_at_keyframe": solved.keyframe,
+                "reseeded_at_keyframe": solved.reseeded_at,
                 "start_pose_xyyaw": [float(v) for v in start_pose_xyyaw],
                 "pass_s": solved.seconds,
             }
@@ -434,13 +455,20 @@ def _solve_restarting(solve: Callable[..., SlamResult | _Restart], start_pose_xy
 
 @dataclass(frozen=True)
 class _Restart:
-    """A pass given up: at ``keyframe`` the particle filter re-seeded or found the start
-    elsewhere; the start (base, map frame) its pose gives (the next pass's, said to the
-    settings' sigmas as the first), and the pass's time (s)."""
+    """A pass given up: at ``keyframe`` the particle filter's cloud, re-seeded at
+    ``reseeded_at`` (None: not re-seeded), had settled or found the start elsewhere; the start
+    (base, map frame) its pose gives (the next pass's, said to the settings' sigmas as the
+    first), and the pass's time (s)."""
 
     start_pose_xyyaw: NDArray[np.float64]
     keyframe: int
     seconds: float
+    reseeded_at: int | None
+
+
+def _spread_m(cov: NDArray[np.float64]) -> float:
+    """A pose's (3, 3) covariance's largest x-y sigma (m)."""
+    return math.sqrt(max(float(np.linalg.eigvalsh(cov[:2, :2])[-1]), 0.0))
 
 
 def _back_to_first(

@@ -254,36 +254,45 @@ def test_localize_against_a_prior_map_keeps_its_ids_and_leaves_out_the_trunks_ne
     assert result.diagnostics["isam2_optimizer"] == "gauss-newton"  # against a map (prior_map.isam2_optimizer)
 
 
+def _irregular_alley(row_seed: int, offset: tuple[float, float, float]):
+    """An irregular alley (vines 0.6-1.4 m apart, drawn by ``row_seed``), its 2 cm survey and a
+    start ``offset`` (m, m, deg) from the truth: (odometry, observations, truth, reference,
+    survey, start, settings)."""
+    xs = np.cumsum(np.random.default_rng(row_seed).uniform(0.6, 1.4, 40))
+    odometry, observations, _obs_truth, truth, stamps, trunks, _d, settings = _alley_run(xs[xs < 30.0])
+    start = (truth[0, 0] + offset[0], truth[0, 1] + offset[1], truth[0, 2] + math.radians(offset[2]))
+    return odometry, observations, truth, Trajectory2D(stamps, truth), _survey_of(trunks, 0.02), start, settings
+
+
 @pytest.mark.parametrize(
-    ("row_seed", "offset", "found_at"),
-    [(6, (2.0, 0.8, 8.0), (19, 39)), (5, (-1.5, -0.9, -6.0), (9, 19))],
+    ("row_seed", "offset", "found_at", "reseeded_at"),
+    [(6, (2.0, 0.8, 8.0), (19, 39), (None, 39)), (5, (-1.5, -0.9, -6.0), (16,), (9,))],
 )
-def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again_from_it(row_seed, offset, found_at):
-    """An irregular alley (vines 0.6-1.4 m apart) against a 2 cm survey, the start 2.2 m and
-    8 deg off (or 1.7 m and 6 deg) but said to the default 0.2 m and 2 deg: the particle
-    filter re-seeds where the last ten keyframes' bearings fit the map, and the run is solved
-    again from the start that gives, within 6 cm of the truth throughout (measured 0.051-0.057
-    m). Both first took a look-alike place (the first case's filter moved back to the start
-    lay 2.1 m from the truth at keyframe 19, beyond the start said; the second's re-seed 1.7 m)
-    and a later pass's check found the right one (session 28's code found the first case at
-    keyframe 9, once: the first checks' wide search, 5 m and 45 deg, has more look-alikes to
-    take, and here it cost a pass). Solved once, the first keyframes assigned from the
-    wrong place pull the trajectory (measured 0.24-0.45 m RMS); without re-seeding it is lost
-    (1.12-1.30 m)."""
+def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again_from_it(
+    row_seed, offset, found_at, reseeded_at
+):
+    """An irregular alley against a 2 cm survey, the start 2.2 m and 8 deg off (or 1.7 m and
+    6 deg) but said to the default 0.2 m and 2 deg: the particle filter re-seeds where the last
+    ten keyframes' bearings fit the map, and the run is solved again from the start that
+    gives, within 6 cm of the truth throughout (measured 0.051-0.057 m). The first case's
+    filter took a look-alike place by itself (moved back to the start it lay 2.1 m from the
+    truth at keyframe 19, beyond the start said) and a later pass's re-seed found the right
+    one; the second's re-seed at keyframe 9 held the truth and a look-alike 1.7 m off, and the
+    restart waited till the cloud settled on the truth (keyframe 16; session 29's code
+    restarted at once, from between the two, and took a second pass). Solved once, the first
+    keyframes assigned from the wrong place pull the trajectory (measured 0.24-0.45 m RMS);
+    without re-seeding it is lost (1.12-1.30 m)."""
     from dataclasses import replace
 
     from slam.particle_filter import ParticleSettings
 
-    xs = np.cumsum(np.random.default_rng(row_seed).uniform(0.6, 1.4, 40))
-    odometry, observations, _obs_truth, truth, stamps, trunks, _d, settings = _alley_run(xs[xs < 30.0])
-    survey = _survey_of(trunks, 0.02)
-    reference = Trajectory2D(stamps, truth)
-    start = (truth[0, 0] + offset[0], truth[0, 1] + offset[1], truth[0, 2] + math.radians(offset[2]))
+    odometry, observations, truth, reference, survey, start, settings = _irregular_alley(row_seed, offset)
     result = localize(odometry, observations, settings, start, prior_map=survey)
     assert ate(result.trajectory, reference, align=False).max_m < 0.06
     found = result.diagnostics["prior_map"]["restarts"]
     assert tuple(r["found_at_keyframe"] for r in found) == found_at, found
-    # moved back along the biased odometry from its keyframe (measured 0.38 and 0.18 m off)
+    assert tuple(r["reseeded_at_keyframe"] for r in found) == reseeded_at, found
+    # moved back along the biased odometry from its keyframe (measured 0.38 and 0.04 m off)
     assert np.hypot(*(np.array(found[-1]["start_pose_xyyaw"][:2]) - truth[0, :2])) < 0.5, found
     once = replace(settings, prior_map=replace(settings.prior_map, max_restarts=0))
     solved_once = localize(odometry, observations, once, start, prior_map=survey)
@@ -298,6 +307,38 @@ def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again
     lost = localize(odometry, observations, never, start, prior_map=survey)
     assert ate(lost.trajectory, reference, align=False).rmse_m > 1.0
     assert lost.diagnostics["prior_map"]["particle_reseed_checks"] == 0
+
+
+def test_the_restart_waits_till_the_re_seeded_cloud_settles_on_one_place():
+    """The alley whose re-seed at keyframe 9 holds two places (the truth, and a look-alike 1.7
+    m off): restarted at once (restart_settle_keyframes 0, session 29's behaviour) the next
+    pass starts from between them, 1.68 m off, and needs a second re-seed; waiting till the
+    cloud's spread is within restart_settled_sigma_m, one pass, from 4 cm off (measured). A
+    settle or spread out of range is one error."""
+    from dataclasses import replace
+
+    odometry, observations, truth, _reference, survey, start, settings = _irregular_alley(5, (-1.5, -0.9, -6.0))
+
+    def restarts(**prior_map):
+        solved = localize(
+            odometry,
+            observations,
+            replace(settings, prior_map=replace(settings.prior_map, **prior_map)),
+            start,
+            prior_map=survey,
+        )
+        found = solved.diagnostics["prior_map"]["restarts"]
+        return [
+            (r["found_at_keyframe"], float(np.hypot(*(np.array(r["start_pose_xyyaw"][:2]) - truth[0, :2]))))
+            for r in found
+        ]
+
+    impatient = restarts(restart_settle_keyframes=0)
+    assert [k for k, _ in impatient] == [9, 19] and impatient[0][1] > 1.0, impatient
+    waited = restarts()
+    assert [k for k, _ in waited] == [16] and waited[0][1] < 0.1, waited
+    with pytest.raises(RecordError, match="restart_settled_sigma_m must be > 0 and restart_settle_keyframes >= 0"):
+        PriorMapSettings(restart_settle_keyframes=-1)
 
 
 def test_against_a_prior_map_the_graph_steps_by_prior_maps_optimizer_or_by_slams():
