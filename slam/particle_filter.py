@@ -24,13 +24,17 @@ Veloso, ICRA 2000, over a window of keyframes rather than one): poses scattered 
 ``reseed_wide_search_deg``: a start said wrongly can be off by metres and tens of degrees) are
 scored on the last ``reseed_window_keyframes`` keyframes' detections (the keyframes placed
 behind each pose along the odometry), first with bearings ``reseed_coarse_sigma_deg`` wide
-(wide basins, few poses needed), the best refined at the filter's own sigmas; where the best
-fits the window by ``reseed_min_gain`` (log likelihood) more than the cloud's best particles,
-refined alike (else the search's refinement, fitting the detections' noise, beats a cloud on
-the truth), the cloud is drawn anew about it. Over ten keyframes one row or one vine along
+(wide basins, few poses needed); the best are moved to their basins' bottoms by Gauss-Newton
+steps on the bearings each matches (``reseed_stepped``: a scout near the truth then ranks as
+the truth, where random moves left it behind look-alikes) and ranked again, and the best of
+those refined by random moves at the filter's own sigmas; where the best fits the window by
+``reseed_min_gain`` (log likelihood) more than the cloud's best particles, refined by the same
+moves (else the search's refinement, fitting the detections' noise, beats a cloud on the
+truth; the cloud's heaviest particles lie at their basins' bottoms already), the cloud is
+drawn anew about it. Over ten keyframes one row or one vine along
 fits nearly as well as the truth, so a gain as large is rare where the cloud has the pose, and
 a re-seed can take a look-alike place: the next wide check finds the truth from there
-(docs/benchmarks.md, sessions 27-29). The search draws on its own random stream: a run that
+(docs/benchmarks.md, sessions 27-30). The search draws on its own random stream: a run that
 never re-seeds is the same as without it.
 """
 
@@ -111,6 +115,11 @@ class ParticleSettings:
     reseed_wide_search_deg: float = 45.0
     reseed_wide_scouts: int = 12000
     reseed_kept: int = 40  # the best of them refined
+    # the coarse ranking's best reseed_stepped are first moved by Gauss-Newton steps and ranked
+    # again (0: not; see the module): on twenty first checks of lost starts the truth was found
+    # by 68 of 80 searches, by 49 without; from true starts the best gains stayed below 0.2
+    # (session 30)
+    reseed_stepped: int = 400
     # the scouts are first ranked on every other keyframe of the window, bearings at least
     # reseed_coarse_sigma_deg wide, trunks within reseed_coarse_range_m (None: max_range_m; a
     # ranking only, the gain is the full likelihood's). Nearer than the detections reach, the
@@ -171,6 +180,10 @@ class ParticleSettings:
                     "reseed_scouts, reseed_wide_scouts >= reseed_kept >= 1 (poses) is needed",
                 ),
                 (self.reseed_wide_checks >= 0, "reseed_wide_checks must be >= 0"),
+                (
+                    self.reseed_stepped == 0 or self.reseed_stepped >= self.reseed_kept,
+                    "reseed_stepped must be 0 or >= reseed_kept",
+                ),
                 (self.reseed_coarse_sigma_deg > 0, "reseed_coarse_sigma_deg must be > 0"),
                 (self.reseed_min_gain > 0, "reseed_min_gain must be > 0"),
             ),
@@ -310,7 +323,15 @@ class ParticleLocalizer:
             views, scouts, math.radians(s.reseed_coarse_sigma_deg), coarse_range_m, stride=2
         )
         fine_sigma = math.radians(s.min_bearing_sigma_deg)
-        kept = scouts[np.argsort(-coarse, kind="stable")[: s.reseed_kept]]
+        order = np.argsort(-coarse, kind="stable")
+        if s.reseed_stepped:
+            stepped = self._gauss_newton_steps(views, scouts[order[: s.reseed_stepped]], RESEED_STEP_SIGMAS_DEG)
+            ranked = self._window_log_likelihood(
+                views, stepped, math.radians(s.reseed_coarse_sigma_deg), coarse_range_m
+            )
+            kept = stepped[np.argsort(-ranked, kind="stable")[: s.reseed_kept]]
+        else:
+            kept = scouts[order[: s.reseed_kept]]
         scouted = len(kept)  # then the cloud's best, refined as the scouts are: a fair match for them
         kept = np.vstack([kept, self._heaviest_distinct(RESEED_CLOUD_POSES)])
         fits = self._window_log_likelihood(views, kept, fine_sigma, s.max_range_m)
@@ -370,6 +391,47 @@ class ParticleLocalizer:
                 total += self._log_likelihood_at(_composed(poses, behind), *detections, min_sigma_rad, max_range_m)
         return total
 
+    def _gauss_newton_steps(
+        self,
+        views: list[tuple[int, NDArray[np.float64], _Detections]],
+        poses: NDArray[np.float64],
+        sigmas_deg: tuple[float, ...],
+    ) -> NDArray[np.float64]:
+        """(N, 3) each of ``poses`` (N, 3) moved by one Gauss-Newton step on the window's
+        bearings (``_window_views``) per entry of ``sigmas_deg`` (bearings at least that wide):
+        each detection matched to the trunk it fits best and weighted by the chance that it is
+        that trunk's rather than false (the likelihood's mixture, an EM step); steps at most
+        ``RESEED_STEP_MAX`` (m, rad). Unlike random moves it takes each pose to its basin's
+        bottom in a few steps, so a scout near the truth ranks as the truth."""
+        s = self.settings
+        poses = np.array(poses, np.float64)
+        floor = s.false_probability
+        for sigma_deg in sigmas_deg:
+            hessian, gradient = np.zeros((len(poses), 3, 3)), np.zeros((len(poses), 3))
+            c, si = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+            for _k, behind, (bearings, sigmas, widths) in views:
+                at = _composed(poses, behind)
+                d2, trunk = self._best_fits(at, bearings, sigmas, widths, math.radians(sigma_deg), s.max_range_m)
+                matched = trunk >= 0
+                safe = np.where(matched, trunk, 0)
+                dx, dy = self.points[safe, 0] - at[:, None, 0], self.points[safe, 1] - at[:, None, 1]  # (N, D)
+                q = np.maximum(dx * dx + dy * dy, 1e-6)
+                sig = np.maximum(np.asarray(sigmas, np.float64), math.radians(sigma_deg))[None, :]
+                residual = wrap_angle_rad(bearings[None, :] - (np.arctan2(dy, dx) - at[:, None, 2]))
+                fit = (1.0 - floor) * np.exp(-0.5 * np.minimum(np.where(matched, d2, 0.0), 700.0))
+                weight = np.where(matched, fit / (floor + fit), 0.0) / sig**2
+                # the predicted bearing's derivatives by the latest pose's x, y, yaw (the keyframe
+                # placed behind it: its position turns with the yaw)
+                jx, jy = dy / q, -dx / q
+                turn_x, turn_y = -si * behind[0] - c * behind[1], c * behind[0] - si * behind[1]
+                jacobian = np.stack([jx, jy, jx * turn_x[:, None] + jy * turn_y[:, None] - 1.0], axis=-1)
+                hessian += np.einsum("nd,ndi,ndj->nij", weight, jacobian, jacobian)
+                gradient += np.einsum("nd,ndi,nd->ni", weight, jacobian, residual)
+            step = np.linalg.solve(hessian + 1e-6 * np.eye(3), gradient[:, :, None])[:, :, 0]
+            poses += np.clip(step, -RESEED_STEP_MAX, RESEED_STEP_MAX)
+            poses[:, 2] = wrap_angle_rad(poses[:, 2])
+        return poses
+
     def _nearby(self, poses: NDArray[np.float64], max_range_m: float) -> NDArray[np.intp]:
         """The trunks within ``max_range_m`` of some pose of ``poses`` (N, 3) (indices into
         ``points``)."""
@@ -397,11 +459,29 @@ class ParticleLocalizer:
     ) -> NDArray[np.float64]:
         """(N,) the log likelihood of the detections at each of ``poses`` (N, 3), bearings at
         least ``min_sigma_rad`` wide, trunks within ``max_range_m`` (see the module)."""
+        floor = self.settings.false_probability
+        best, _ = self._best_fits(poses, bearings, sigmas, widths, min_sigma_rad, max_range_m)  # (N, D)
+        total = np.zeros(len(poses))
+        for i in range(len(bearings)):  # in the detections' order, as summed before
+            total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best[:, i]))
+        return total
+
+    def _best_fits(
+        self,
+        poses: NDArray[np.float64],
+        bearings: NDArray[np.float64],
+        sigmas: NDArray[np.float64],
+        widths: NDArray[np.float64] | None,
+        min_sigma_rad: float,
+        max_range_m: float,
+    ) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+        """Each detection's best fit at each of ``poses`` (N, 3): (N, D) its d2 (inf: no trunk
+        within ``max_range_m``) and (N, D) that trunk (an index into ``points``; -1: none),
+        bearings at least ``min_sigma_rad`` wide (see the module)."""
         s = self.settings
-        floor = s.false_probability
         trunks = self._nearby(poses, max_range_m)
         if not len(trunks):
-            return np.full(len(poses), len(bearings) * math.log(floor))
+            return np.full((len(poses), len(bearings)), np.inf), np.full((len(poses), len(bearings)), -1, np.intp)
         sig = np.maximum(sigmas, min_sigma_rad)
         log_w = np.full(len(bearings), np.nan)  # NaN: no width
         inverse_variance = 0.0
@@ -410,7 +490,7 @@ class ParticleLocalizer:
             w = np.asarray(widths, np.float64)
             with np.errstate(divide="ignore", invalid="ignore"):
                 log_w = np.log(np.where(w > 0, w, np.nan))
-        best = _best_d2(
+        best, index = _best_d2(
             poses,
             self.points[trunks],  # fancy indexing: fresh contiguous copies
             self.log_diameters[trunks],
@@ -421,11 +501,8 @@ class ParticleLocalizer:
             uncapped(s.width_narrow_cost_cap),
             uncapped(s.width_wide_cost_cap),
             max_range_m,
-        )  # (N, D)
-        total = np.zeros(len(poses))
-        for i in range(len(bearings)):  # in the detections' order, as summed before
-            total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best[:, i]))
-        return total
+        )  # (N, D) each
+        return best, np.where(index >= 0, trunks[np.maximum(index, 0)], -1)
 
     def _resample(self, weights: NDArray[np.float64]) -> None:
         """Draw the cloud again from its normalised ``weights`` (P,): systematic resampling, one
@@ -475,6 +552,10 @@ class ParticleLocalizer:
 
 # the re-seeding search's refinement: steps (m, deg) of random moves kept where they fit better
 RESEED_STEPS = ((0.3, 3.0), (0.15, 1.5), (0.07, 0.7), (0.03, 0.3))
+# the Gauss-Newton steps of the coarse ranking's best (ParticleSettings.reseed_stepped):
+# bearings at least these wide (deg), one step each, each at most RESEED_STEP_MAX (m, m, rad)
+RESEED_STEP_SIGMAS_DEG = (4.0, 3.0)
+RESEED_STEP_MAX = np.array([0.5, 0.5, 0.1])
 # the cloud's best: the best fit of the window among its 30 heaviest distinct particles, each
 # refined as the scouts are
 RESEED_CLOUD_POSES = 30
@@ -535,12 +616,15 @@ def _best_d2(
 
     Per particle the trunks in range are sorted by predicted bearing, and each detection's are
     visited outwards from its own bearing, each way until the bearing's d2 alone exceeds the
-    best found: the same minimum as over every trunk, at a fraction of the cost."""
+    best found: the same minimum as over every trunk, at a fraction of the cost. Also (P, D)
+    the trunk of each (an index into ``points``; -1: none)."""
     n_p, n_t, n_d = poses.shape[0], points.shape[0], bearings.shape[0]
     out = np.full((n_p, n_d), np.inf)
+    index = np.full((n_p, n_d), -1, np.int64)
     predicted = np.empty(n_t)
     around = np.empty(n_t)  # the predicted bearings wrapped, to sort by
     expected = np.empty(n_t)
+    in_range = np.empty(n_t, np.int64)  # the trunks within range, in the order of predicted
     wrapped_bearings = np.empty(n_d)
     for i in range(n_d):
         wrapped_bearings[i] = _wrapped(bearings[i])
@@ -555,6 +639,7 @@ def _best_d2(
             predicted[m] = np.arctan2(dy, dx) - yaw
             around[m] = _wrapped(predicted[m])
             expected[m] = log_diameters[t] - np.log(max(distance, 0.3))
+            in_range[m] = t
             m += 1
         if m == 0:
             continue
@@ -563,7 +648,7 @@ def _best_d2(
         for i in range(n_d):
             bw = wrapped_bearings[i]
             k = np.searchsorted(sorted_around, bw)
-            best = np.inf
+            best, best_j = np.inf, -1
             for step in (1, -1):
                 for c in range(m):
                     idx = (k + c) % m if step > 0 else (k - 1 - c) % m
@@ -580,6 +665,7 @@ def _best_d2(
                         cue = excess**2 * inverse_variance
                         d2 = d2 + (min(cue, narrow_cap) if excess < 0 else min(cue, wide_cap))
                     if d2 < best:
-                        best = d2
+                        best, best_j = d2, in_range[j]
             out[p, i] = best
-    return out
+            index[p, i] = best_j
+    return out, index

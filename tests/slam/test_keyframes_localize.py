@@ -266,7 +266,11 @@ def _irregular_alley(row_seed: int, offset: tuple[float, float, float]):
 
 @pytest.mark.parametrize(
     ("row_seed", "offset", "found_at", "reseeded_at"),
-    [(6, (2.0, 0.8, 8.0), (19, 39), (None, 39)), (5, (-1.5, -0.9, -6.0), (16,), (9,))],
+    [
+        (6, (2.0, 0.8, 8.0), (9,), (9,)),
+        (5, (-1.5, -0.9, -6.0), (9,), (9,)),
+        (7, (2.0, 0.8, 8.0), (20,), (19,)),
+    ],
 )
 def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again_from_it(
     row_seed, offset, found_at, reseeded_at
@@ -274,14 +278,13 @@ def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again
     """An irregular alley against a 2 cm survey, the start 2.2 m and 8 deg off (or 1.7 m and
     6 deg) but said to the default 0.2 m and 2 deg: the particle filter re-seeds where the last
     ten keyframes' bearings fit the map, and the run is solved again from the start that
-    gives, within 6 cm of the truth throughout (measured 0.051-0.057 m). The first case's
-    filter took a look-alike place by itself (moved back to the start it lay 2.1 m from the
-    truth at keyframe 19, beyond the start said) and a later pass's re-seed found the right
-    one; the second's re-seed at keyframe 9 held the truth and a look-alike 1.7 m off, and the
-    restart waited till the cloud settled on the truth (keyframe 16; session 29's code
-    restarted at once, from between the two, and took a second pass). Solved once, the first
-    keyframes assigned from the wrong place pull the trajectory (measured 0.24-0.45 m RMS);
-    without re-seeding it is lost (1.12-1.30 m)."""
+    gives, within 6 cm of the truth throughout (measured 0.041-0.057 m). Session 29's search
+    took a look-alike place first in the first two (two passes each) and lost the third (5.97 m,
+    its three restarts each from a look-alike): its random refinement left the scouts near the
+    truth ranked below look-alikes; the Gauss-Newton steps find it at the first re-seed (the
+    third waits a keyframe for its cloud to settle). Solved once, the first keyframes assigned
+    from the wrong place pull the trajectory (measured 0.24-0.45 m RMS); without re-seeding it
+    is lost (1.12-1.30 m)."""
     from dataclasses import replace
 
     from slam.particle_filter import ParticleSettings
@@ -292,7 +295,7 @@ def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again
     found = result.diagnostics["prior_map"]["restarts"]
     assert tuple(r["found_at_keyframe"] for r in found) == found_at, found
     assert tuple(r["reseeded_at_keyframe"] for r in found) == reseeded_at, found
-    # moved back along the biased odometry from its keyframe (measured 0.38 and 0.04 m off)
+    # moved back along the biased odometry from its keyframe (measured 0.03-0.22 m off)
     assert np.hypot(*(np.array(found[-1]["start_pose_xyyaw"][:2]) - truth[0, :2])) < 0.5, found
     once = replace(settings, prior_map=replace(settings.prior_map, max_restarts=0))
     solved_once = localize(odometry, observations, once, start, prior_map=survey)
@@ -310,14 +313,14 @@ def test_a_start_said_tighter_than_it_is_known_is_found_and_the_run_solved_again
 
 
 def test_the_restart_waits_till_the_re_seeded_cloud_settles_on_one_place():
-    """The alley whose re-seed at keyframe 9 holds two places (the truth, and a look-alike 1.7
-    m off): restarted at once (restart_settle_keyframes 0, session 29's behaviour) the next
-    pass starts from between them, 1.68 m off, and needs a second re-seed; waiting till the
-    cloud's spread is within restart_settled_sigma_m, one pass, from 4 cm off (measured). A
+    """An alley whose re-seed at keyframe 9 holds two places (the truth and a look-alike):
+    restarted at once (restart_settle_keyframes 0, session 29's behaviour) the next pass starts
+    from between them, 3.5 m off, and needs a second re-seed; waiting till the cloud's spread is
+    within restart_settled_sigma_m (keyframe 15), one pass, from 0.22 m off (measured). A
     settle or spread out of range is one error."""
     from dataclasses import replace
 
-    odometry, observations, truth, _reference, survey, start, settings = _irregular_alley(5, (-1.5, -0.9, -6.0))
+    odometry, observations, truth, _reference, survey, start, settings = _irregular_alley(13, (2.5, -0.9, -10.0))
 
     def restarts(**prior_map):
         solved = localize(
@@ -336,7 +339,7 @@ def test_the_restart_waits_till_the_re_seeded_cloud_settles_on_one_place():
     impatient = restarts(restart_settle_keyframes=0)
     assert [k for k, _ in impatient] == [9, 19] and impatient[0][1] > 1.0, impatient
     waited = restarts()
-    assert [k for k, _ in waited] == [16] and waited[0][1] < 0.1, waited
+    assert [k for k, _ in waited] == [15] and waited[0][1] < 0.3, waited
     with pytest.raises(RecordError, match="restart_settled_sigma_m must be > 0 and restart_settle_keyframes >= 0"):
         PriorMapSettings(restart_settle_keyframes=-1)
 

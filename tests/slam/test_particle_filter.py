@@ -117,8 +117,8 @@ def test_a_cloud_started_where_the_robot_is_not_is_seeded_again_where_the_bearin
     """Started 2.15 m and 8 deg off with a spread of 0.3 m and 3 deg (a start said tighter
     than it is known): every particle is wrong, and without re-seeding the cloud settles on a
     look-alike place (measured 2.31 and 0.85 m off, seeds 2 and 3); re-seeded at a check of
-    the last ten keyframes (at keyframe 9, gains 38.9 and 37.8; session 28's narrow first check
-    10.6 and 28.7), within 8 cm from keyframe 30 on (measured 0.052-0.057 m)."""
+    the last ten keyframes (at keyframe 9, gains 41.2 and 38.3; session 28's narrow first check
+    10.6 and 28.7), within 8 cm from keyframe 30 on (measured 0.055-0.057 m)."""
     points, diameters = _rows()
     offset = np.array([2.0, 0.8, math.radians(8.0)])
     for seed in (2, 3):
@@ -133,8 +133,8 @@ def test_a_cloud_started_where_the_robot_is_not_is_seeded_again_where_the_bearin
 def test_a_start_off_by_tens_of_degrees_is_found_by_the_first_checks_wide_search():
     """Started 2-3 m and 30 deg off, said to 0.3 m and 3 deg: by the first check the cloud is
     beyond the later checks' search (3 m, 15 deg about its mean); the first checks' wide one
-    (5 m, 45 deg) re-seeds it at keyframe 9 (gains 65-101 measured, seeds 2-4), within 8 cm
-    from keyframe 30 (measured 0.055-0.063 m, seeds 2 and 3). Searching as the later checks from the first, it stays
+    (5 m, 45 deg) re-seeds it at keyframe 9 (gains 72-106 measured, seeds 2-4), within 8 cm
+    from keyframe 30 (measured 0.055-0.066 m, seeds 2 and 3). Searching as the later checks from the first, it stays
     lost (measured 6.3-26 m at worst after keyframe 30, seeds 2 and 3)."""
     points, diameters = _rows()
     for offset_deg in ((-3.0, -0.5, -30.0), (2.0, 0.8, 30.0)):
@@ -150,7 +150,7 @@ def test_a_start_off_by_tens_of_degrees_is_found_by_the_first_checks_wide_search
 
 def test_a_cloud_that_has_the_pose_is_not_seeded_again_and_the_checks_stop_when_told():
     """From the true start the checks find nothing better by the gain (none re-seeds, the
-    best gain measured 1.5 on seeds 2-4, the first three checks wide), every tenth keyframe up to
+    best gain measured 1.3 on seeds 2-4, the first three checks wide), every tenth keyframe up to
     reseed_until_keyframe."""
     points, diameters = _rows()
     kept: list[ParticleLocalizer] = []
@@ -164,7 +164,7 @@ def test_a_cloud_that_has_the_pose_is_not_seeded_again_and_the_checks_stop_when_
 def test_on_a_look_alike_alley_a_cloud_that_has_the_pose_keeps_it_against_the_refined_search():
     """Trunks evenly 1 m apart (a look-alike place every metre), the cloud started on the
     truth: the search's refined best beats the cloud's best, refined alike, by at most 5
-    (measured at most 1.6 over seeds 2-7; with the cloud's particles taken as they are, up to
+    (measured at most 1.9 over seeds 2-7; with the cloud's particles taken as they are, up to
     9.6: the search's refinement fits the detections' noise, the cloud's did not)."""
     xs = np.arange(0.0, 40.0, 1.0)
     points = np.vstack(
@@ -258,13 +258,16 @@ def _from_a_wide_start(seed, **settings):
 def test_a_start_known_to_metres_gets_a_cloud_as_big_as_its_spread_and_is_found():
     """With 1000 particles per 2 m x 2 m x 10 deg of the start's sigmas, 3 m and 20 deg get
     4501, and on six seeds the pose is found (measured 0.5-3.7 cm), the cloud back to
-    min_count's 250 by the end; with the start's 1000 alone three of the six are lost (measured
-    4.9-6.2 m off)."""
+    min_count's 250 by the end; with the start's 1000 alone and no re-seeding three of the six
+    are lost (measured 4.9-6.2 m off). The re-seed checks find two of those three again
+    (session 30's Gauss-Newton steps of the search; none before)."""
     sized = [_from_a_wide_start(seed, start_spread_m=2.0) for seed in range(6)]
     assert all(size == 4501 and end <= 1000 and error < 0.1 for size, end, error in sized), sized
-    alone = [_from_a_wide_start(seed, start_max_count=1000) for seed in range(6)]
+    alone = [_from_a_wide_start(seed, start_max_count=1000, reseed_every_keyframes=None) for seed in range(6)]
     assert all(size == 1000 for size, _end, _error in alone)
     assert sum(error > 1.0 for _size, _end, error in alone) >= 2, alone
+    rescued = [_from_a_wide_start(seed, start_max_count=1000) for seed in range(6)]
+    assert sum(error > 1.0 for _size, _end, error in rescued) <= 1, rescued
 
 
 def test_the_start_count_follows_the_starts_spread_within_its_bounds():
@@ -345,6 +348,7 @@ def test_one_sided_a_narrow_width_is_no_evidence_against_a_near_trunk_and_a_wide
         ("reseed_every_keyframes", 0, "reseed_every_keyframes"),
         ("reseed_kept", 5000, "reseed_scouts"),
         ("reseed_wide_checks", -1, "reseed_wide_checks"),
+        ("reseed_stepped", 10, "reseed_stepped"),
         ("reseed_min_gain", 0.0, "reseed_min_gain"),
     ],
 )
@@ -358,16 +362,14 @@ def test_a_map_without_trunks_is_refused():
         ParticleLocalizer(np.zeros((0, 2)))
 
 
-def _reference_log_likelihood(pf, bearings, sigmas, widths):
-    """The likelihood as written before it was compiled (numpy over particles x trunks, one
-    detection at a time): the oracle of the compiled one."""
+def _reference_d2(pf, bearings, sigmas, widths):
+    """Each detection's d2 to every trunk near the cloud, as written before the likelihood was
+    compiled (numpy over particles x trunks): (P, D, T) (inf: out of range) and the (T,) trunks
+    (indices into the map); the oracle of the compiled search."""
     from slam.association import uncapped, width_d2
 
     s = pf.settings
-    floor = s.false_probability
     trunks = pf._nearby(pf.poses, s.max_range_m)
-    if not len(trunks):
-        return np.full(len(pf.poses), len(bearings) * math.log(floor))
     d = pf.points[trunks][None, :, :] - pf.poses[:, None, :2]
     distance = np.hypot(d[..., 0], d[..., 1])
     predicted = np.arctan2(d[..., 1], d[..., 0]) - pf.poses[:, 2:3]
@@ -380,38 +382,97 @@ def _reference_log_likelihood(pf, bearings, sigmas, widths):
         log_w = np.log(np.where(widths > 0, widths, np.nan))
         expected = pf.log_diameters[trunks][None, :] - np.log(np.maximum(distance, 0.3))
     caps = uncapped(s.width_narrow_cost_cap), uncapped(s.width_wide_cost_cap)
-    total = np.zeros(len(pf.poses))
+    out = np.full((len(pf.poses), len(bearings), len(trunks)), np.inf)
     for i, b in enumerate(bearings):
         d2 = (wrap_angle_rad(b - predicted) / sig[i]) ** 2
         if log_w is not None and expected is not None and np.isfinite(log_w[i]):
             d2 = d2 + np.nan_to_num(width_d2(log_w[i] - expected, inverse_variance, *caps), nan=0.0)
-        best = np.min(np.where(reachable, d2, np.inf), axis=1)
-        total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best))
+        out[:, i, :] = np.where(reachable, d2, np.inf)
+    return out, trunks
+
+
+def _reference_log_likelihood(pf, bearings, sigmas, widths):
+    """The likelihood from ``_reference_d2``'s best fits."""
+    floor = pf.settings.false_probability
+    d2, trunks = _reference_d2(pf, bearings, sigmas, widths)
+    if not len(trunks):
+        return np.full(len(pf.poses), len(bearings) * math.log(floor))
+    total = np.zeros(len(pf.poses))
+    for i in range(len(bearings)):
+        total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * np.min(d2[:, i, :], axis=1)))
     return total
 
 
+def _random_case(rng, trial):
+    """A random map (some diameters unknown) and cloud, and detections (bearings beyond pi,
+    widths missing or not, caps on and off, trunks out of every particle's range)."""
+    points = rng.uniform(-20, 20, (int(rng.integers(1, 150)), 2))
+    diameters = rng.uniform(0.05, 0.15, len(points))
+    diameters[rng.random(len(points)) < 0.2] = np.nan
+    settings = ParticleSettings(
+        count=int(rng.integers(10, 200)),
+        max_range_m=float(rng.choice([3.0, 14.0])),
+        width_wide_cost_cap=None if trial % 2 else 4.0,
+        width_narrow_cost_cap=0.0 if trial % 3 else None,
+        width_log_sigma=None if trial % 7 == 0 else 0.3,
+    )
+    pf = ParticleLocalizer(points, diameters, settings)
+    pf.start(rng.uniform(-5, 5, 3), np.diag([4.0, 4.0, 1.0]))
+    n = int(rng.integers(1, 40))
+    bearings, sigmas = rng.uniform(-4, 4, n), rng.uniform(0.001, 0.05, n)
+    widths = np.exp(rng.uniform(-5, -2, n))
+    widths[rng.random(n) < 0.2] = np.nan
+    return pf, bearings, sigmas, None if trial % 5 == 0 else widths
+
+
 def test_the_compiled_likelihood_is_the_numpy_one_to_the_bit():
-    """Random maps (some diameters unknown), clouds, detections (bearings beyond pi, widths
-    missing or not, caps on and off, trunks out of every particle's range): the compiled search
-    over trunks sorted by bearing gives exactly the exhaustive numpy likelihood."""
+    """Random maps, clouds and detections (``_random_case``): the compiled search over trunks
+    sorted by bearing gives exactly the exhaustive numpy likelihood."""
     rng = np.random.default_rng(0)
     for trial in range(120):
-        points = rng.uniform(-20, 20, (int(rng.integers(1, 150)), 2))
-        diameters = rng.uniform(0.05, 0.15, len(points))
-        diameters[rng.random(len(points)) < 0.2] = np.nan
-        settings = ParticleSettings(
-            count=int(rng.integers(10, 200)),
-            max_range_m=float(rng.choice([3.0, 14.0])),
-            width_wide_cost_cap=None if trial % 2 else 4.0,
-            width_narrow_cost_cap=0.0 if trial % 3 else None,
-            width_log_sigma=None if trial % 7 == 0 else 0.3,
-        )
-        pf = ParticleLocalizer(points, diameters, settings)
-        pf.start(rng.uniform(-5, 5, 3), np.diag([4.0, 4.0, 1.0]))
-        n = int(rng.integers(1, 40))
-        bearings, sigmas = rng.uniform(-4, 4, n), rng.uniform(0.001, 0.05, n)
-        widths = np.exp(rng.uniform(-5, -2, n))
-        widths[rng.random(n) < 0.2] = np.nan
-        widths_given = None if trial % 5 == 0 else widths
-        got = pf._log_likelihood(bearings, sigmas, widths_given)
-        np.testing.assert_array_equal(got, _reference_log_likelihood(pf, bearings, sigmas, widths_given))
+        pf, bearings, sigmas, widths = _random_case(rng, trial)
+        got = pf._log_likelihood(bearings, sigmas, widths)
+        np.testing.assert_array_equal(got, _reference_log_likelihood(pf, bearings, sigmas, widths))
+
+
+def test_each_detections_best_fit_names_the_trunk_it_fits():
+    """The compiled search's trunk for each detection at each particle is the exhaustive
+    search's best (its d2 the minimum; -1 and inf where no trunk is in range): what the
+    search's Gauss-Newton steps match bearings to."""
+    rng = np.random.default_rng(1)
+    for trial in range(60):
+        pf, bearings, sigmas, widths = _random_case(rng, trial)
+        min_sigma = math.radians(pf.settings.min_bearing_sigma_deg)
+        d2, trunk = pf._best_fits(pf.poses, bearings, sigmas, widths, min_sigma, pf.settings.max_range_m)
+        reference, trunks = _reference_d2(pf, bearings, sigmas, widths)
+        assert np.array_equal(trunk < 0, ~np.isfinite(d2))
+        if not len(trunks):
+            continue
+        np.testing.assert_array_equal(d2, reference.min(axis=2))
+        matched = trunk >= 0
+        at = np.searchsorted(trunks, np.where(matched, trunk, trunks[0]))  # trunks ascend (np.flatnonzero)
+        np.testing.assert_array_equal(np.take_along_axis(reference, at[..., None], 2)[..., 0][matched], d2[matched])
+
+
+def test_gauss_newton_steps_take_poses_near_the_truth_to_it_and_each_step_is_bounded():
+    """Ten keyframes of exact bearings and odometry along the alley: poses 0.3 m and 3 deg
+    off the truth go to it within 1 cm and 0.1 deg in four steps (measured below 1 mm); a pose
+    3 m off moves at most 0.5 m and 0.1 rad a step."""
+    points, diameters = _rows()
+    rng = np.random.default_rng(4)
+    pf = ParticleLocalizer(points, diameters, ParticleSettings(count=100, reseed_every_keyframes=None))
+    truth = np.array([2.0, 0.0, 0.0])
+    pf.start(truth, np.diag([0.1, 0.1, 0.01]))
+    for k in range(10):
+        if k:
+            truth = truth + [0.3, 0.0, 0.0]
+            pf.predict(np.array([0.3, 0.0, 0.0]), np.diag([1e-6, 1e-6, 1e-8]))
+        pf.correct(*_detections(truth, points, diameters, rng, false_fraction=0.0, sigma_deg=1e-4))
+    views = pf._window_views()
+    near = truth + np.array([[0.3, -0.2, math.radians(3.0)], [-0.25, 0.15, -math.radians(2.5)]])
+    stepped = pf._gauss_newton_steps(views, near, (4.0, 3.0, 2.0, 1.0))
+    assert np.all(np.hypot(*(stepped[:, :2] - truth[:2]).T) < 0.01), stepped - truth
+    assert np.all(np.abs(wrap_angle_rad(stepped[:, 2] - truth[2])) < math.radians(0.1)), stepped - truth
+    far = truth[None, :] + [3.0, 1.0, 0.5]
+    moved = pf._gauss_newton_steps(views, far, (3.0,)) - far
+    assert np.all(np.abs(moved[0, :2]) <= 0.5 + 1e-12) and abs(moved[0, 2]) <= 0.1 + 1e-12, moved
