@@ -361,7 +361,7 @@ def _solve(
                     ):
                         back, _ = _back_to_first(*hint, sensor_increments)
                         return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0, reseeded_at)
-                elif checked and n < found_within:
+                elif checked and n < min(found_within, restart_within):  # the increments kept reach it
                     back, back_cov = _back_to_first(*hint, sensor_increments)
                     if poses_apart(start, start_cov, back, back_cov, restart_gate):
                         return _Restart(base_pose(back, sensor_xy_m), n, time.perf_counter() - t0, None)
