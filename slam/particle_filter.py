@@ -388,7 +388,8 @@ class ParticleLocalizer:
         total = np.zeros(len(poses))
         for k, behind, detections in views:
             if k % stride == 0:
-                total += self._log_likelihood_at(_composed(poses, behind), *detections, min_sigma_rad, max_range_m)
+                best, _ = self._best_fits(_composed(poses, behind), *detections, min_sigma_rad, max_range_m)
+                total += _mixture_log_likelihood(best, self.settings.false_probability)
         return total
 
     def _gauss_newton_steps(
@@ -444,27 +445,10 @@ class ParticleLocalizer:
     ) -> NDArray[np.float64]:
         """(P,) the log likelihood of the detections at each particle (see the module)."""
         s = self.settings
-        return self._log_likelihood_at(
+        best, _ = self._best_fits(
             self.poses, bearings, sigmas, widths, math.radians(s.min_bearing_sigma_deg), s.max_range_m
         )
-
-    def _log_likelihood_at(
-        self,
-        poses: NDArray[np.float64],
-        bearings: NDArray[np.float64],
-        sigmas: NDArray[np.float64],
-        widths: NDArray[np.float64] | None,
-        min_sigma_rad: float,
-        max_range_m: float,
-    ) -> NDArray[np.float64]:
-        """(N,) the log likelihood of the detections at each of ``poses`` (N, 3), bearings at
-        least ``min_sigma_rad`` wide, trunks within ``max_range_m`` (see the module)."""
-        floor = self.settings.false_probability
-        best, _ = self._best_fits(poses, bearings, sigmas, widths, min_sigma_rad, max_range_m)  # (N, D)
-        total = np.zeros(len(poses))
-        for i in range(len(bearings)):  # in the detections' order, as summed before
-            total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best[:, i]))
-        return total
+        return _mixture_log_likelihood(best, s.false_probability)
 
     def _best_fits(
         self,
@@ -560,6 +544,16 @@ RESEED_STEP_MAX = np.array([0.5, 0.5, 0.1])
 # refined as the scouts are
 RESEED_CLOUD_POSES = 30
 _Detections = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]  # bearings, sigmas, widths
+
+
+def _mixture_log_likelihood(best_d2: NDArray[np.float64], floor: float) -> NDArray[np.float64]:
+    """(N,) the log likelihood of D detections at N poses from each one's best fit (N, D) (d2;
+    inf: no trunk), floored by the chance ``floor`` that it fits none: the sum over detections,
+    in their order, of log(floor + (1 - floor) exp(-d2 / 2)) (see the module)."""
+    total = np.zeros(len(best_d2))
+    for i in range(best_d2.shape[1]):  # in the detections' order, as summed before
+        total += np.log(floor + (1.0 - floor) * np.exp(-0.5 * best_d2[:, i]))
+    return total
 
 
 def _scattered(
