@@ -96,6 +96,9 @@ class SlamSettings:
 COVARIANCES_BATCH = "batch"  # the batch marginals at the final estimate
 COVARIANCES_ISAM2 = "isam2"  # iSAM2's, the final estimate's system being singular
 COVARIANCES_ISAM2_SOME_MISSING = "isam2, some missing"  # ... and NaN for trunks iSAM2 could not give
+# the batch marginals are taken as joint marginals of this many trunks at a time (see
+# _batch_landmark_covariances)
+LANDMARK_COVARIANCE_BATCH = 256
 
 
 @dataclass
@@ -447,9 +450,9 @@ class LandmarkSlam:
         linearisation point; NaN where neither can be had. ``diagnostics.landmark_covariances``
         says which."""
         try:
-            marginals = gtsam.Marginals(graph, values)
+            covariances = _batch_landmark_covariances(gtsam.Marginals(graph, values), ids)
             self.diagnostics.landmark_covariances = COVARIANCES_BATCH
-            return np.array([marginals.marginalCovariance(landmark_key(int(j))) for j in ids]).reshape(-1, 2, 2)
+            return covariances
         except RuntimeError:
             pass
         out = np.full((len(ids), 2, 2), np.nan)
@@ -461,3 +464,21 @@ class LandmarkSlam:
         complete = np.all(np.isfinite(out))
         self.diagnostics.landmark_covariances = COVARIANCES_ISAM2 if complete else COVARIANCES_ISAM2_SOME_MISSING
         return out
+
+
+def _batch_landmark_covariances(
+    marginals: gtsam.Marginals, ids: NDArray[np.int64], batch: int = LANDMARK_COVARIANCE_BATCH
+) -> NDArray[np.float64]:
+    """(M, 2, 2) the marginal covariances of the trunks ``ids`` (M,), the diagonal blocks of
+    joint marginals of ``batch`` trunks at a time. gtsam takes a joint of more than two by
+    eliminating the graph once more with those last; one marginal at a time climbs the Bayes
+    tree from each trunk's clique, a cost that grows with the run: against a survey, 1165 trunks
+    took 12.1 s one at a time and 2.6 s in joints of 256 at 20 minutes (docs/benchmarks.md,
+    session 31), the same to about 1e-17 m^2."""
+    out = np.empty((len(ids), 2, 2))
+    for first in range(0, len(ids), batch):
+        keys = gtsam.KeyVector([landmark_key(int(j)) for j in ids[first : first + batch]])
+        joint = marginals.jointMarginalCovariance(keys)
+        for n, key in enumerate(keys):
+            out[first + n] = joint.at(key, key)
+    return out

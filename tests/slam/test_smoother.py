@@ -35,6 +35,21 @@ def _run(settings, with_range):
     return slam.estimate(polish=True)
 
 
+def _ranged_run(poses, landmarks, odometry_variances, range_sigma_m):
+    """A LandmarkSlam (no robust kernel, no landmark prior) driven along ``poses`` (N, 3),
+    seeing every one of ``landmarks`` ({id: (2,)}) from each, exact bearings (said 0.01 rad)
+    and ranges (said ``range_sigma_m``), updated at each pose; and its iSAM2 estimate."""
+    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
+    slam.add_first_pose(0, poses[0])
+    for i, pose in enumerate(poses):
+        if i > 0:
+            slam.add_odometry(i, _increment(poses[i - 1], pose), np.diag(odometry_variances))
+        for j, point in landmarks.items():
+            slam.add_observation(j, _bearing(pose, point), 0.01, float(np.hypot(*(point - pose[:2]))), range_sigma_m)
+        slam.update()
+    return slam, slam.isam.calculateEstimate()
+
+
 @pytest.mark.parametrize("with_range", [False, True])
 def test_noise_free_observations_recover_landmarks_to_1e_6(with_range):
     est = _run(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None, min_parallax_deg=2.0), with_range)
@@ -53,15 +68,7 @@ def test_landmark_covariances_fall_back_to_isam2_where_the_final_system_is_singu
 
     from slam.graph import landmark_key, pose_key
 
-    slam = LandmarkSlam(SlamSettings(robust_kernel="none", landmark_prior_sigma_m=None))
-    slam.add_first_pose(0, POSES[0])
-    for i, pose in enumerate(POSES):
-        if i > 0:
-            slam.add_odometry(i, _increment(POSES[i - 1], pose), np.diag([1e-4, 1e-4, 1e-5]))
-        for j, point in LANDMARKS.items():
-            slam.add_observation(j, _bearing(pose, point), 0.01, float(np.hypot(*(point - pose[:2]))), 0.05)
-        slam.update()
-    values = slam.isam.calculateEstimate()
+    slam, values = _ranged_run(POSES, LANDMARKS, [1e-4, 1e-4, 1e-5], 0.05)
     assert slam._landmark_covariances(slam.graph, values, np.array([7, 9])).shape == (2, 2, 2)
     assert slam.diagnostics.landmark_covariances == "batch"
     one_ray = gtsam.NonlinearFactorGraph()
@@ -80,6 +87,30 @@ def test_landmark_covariances_fall_back_to_isam2_where_the_final_system_is_singu
     covs = slam._landmark_covariances(one_ray, values, np.array([7, 9, 11]))
     assert np.all(np.isnan(covs[2])) and np.all(np.isfinite(covs[:2]))
     assert slam.diagnostics.landmark_covariances == "isam2, some missing"
+
+
+@pytest.mark.parametrize("batch", [1, 2, 3, 5, 64])
+def test_batch_landmark_covariances_are_each_trunks_own_marginal_in_the_order_asked(batch):
+    """Eleven trunks seen with ranges from a curved drive: the diagonal blocks of joint
+    marginals, ``batch`` trunks at a time (one and two take gtsam's own paths), are each
+    trunk's marginal covariance, in the order of the ids asked for."""
+    import gtsam
+
+    from slam.graph import landmark_key
+    from slam.smoother import _batch_landmark_covariances
+
+    trunks = {j: np.array([0.7 * j, 1.5 if j % 2 else -1.5]) for j in range(11)}
+    poses = np.column_stack([np.linspace(-1.0, 8.0, 10), 0.2 * np.sin(np.linspace(0.0, 3.0, 10)), np.zeros(10)])
+    poses[:, 2] = 0.1 * np.cos(np.linspace(0.0, 3.0, 10))
+    slam, values = _ranged_run(poses, trunks, [1e-3, 1e-3, 1e-4], 0.1)
+    marginals = gtsam.Marginals(slam.graph, values)
+    ids = np.array([4, 0, 10, 7, 1, 9, 2, 8, 3, 6, 5])
+    covs = _batch_landmark_covariances(marginals, ids, batch)
+    expected = np.array([marginals.marginalCovariance(landmark_key(int(j))) for j in ids])
+    assert covs.shape == (11, 2, 2)
+    np.testing.assert_allclose(covs, expected, rtol=1e-9, atol=0.0)
+    assert len({round(float(c[0, 0]), 12) for c in covs}) > 5  # the trunks' covariances differ: the order matters
+    assert _batch_landmark_covariances(marginals, np.array([], np.int64), batch).shape == (0, 2, 2)
 
 
 @pytest.mark.parametrize(
