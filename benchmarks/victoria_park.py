@@ -20,7 +20,7 @@ to the tree it fits best in (a)'s own map from (a)'s poses (slam.victoria_park.n
 the most favourable map and poses there are; where the file's ids disagree with that, no
 association from the sightings' geometry can agree with them.
 
-    python benchmarks/victoria_park.py --out DIR
+    python benchmarks/victoria_park.py --out DIR [--data FILE]
 writes DIR/summary.json and, per case, DIR/<case>/trajectory.tum (one row per pose, timestamp =
 the pose's id in seconds) and DIR/<case>/trunks.csv; DIR/c/associations.csv has one row per
 LANDMARK line of the file: measurement_index, trunk_id (empty: rejected or never a trunk).
@@ -184,8 +184,15 @@ def run_bare(vp) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("build/victoria_park"))
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="a file in victoria_park.txt's format (default: the gtsam wheel's; the known optimum is that file's)",
+    )
     args = parser.parse_args()
-    vp = load_victoria_park()
+    vp = load_victoria_park(args.data)
+    optimum = KNOWN_OPTIMUM if args.data is None else None
     est, ours_s = run_ours(vp)
     bare_chi2, bare_s = run_bare(vp)
     est_b, b_s = run_bearing_only(vp)
@@ -194,8 +201,8 @@ def main() -> None:
         "a": {
             "half_chi2_incremental": d.half_chi2_incremental,
             "half_chi2_final": d.half_chi2_final,
-            "known_optimum": KNOWN_OPTIMUM,
-            "relative_gap": abs(d.half_chi2_final - KNOWN_OPTIMUM) / KNOWN_OPTIMUM,
+            "known_optimum": optimum,
+            "relative_gap": None if optimum is None else abs(d.half_chi2_final - optimum) / optimum,
             "time_s": ours_s,
             "bare_gtsam_time_s": bare_s,
             "bare_gtsam_half_chi2": bare_chi2,
@@ -252,7 +259,7 @@ def main() -> None:
             ),
             "front_end_time_s": front_s,
             "re_solve_time_s": resolve_s,
-            "front_end": {k: int(v) for k, v in vars(fd).items()},
+            "front_end": {k: dict(v) if isinstance(v, dict) else int(v) for k, v in vars(fd).items()},
         }
     )
     rows["c"].update(
@@ -268,11 +275,12 @@ def main() -> None:
     write_associations(args.out / "c" / "associations.csv", ids_c)
     (args.out / "summary.json").write_text(json.dumps(rows, indent=2))
     r, rb = rows["a"], rows["b"]
+    gap = "n/a" if r["relative_gap"] is None else f"{100 * r['relative_gap']:.3f} %"
     print("| case | 0.5 chi2 after iSAM2 | after LM polish | known optimum | gap | ours s | bare gtsam s | ratio |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     print(
-        f"| a (range+bearing, file's ids) | {r['half_chi2_incremental']:.2f} | {r['half_chi2_final']:.2f} | {KNOWN_OPTIMUM} | "
-        f"{100 * r['relative_gap']:.3f} % | {ours_s:.1f} | {bare_s:.1f} | {r['time_ratio']:.2f} |"
+        f"| a (range+bearing, file's ids) | {r['half_chi2_incremental']:.2f} | {r['half_chi2_final']:.2f} | {optimum or 'n/a'} | "
+        f"{gap} | {ours_s:.1f} | {bare_s:.1f} | {r['time_ratio']:.2f} |"
     )
     print()
     print("| case | pose RMS vs (a) m | max m | trees mapped | never triangulated | time s |")

@@ -84,3 +84,44 @@ def test_localize_scaling_prints_its_table(monkeypatch, capsys, tmp_path):
     assert float(cells[8]) < 0.1  # 8 s of true bearings against a 5 cm survey
     (saved,) = json.loads(rows_json.read_text())
     assert saved["mode"] == "survey" and len(saved["trajectory_sha1"]) == 16
+
+
+def _victoria_park_cut(path: Path, poses: int) -> tuple[int, int]:
+    """The gtsam wheel's victoria_park.txt up to pose id ``poses`` (its lines in order, while
+    they are of earlier poses) written to ``path``: the poses and the LANDMARK lines kept."""
+    import gtsam
+
+    kept, ids, landmarks = [], {0}, 0
+    for line in Path(gtsam.findExampleDataFile("victoria_park.txt")).read_text().splitlines():
+        parts = line.split()
+        pose = int(parts[2]) if parts[0] == "ODOMETRY" else int(parts[1])
+        if pose >= poses:
+            break
+        kept.append(line)
+        ids.add(pose)
+        landmarks += parts[0] == "LANDMARK"
+    path.write_text("\n".join(kept) + "\n")
+    return len(ids), landmarks
+
+
+def test_victoria_park_writes_its_summary_and_every_cases_files(monkeypatch, capsys, tmp_path):
+    """The real file's poses up to id 1500 through all three cases: summary.json (its writing
+    failed for seven sessions unnoticed: the front end's diagnostics had gained a dict,
+    docs/benchmarks.md, session 31), each case's trajectory and trunks, (c)'s associations one
+    row per LANDMARK line, and the tables printed."""
+    data = tmp_path / "vp_cut.txt"
+    poses, landmarks = _victoria_park_cut(data, 1500)
+    out = tmp_path / "vp"
+    monkeypatch.setattr(sys, "argv", ["victoria_park.py", "--out", str(out), "--data", str(data)])
+    _benchmark("victoria_park").main()
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"a", "b", "c", "c_online", "c_bound"} <= set(summary)
+    assert summary["a"]["known_optimum"] is None and summary["a"]["n_poses"] == poses > 1000
+    assert isinstance(summary["c_online"]["front_end"]["dropped_detections_by_reason"], dict)
+    for case in "abc":
+        assert (out / case / "trajectory.tum").read_text().count("\n") == poses + 1  # its header
+        assert (out / case / "trunks.csv").exists()
+    rows = (out / "c" / "associations.csv").read_text().splitlines()
+    assert rows[0] == "measurement_index,trunk_id" and len(rows) == landmarks + 1
+    table = capsys.readouterr().out
+    assert "| a (range+bearing, file's ids) |" in table and "| n/a | n/a |" in table
