@@ -982,6 +982,12 @@ class AssociatingSlam:
         """The sensor's noise (continuity gates): the settings' sigmas where given."""
         return _noise(m, self.settings.local_bearing_sigma_rad, self.settings.local_range_sigma_m)
 
+    def _local_bearing_sigma(self, m: Measurement) -> float:
+        """``_local_cov``'s bearing sigma (rad), without building the matrix (tracks' rays ask
+        for it every keyframe)."""
+        sigma = self.settings.local_bearing_sigma_rad
+        return m.sigma_rad if sigma is None else sigma
+
     def _predictor(self, obj: _Object) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
         """What ``obj`` predicts from, computed once per keyframe: (point, its (2, 2)
         covariance), or None for a bearing-only track whose rays do not meet yet. With ranged
@@ -1070,7 +1076,7 @@ class AssociatingSlam:
         window = obj.sightings[-self.settings.ray_window :]
         poses = np.array([self._pose(p) for p, _m in window])
         bearings = np.array([m.bearing_rad for _p, m in window])
-        sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in window])
+        sigmas = np.array([self._local_bearing_sigma(m) for _p, m in window])
         point: NDArray[np.float64] | None
         if obj.trunk_id is not None:
             point = self._landmark(obj.trunk_id)
@@ -1097,7 +1103,8 @@ class AssociatingSlam:
         origin = self._pose(last_pose_id)
         depth = self._ray_depth(origin, last, pose)
         predicted, spread = (origin[2] + last.bearing_rad - pose[2], 0.0) if depth is None else depth
-        last_variance = self._local_cov(last)[0, 0]
+        last_sigma = self._local_bearing_sigma(last)
+        last_variance = last_sigma * last_sigma
         out = []
         for m, local, gate in zip(detections.items, detections.local_covs, detections.gates, strict=True):
             change = float(wrap_angle_rad(predicted - m.bearing_rad))
@@ -1626,7 +1633,7 @@ class AssociatingSlam:
             return None, "behind"
         if math.hypot(*(point - poses[-1, :2])) > self.settings.max_range_m:
             return None, "beyond_range"  # rays that meet beyond the sensor's range: not one trunk
-        sigmas = np.array([math.sqrt(self._local_cov(m)[0, 0]) for _p, m in sightings])
+        sigmas = np.array([self._local_bearing_sigma(m) for _p, m in sightings])
         residual = wrap_angle_rad(np.arctan2(point[1] - poses[:, 1], point[0] - poses[:, 0]) - poses[:, 2] - bearings)
         if np.any(np.abs(residual) > 3.0 * sigmas):
             return None, "rays_disagree"  # some ray misses the point: several trunks, or a false detection
