@@ -472,9 +472,9 @@ def _batch_landmark_covariances(
     """(M, 2, 2) the marginal covariances of the trunks ``ids`` (M,), the diagonal blocks of
     joint marginals of ``batch`` trunks at a time. gtsam takes a joint of more than two by
     eliminating the graph once more with those last; one marginal at a time climbs the Bayes
-    tree from each trunk's clique, a cost that grows with the run: against a survey, 1165 trunks
-    took 12.1 s one at a time and 2.6 s in joints of 256 at 20 minutes (docs/benchmarks.md,
-    session 31), the same to about 1e-17 m^2."""
+    tree from each trunk's clique, a cost that grows with the run: against a survey at 20
+    minutes 1165 trunks took 11.5 s one at a time (in the run), 2.6 s in joints of 256 (on the
+    graph saved), the same to about 3e-17 m^2 (docs/benchmarks.md, session 31)."""
     out = np.empty((len(ids), 2, 2))
     for first in range(0, len(ids), batch):
         keys = gtsam.KeyVector([landmark_key(int(j)) for j in ids[first : first + batch]])
