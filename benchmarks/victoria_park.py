@@ -36,6 +36,7 @@ from pathlib import Path
 
 import gtsam
 
+from slam.errors import SlamError
 from slam.graph import (
     between_factor,
     landmark_from_observation,
@@ -191,7 +192,10 @@ def main() -> None:
         help="a file in victoria_park.txt's format (default: the gtsam wheel's; the known optimum is that file's)",
     )
     args = parser.parse_args()
-    vp = load_victoria_park(args.data)
+    try:
+        vp = load_victoria_park(args.data)
+    except SlamError as err:
+        raise SystemExit(f"victoria_park.py: {err}") from None
     optimum = KNOWN_OPTIMUM if args.data is None else None
     est, ours_s = run_ours(vp)
     bare_chi2, bare_s = run_bare(vp)
