@@ -980,11 +980,11 @@ class AssociatingSlam:
     # ---- continuity --------------------------------------------------------------------------
     def _local_cov(self, m: Measurement) -> NDArray[np.float64]:
         """The sensor's noise (continuity gates): the settings' sigmas where given."""
-        return _noise(m, self.settings.local_bearing_sigma_rad, self.settings.local_range_sigma_m)
+        return _noise(m, self._local_bearing_sigma(m), self.settings.local_range_sigma_m)
 
     def _local_bearing_sigma(self, m: Measurement) -> float:
-        """``_local_cov``'s bearing sigma (rad), without building the matrix (tracks' rays ask
-        for it every keyframe)."""
+        """``_local_cov``'s bearing sigma (rad), the settings' where given, without building the
+        matrix (tracks' rays ask for it every keyframe)."""
         sigma = self.settings.local_bearing_sigma_rad
         return m.sigma_rad if sigma is None else sigma
 
