@@ -362,17 +362,23 @@ def test_a_map_without_trunks_is_refused():
         ParticleLocalizer(np.zeros((0, 2)))
 
 
+# the C library's atan2 and log, as the compiled search calls them: numpy's own, vectorised,
+# round differently in the last bit on some processors (AVX-512), the search's minimum not
+_ATAN2 = np.vectorize(math.atan2, otypes=[np.float64])
+_LOG = np.vectorize(math.log, otypes=[np.float64])
+
+
 def _reference_d2(pf, bearings, sigmas, widths):
     """Each detection's d2 to every trunk near the cloud, as written before the likelihood was
-    compiled (numpy over particles x trunks): (P, D, T) (inf: out of range) and the (T,) trunks
-    (indices into the map); the oracle of the compiled search."""
+    compiled (numpy over particles x trunks, atan2 and log the C library's): (P, D, T) (inf:
+    out of range) and the (T,) trunks (indices into the map); the oracle of the compiled search."""
     from slam.association import uncapped, width_d2
 
     s = pf.settings
     trunks = pf._nearby(pf.poses, s.max_range_m)
     d = pf.points[trunks][None, :, :] - pf.poses[:, None, :2]
     distance = np.hypot(d[..., 0], d[..., 1])
-    predicted = np.arctan2(d[..., 1], d[..., 0]) - pf.poses[:, 2:3]
+    predicted = _ATAN2(d[..., 1], d[..., 0]) - pf.poses[:, 2:3]
     reachable = distance <= s.max_range_m
     sig = np.maximum(sigmas, math.radians(s.min_bearing_sigma_deg))
     log_w = expected = None
@@ -380,7 +386,7 @@ def _reference_d2(pf, bearings, sigmas, widths):
     if widths is not None and s.width_log_sigma is not None:
         inverse_variance = s.width_log_sigma**-2
         log_w = np.log(np.where(widths > 0, widths, np.nan))
-        expected = pf.log_diameters[trunks][None, :] - np.log(np.maximum(distance, 0.3))
+        expected = pf.log_diameters[trunks][None, :] - _LOG(np.maximum(distance, 0.3))
     caps = uncapped(s.width_narrow_cost_cap), uncapped(s.width_wide_cost_cap)
     out = np.full((len(pf.poses), len(bearings), len(trunks)), np.inf)
     for i, b in enumerate(bearings):
