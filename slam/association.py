@@ -324,9 +324,11 @@ DROP_REASONS = {
 }
 
 
-@dataclass
+@dataclass(eq=False)
 class _Object:
-    """A tentative track (``trunk_id`` None) or a mapped trunk."""
+    """A tentative track (``trunk_id`` None) or a mapped trunk. Compared by identity: no two
+    are ever the same object (list.remove compared their sightings field by field, 4 million
+    comparisons in a 20-minute run against a map)."""
 
     sightings: list[tuple[int, Measurement]] = field(default_factory=list)  # (pose id, detection)
     last_keyframe: int = 0
@@ -898,7 +900,12 @@ class AssociatingSlam:
             return
         pose_id = self.slam.latest_pose_id
         pose = self.slam.latest_pose_xyyaw
-        recent = [o for o in self._objects if self._keyframe - o.last_keyframe <= self._active_for(o)]
+        # a prior map's trunks are re-observed only (below: the pose's joint marginal with them)
+        recent = [
+            o
+            for o in self._objects
+            if self._keyframe - o.last_keyframe <= self._active_for(o) and o.trunk_id not in self._prior_index
+        ]
         predictors = [self._predictor(o) for o in recent]
         widths: list[tuple[float, float] | None] = [None] * len(recent)  # no width among the detections: no cue
         if any(m.width_rad is not None for m in measurements):
@@ -914,8 +921,6 @@ class AssociatingSlam:
             [j for j, p in enumerate(predictors) if p is not None],
             [j for j, p in enumerate(predictors) if p is None],
         ):
-            # a prior map's trunks are re-observed only (above: the pose's joint marginal with them)
-            tier = [j for j in tier if recent[j].trunk_id not in self._prior_index]
             rows = [i for i in range(len(measurements)) if i not in continued]
             if not tier or not rows:
                 continue

@@ -109,33 +109,66 @@ def is_keyframe(last_pose: NDArray[np.float64] | None, pose: NDArray[np.float64]
     return moved >= settings.min_distance_m or turned >= math.radians(settings.min_rotation_deg)
 
 
+def _wrapped_poses(xyyaw: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(N, 3) poses as ``Pose2D`` holds them: x, y and the yaw wrapped, each (N,); a pose that
+    is not finite is the ``RecordError`` its ``Pose2D`` would raise."""
+    xyyaw = np.asarray(xyyaw, np.float64)
+    for column, name in enumerate(("x_m", "y_m", "yaw_rad")):
+        bad = np.flatnonzero(~np.isfinite(xyyaw[:, column]))
+        if len(bad):
+            raise RecordError(f"{name} must be finite, got {xyyaw[bad[0], column]!r}")
+    return xyyaw[:, 0], xyyaw[:, 1], wrap_angle_rad(xyyaw[:, 2])
+
+
+def _cos_sin(yaw_rad: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(N,) cos and sin of each yaw by ``math`` (``Pose2D``'s, to the bit: numpy's own may
+    round differently on some processors)."""
+    return np.array([math.cos(v) for v in yaw_rad]), np.array([math.sin(v) for v in yaw_rad])
+
+
+def _composed(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 3) ``Pose2D(*a[n]).compose(Pose2D(*b[n]))`` for every n, the same to the bit."""
+    ax, ay, ayaw = _wrapped_poses(a)
+    bx, by, byaw = _wrapped_poses(b)
+    c, s = _cos_sin(ayaw)
+    return np.column_stack([ax + c * bx - s * by, ay + s * bx + c * by, wrap_angle_rad(ayaw + byaw)])
+
+
+def _betweens(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, 3) ``_between(a[n], b[n])`` for every n (b[n] in the frame of a[n]), the same to the bit."""
+    ax, ay, ayaw = _wrapped_poses(a)
+    c, s = _cos_sin(ayaw)
+    inverse = np.column_stack([-c * ax - s * ay, s * ax - c * ay, -ayaw])
+    return _composed(inverse, b)
+
+
 def trajectory_at_odometry(
     track: OdometryTrack, keyframe_stamps_ns: NDArray[np.int64], keyframe_poses: NDArray[np.float64]
 ) -> Trajectory2D:
     """The trajectory at every odometry stamp: each stamp takes the optimised pose of the
     keyframe before it composed with the odometry since, and the correction between that and
     the next keyframe's optimised pose is blended in linearly over the interval (so the
-    trajectory is continuous). Before the first keyframe: its pose and the odometry before it."""
+    trajectory is continuous). Before the first keyframe: its pose and the odometry before it.
+    All stamps at once, the same to the bit as composing ``Pose2D`` stamp by stamp."""
     kf_stamps = np.asarray(keyframe_stamps_ns, np.int64)
     kf_poses = np.asarray(keyframe_poses, np.float64)
     if len(kf_stamps) == 0:
         raise RecordError("no keyframes")
     kf_odom = np.array([track.at(int(s))[0] for s in kf_stamps])
-    out = np.zeros_like(track.poses)
-    k = np.searchsorted(kf_stamps, track.stamps_ns, side="right") - 1
-    for n, stamp in enumerate(track.stamps_ns):
-        i = max(int(k[n]), 0)
-        start = Pose2D(*kf_poses[i])
-        pose = start.compose(Pose2D(*_between(kf_odom[i], track.poses[n]))).as_array()
-        if 0 <= k[n] < len(kf_stamps) - 1:
-            j = i + 1
-            w = (stamp - kf_stamps[i]) / (kf_stamps[j] - kf_stamps[i])
-            reached = start.compose(Pose2D(*_between(kf_odom[i], kf_odom[j]))).as_array()
-            error = np.array([*(kf_poses[j][:2] - reached[:2]), float(wrap_angle_rad(kf_poses[j][2] - reached[2]))])
-            pose = pose + w * error
-        out[n] = pose
+    stamps = track.stamps_ns
+    k = np.searchsorted(kf_stamps, stamps, side="right") - 1
+    i = np.maximum(k, 0)
+    out = _composed(kf_poses[i], _betweens(kf_odom[i], track.poses))
+    # the correction each keyframe interval blends in: the next keyframe against where its
+    # odometry from this one reaches
+    reached = _composed(kf_poses[:-1], _betweens(kf_odom[:-1], kf_odom[1:]))
+    error = np.column_stack([kf_poses[1:, :2] - reached[:, :2], wrap_angle_rad(kf_poses[1:, 2] - reached[:, 2])])
+    blended = (k >= 0) & (k < len(kf_stamps) - 1)
+    n, j = np.flatnonzero(blended), k[blended]
+    w = (stamps[n] - kf_stamps[j]) / (kf_stamps[j + 1] - kf_stamps[j])
+    out[n] = out[n] + w[:, None] * error[j]
     out[:, 2] = wrap_angle_rad(out[:, 2])
-    return Trajectory2D(track.stamps_ns.copy(), out)
+    return Trajectory2D(stamps.copy(), out)
 
 
 def sensor_adjoint(sensor_xy_m: tuple[float, float]) -> NDArray[np.float64]:

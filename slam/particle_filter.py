@@ -597,7 +597,7 @@ def _wrapped(angle):  # pragma: no cover - compiled
     return np.pi - np.mod(np.pi - angle, 2.0 * np.pi)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _best_d2(
     poses, points, log_diameters, bearings, sigmas, log_widths, inverse_variance, narrow_cap, wide_cap, max_range_m
 ):  # pragma: no cover - compiled
@@ -611,22 +611,30 @@ def _best_d2(
     Per particle the trunks in range are sorted by predicted bearing, and each detection's are
     visited outwards from its own bearing, each way until the bearing's d2 alone exceeds the
     best found: the same minimum as over every trunk, at a fraction of the cost. Also (P, D)
-    the trunk of each (an index into ``points``; -1: none)."""
+    the trunk of each (an index into ``points``; -1: none).
+
+    The particles are shared among numba's threads (``NUMBA_NUM_THREADS``, all cores by
+    default), each particle's row the same to the bit whichever thread computes it."""
     n_p, n_t, n_d = poses.shape[0], points.shape[0], bearings.shape[0]
     out = np.full((n_p, n_d), np.inf)
     index = np.full((n_p, n_d), -1, np.int64)
-    predicted = np.empty(n_t)
-    around = np.empty(n_t)  # the predicted bearings wrapped, to sort by
-    expected = np.empty(n_t)
-    in_range = np.empty(n_t, np.int64)  # the trunks within range, in the order of predicted
     wrapped_bearings = np.empty(n_d)
     for i in range(n_d):
         wrapped_bearings[i] = _wrapped(bearings[i])
-    for p in range(n_p):
+    # beyond this squared distance a trunk is out of range without its hypot (the exact test,
+    # on the hypot, decides the rest)
+    surely_beyond = (max_range_m * (1.0 + 1e-6) + 1e-9) ** 2
+    for p in numba.prange(n_p):
+        predicted = np.empty(n_t)
+        around = np.empty(n_t)  # the predicted bearings wrapped, to sort by
+        expected = np.empty(n_t)
+        in_range = np.empty(n_t, np.int64)  # the trunks within range, in the order of predicted
         x, y, yaw = poses[p, 0], poses[p, 1], poses[p, 2]
         m = 0
         for t in range(n_t):
             dx, dy = points[t, 0] - x, points[t, 1] - y
+            if dx * dx + dy * dy > surely_beyond:
+                continue
             distance = np.hypot(dx, dy)
             if not distance <= max_range_m:
                 continue

@@ -12,7 +12,7 @@ from slam.landmarks import DiameterSettings
 from slam.localize import LocalizeSettings, PriorMapSettings, localize
 from slam.metrics import association_scores, ate, map_scores
 from slam.smoother import SlamSettings
-from slam.types import BearingObservation, Odometry, Pose2D, Trajectory2D, TrunkMap
+from slam.types import BearingObservation, Odometry, Pose2D, Trajectory2D, TrunkMap, wrap_angle_rad
 
 
 def _odometry_along(poses, stamps, sigma=(0.01, 0.005, 0.002)):
@@ -73,6 +73,55 @@ def test_trajectory_at_every_odometry_stamp_follows_the_corrected_keyframes():
     np.testing.assert_allclose(traj.poses_xyyaw[25], [2.5, 0.1, 0.0], atol=1e-12)  # blended halfway
     with pytest.raises(RecordError):
         track.at(int(stamps[-1]) + 1)
+
+
+def _trajectory_stamp_by_stamp(track, kf_stamps, kf_poses):
+    """``trajectory_at_odometry`` as it was written before it took every stamp at once: each
+    stamp's pose composed with ``Pose2D`` (the reference the vectorised one must equal)."""
+
+    def between(a, b):
+        return Pose2D(*a).between(Pose2D(*b)).as_array()
+
+    kf_odom = np.array([track.at(int(s))[0] for s in kf_stamps])
+    out = np.zeros_like(track.poses)
+    k = np.searchsorted(kf_stamps, track.stamps_ns, side="right") - 1
+    for n, stamp in enumerate(track.stamps_ns):
+        i = max(int(k[n]), 0)
+        start = Pose2D(*kf_poses[i])
+        pose = start.compose(Pose2D(*between(kf_odom[i], track.poses[n]))).as_array()
+        if 0 <= k[n] < len(kf_stamps) - 1:
+            j = i + 1
+            w = (stamp - kf_stamps[i]) / (kf_stamps[j] - kf_stamps[i])
+            reached = start.compose(Pose2D(*between(kf_odom[i], kf_odom[j]))).as_array()
+            error = np.array([*(kf_poses[j][:2] - reached[:2]), float(wrap_angle_rad(kf_poses[j][2] - reached[2]))])
+            pose = pose + w * error
+        out[n] = pose
+    out[:, 2] = wrap_angle_rad(out[:, 2])
+    return out
+
+
+def test_trajectory_at_odometry_is_the_same_to_the_bit_as_composing_each_stamp():
+    # a curving drive across yaw +-pi, keyframes between the odometry's stamps and the first
+    # after the stream's start (stamps before it), optimised poses moved and turned off it
+    rng = np.random.default_rng(7)
+    n = 400
+    stamps = np.arange(n, dtype=np.int64) * 20_000_000 + 5
+    yaw = np.cumsum(rng.normal(0.02, 0.03, n)) + 2.9
+    xy = np.cumsum(0.03 * np.column_stack([np.cos(yaw), np.sin(yaw)]), axis=0)
+    track = OdometryTrack(_odometry_along(np.column_stack([xy, wrap_angle_rad(yaw)]), stamps))
+    kf_stamps = np.unique(rng.integers(stamps[3], stamps[-2], 23)).astype(np.int64)
+    kf_stamps[5] = stamps[100]  # one keyframe on an odometry stamp
+    kf_poses = np.array([track.at(int(s))[0] for s in kf_stamps])
+    kf_poses += rng.normal(0, [0.3, 0.3, 0.2], kf_poses.shape)
+    kf_poses[:, 2] += 2 * math.pi * rng.integers(-1, 2, len(kf_poses))  # yaws not wrapped
+    got = trajectory_at_odometry(track, kf_stamps, kf_poses).poses_xyyaw
+    want = _trajectory_stamp_by_stamp(track, kf_stamps, kf_poses)
+    assert np.array_equal(got, want)
+    assert np.ptp(got[:, 2]) > 6.0  # the drive did cross +-pi
+    bad = kf_poses.copy()
+    bad[7, 1] = math.nan
+    with pytest.raises(RecordError, match="y_m must be finite"):
+        trajectory_at_odometry(track, kf_stamps, bad)
 
 
 def _alley_run(xs=None):
