@@ -25,6 +25,7 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -47,23 +48,40 @@ def long_scene(duration_s: float):
     )
 
 
-def one_case(duration_s: float, mode: str) -> dict:
-    """Localize the run of ``duration_s`` (``mode`` 'survey' or 'none'): the table's numbers."""
+@dataclass(frozen=True)
+class LongRun:
+    """The long vineyard's run cut at a duration, as ``localize`` takes it: the odometry
+    records, the truth bearings, the 5 cm survey of its trunks, the true trajectory, the true
+    pose at the first frame, the camera's mount (m, base frame) and the stamp (ns) the run's
+    time counts from."""
+
+    odometry: list
+    observations: list
+    survey: object
+    truth: object
+    start_xyyaw: tuple[float, float, float]
+    mount_xy_m: tuple[float, float]
+    start_ns: int
+
+
+def long_run(duration_s: float, odometry_poses=None) -> LongRun:
+    """The run of ``duration_s`` (planned, not rendered); ``odometry_poses(start_ns, stamps_ns,
+    poses)`` may change the wheel odometry's (N, 3) poses before they become records."""
     from sim_bearing_slam import survey_map
 
-    from slam.keyframes import dead_reckoning, sensor_pose
-    from slam.localize import localize
-    from slam.metrics import ate
+    from slam.keyframes import sensor_pose
     from slam.types import Odometry, Pose2D
-    from vitrude.pipeline import localize_settings
     from vitrude.sim.simulate import plan_simulation
     from vitrude.sim.truth_bearings import TruthBearingSettings, bearings_from_truth, seen_by_geometry
 
     sim = plan_simulation(long_scene(duration_s))
     stream = sim.odometry
+    poses = stream.poses_xyyaw
+    if odometry_poses is not None:
+        poses = odometry_poses(int(sim.start_ns), stream.stamps_ns, poses)
     odometry = [
         Odometry(int(s), Pose2D(*(float(v) for v in p)), c)
-        for s, p, c in zip(stream.stamps_ns, stream.poses_xyyaw, stream.covariances, strict=True)
+        for s, p, c in zip(stream.stamps_ns, poses, stream.covariances, strict=True)
     ]
     plants = sim.world.plants
     keep = ~plants.is_stake
@@ -76,12 +94,29 @@ def one_case(duration_s: float, mode: str) -> dict:
     observations, _truth = bearings_from_truth(
         frames, sensor_at_frames, seen, ids, xy, TruthBearingSettings(), diameters
     )
-    prior = survey_map(ids, xy, diameters, SURVEY_SIGMA_M) if mode == "survey" else None
-    truth = sim.truth  # a property that computes the poses: once
-    t0 = time.perf_counter()
-    result = localize(
-        odometry, observations, localize_settings(), tuple(true_at_frames[0]), prior_map=prior, sensor_xy_m=mount
+    return LongRun(
+        odometry,
+        observations,
+        survey_map(ids, xy, diameters, SURVEY_SIGMA_M),
+        sim.truth,  # a property that computes the poses: once
+        tuple(float(v) for v in true_at_frames[0]),
+        (mount[0], mount[1]),
+        int(sim.start_ns),
     )
+
+
+def one_case(duration_s: float, mode: str) -> dict:
+    """Localize the run of ``duration_s`` (``mode`` 'survey' or 'none'): the table's numbers."""
+    from slam.keyframes import dead_reckoning
+    from slam.localize import localize
+    from slam.metrics import ate
+    from vitrude.pipeline import localize_settings
+
+    run = long_run(duration_s)
+    odometry, observations, truth, mount = run.odometry, run.observations, run.truth, run.mount_xy_m
+    prior = run.survey if mode == "survey" else None
+    t0 = time.perf_counter()
+    result = localize(odometry, observations, localize_settings(), run.start_xyyaw, prior_map=prior, sensor_xy_m=mount)
     wall_s = time.perf_counter() - t0
     path_m = float(np.sum(np.linalg.norm(np.diff(truth.poses_xyyaw[:, :2], axis=0), axis=1)))
     return {

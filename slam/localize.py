@@ -352,7 +352,10 @@ def _solve(
                 particles.correct(*_particle_inputs(measurements))
                 hint = particles.estimate()
                 particle_counts.append(len(particles.poses))
+                # a check the filter's schedule made (one its fallen fit triggered is of a slip
+                # mid-run, not of the start)
                 checked = particles.reseed_checks and particles.reseed_checks[-1][0] == n
+                checked = checked and n not in particles.triggered_checks[-1:]
                 if checked and n < restart_within and reseeded_at is None and particles.reseeds:
                     reseeded_at = n
                 if reseeded_at is not None:
@@ -419,6 +422,8 @@ def _solve(
             gains = [g for _, g in particles.reseed_checks]
             diagnostics["prior_map"]["particle_reseeds"] = list(particles.reseeds)  # at these keyframes
             diagnostics["prior_map"]["particle_reseed_checks"] = len(gains)
+            # of which made because the cloud's fit fell (after the checks' schedule ended)
+            diagnostics["prior_map"]["particle_reseed_checks_triggered"] = list(particles.triggered_checks)
             diagnostics["prior_map"]["particle_reseed_gain_max"] = max(gains) if gains else None
             sizes = particle_counts or [particles.settings.count]
             diagnostics["prior_map"]["particles_median"] = int(np.median(sizes))  # of the keyframes'

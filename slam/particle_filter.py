@@ -34,7 +34,10 @@ truth; the cloud's heaviest particles lie at their basins' bottoms already), the
 drawn anew about it. Over ten keyframes one row or one vine along
 fits nearly as well as the truth, so a gain as large is rare where the cloud has the pose, and
 a re-seed can take a look-alike place: the next wide check finds the truth from there
-(docs/benchmarks.md, sessions 27-30). The search draws on its own random stream: a run that
+(docs/benchmarks.md, sessions 27-30). The checks run every ``reseed_every_keyframes`` up to
+``reseed_until_keyframe`` (a start said wrongly); later, only where the cloud's fit of the
+window's detections has fallen well below its running level (a slip mid-run; augmented MCL's
+test, Thrun et al. 8.3.5, deciding when to look rather than injecting particles). The search draws on its own random stream: a run that
 never re-seeds is the same as without it.
 """
 
@@ -97,11 +100,23 @@ class ParticleSettings:
     # within 3 m beat a cloud that had the pose by at most 6 nats over ten keyframes, and a
     # cloud 2.8 m off by 28 (docs/benchmarks.md, session 27)
     reseed_every_keyframes: int | None = 10
-    # the last keyframe checked (None: the whole run): a check costs 0.10-0.15 s, a wide one
-    # 0.36-0.51 s (below; the three made the default run's own association 11 % slower than
-    # narrow ones, session 29), and on the runs measured only starts needed them (a slip the
-    # motion noise does not cover mid-run would: set None)
+    # the last keyframe checked every reseed_every_keyframes (None: the whole run): a check
+    # costs 0.10-0.15 s, a wide one 0.36-0.51 s (below; the three made the default run's own
+    # association 11 % slower than narrow ones, session 29); later, a check is made where the
+    # cloud's fit falls (reseed_trigger_nats)
     reseed_until_keyframe: int | None = 100
+    # after reseed_until_keyframe, a check also when the cloud fits the window's keyframes
+    # this much worse (log likelihood, summed over their detections) than its running level per
+    # detection predicts (augmented MCL's long- and short-term averages, Probabilistic Robotics
+    # 8.3.5; the level the mean fit so far, then an average over about
+    # reseed_trigger_memory_keyframes), at most once a window, and once more a window later
+    # (the first window straddles the slip; None: never). Measured (session 32, test alleys): a
+    # cloud left 1-2.5 m behind by a slip 17.6-27.6 within ten keyframes; one that has the pose,
+    # or takes a 0.5 m slip in its stride, 4.6-17.3; on the simulator's 20-minute run against a
+    # survey 6 triggers and their follow-ups in 2432 keyframes (its turns' few far trunks), none
+    # re-seeded, 2.8 s of 67
+    reseed_trigger_nats: float | None = 10.0
+    reseed_trigger_memory_keyframes: float = 100.0
     reseed_window_keyframes: int = 10
     reseed_search_m: float = 3.0
     reseed_search_deg: float = 15.0
@@ -186,6 +201,11 @@ class ParticleSettings:
                 ),
                 (self.reseed_coarse_sigma_deg > 0, "reseed_coarse_sigma_deg must be > 0"),
                 (self.reseed_min_gain > 0, "reseed_min_gain must be > 0"),
+                (
+                    self.reseed_trigger_nats is None or self.reseed_trigger_nats > 0,
+                    "reseed_trigger_nats must be > 0 (or None)",
+                ),
+                (self.reseed_trigger_memory_keyframes >= 1, "reseed_trigger_memory_keyframes must be >= 1"),
             ),
         )
 
@@ -225,6 +245,14 @@ class ParticleLocalizer:
         self.keyframes = 0
         self.reseed_checks: list[tuple[int, float]] = []
         self.reseeds: list[int] = []
+        # the trigger (reseed_trigger_nats): the cloud's running fit per detection (None: no
+        # keyframe with detections yet), each keyframe's shortfall against it over the window,
+        # and the keyframes checked because of it
+        self._fit_level: float | None = None
+        self._fits_followed = 0
+        self._follow_up_at: int | None = None  # a triggered check's follow-up, a window later
+        self._shortfalls: deque[float] = deque(maxlen=settings.reseed_window_keyframes)
+        self.triggered_checks: list[int] = []
         self._reseed_rng = np.random.default_rng([settings.seed, 1])  # its own stream (see the module)
         self._checks_since_start = 0  # the first reseed_wide_checks look wider
 
@@ -240,6 +268,10 @@ class ParticleLocalizer:
         self.log_weights = np.zeros(n)
         self._window.clear()
         self._window.append((np.zeros(3), None))
+        self._fit_level = None
+        self._fits_followed = 0
+        self._follow_up_at = None
+        self._shortfalls.clear()
         self.keyframes = 1
         self._checks_since_start = 0
 
@@ -286,7 +318,9 @@ class ParticleLocalizer:
         if self._window:
             self._window[-1] = (self._window[-1][0], (bearings, sigmas, widths_rad))
         if len(bearings):
-            self.log_weights += self._log_likelihood(bearings, sigmas, widths_rad)
+            likelihood = self._log_likelihood(bearings, sigmas, widths_rad)
+            self._follow_fit(likelihood, len(bearings))
+            self.log_weights += likelihood
             self.log_weights -= self.log_weights.max()
             w = np.exp(self.log_weights)
             w /= w.sum()
@@ -295,15 +329,43 @@ class ParticleLocalizer:
         if self._reseed_due():
             self._check_reseed()
 
-    def _reseed_due(self) -> bool:
-        """Whether this keyframe is one to check for a re-seed (see the settings)."""
-        s, latest = self.settings, self.keyframes - 1
-        return (
-            s.reseed_every_keyframes is not None
-            and self.keyframes % s.reseed_every_keyframes == 0
-            and len(self._window) == self._window.maxlen
-            and (s.reseed_until_keyframe is None or latest <= s.reseed_until_keyframe)
+    def _follow_fit(self, likelihood: NDArray[np.float64], detections: int) -> None:
+        """Note how well the cloud (its weights before this keyframe) fits this keyframe's
+        ``detections`` (``likelihood`` (P,) each particle's log likelihood of them): the
+        shortfall of its fit against the running level per detection, then the level moved
+        towards it (``reseed_trigger_*``)."""
+        prior = self.log_weights - np.logaddexp.reduce(self.log_weights)
+        fit = float(np.logaddexp.reduce(prior + likelihood)) / detections  # log p(z | cloud) per detection
+        level = fit if self._fit_level is None else self._fit_level
+        self._shortfalls.append(detections * (level - fit))
+        # the mean of the fits so far, then a moving average over about the memory's keyframes
+        self._fits_followed += 1
+        self._fit_level = level + (fit - level) / min(
+            self._fits_followed, self.settings.reseed_trigger_memory_keyframes
         )
+
+    def _reseed_due(self) -> bool:
+        """Whether this keyframe is one to check for a re-seed (see the settings): every
+        ``reseed_every_keyframes`` up to ``reseed_until_keyframe``, then where the cloud's fit
+        has fallen (``reseed_trigger_nats``)."""
+        s, latest = self.settings, self.keyframes - 1
+        if s.reseed_every_keyframes is None or len(self._window) < s.reseed_window_keyframes:
+            return False
+        if s.reseed_until_keyframe is None or latest <= s.reseed_until_keyframe:
+            return self.keyframes % s.reseed_every_keyframes == 0
+        if s.reseed_trigger_nats is None or len(self._shortfalls) < s.reseed_window_keyframes:
+            return False
+        if self._follow_up_at is not None and latest >= self._follow_up_at:
+            # the window of the triggered check straddled where the cloud was lost (a slip's
+            # keyframes explained by no one pose); this one's lies after it
+            self._follow_up_at = None
+        else:
+            last_checked = self.reseed_checks[-1][0] if self.reseed_checks else -math.inf
+            if latest - last_checked < s.reseed_window_keyframes or sum(self._shortfalls) < s.reseed_trigger_nats:
+                return False
+            self._follow_up_at = latest + s.reseed_window_keyframes
+        self.triggered_checks.append(latest)
+        return True
 
     def _check_reseed(self) -> None:
         """Score poses about the cloud's mean on the window's detections and re-seed the cloud

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 HEADER = "source,stamp_ns,u_px,v_base_px,score,bearing_rad,sigma_rad,range_m,range_sigma_m,width_rad,v_px,width_px\n"
@@ -125,3 +126,22 @@ def test_victoria_park_writes_its_summary_and_every_cases_files(monkeypatch, cap
     assert rows[0] == "measurement_index,trunk_id" and len(rows) == landmarks + 1
     table = capsys.readouterr().out
     assert "| a (range+bearing, file's ids) |" in table and "| n/a | n/a |" in table
+
+
+def test_localize_slip_prints_a_row_for_each_slip_with_the_trigger_and_without(monkeypatch, capsys):
+    bench = _benchmark("localize_slip")
+    monkeypatch.setattr(
+        sys, "argv", ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "5", "--slips-m", "0", "1.5"]
+    )
+    bench.main()
+    rows = [
+        line for line in capsys.readouterr().out.splitlines() if line.startswith("| 0 |") or line.startswith("| 1.5 |")
+    ]
+    assert [r.split("|")[2].strip() for r in rows] == ["on", "off", "on", "off"]
+    ates = [float(r.split("|")[3]) for r in rows]
+    assert max(ates[:2]) < 0.1, rows  # no slip: against a 5 cm survey
+    # 5 s in, the start's scheduled checks find a 1.5 m slip whether the trigger is on or not
+    assert max(ates[2:]) < 0.5 and all(r.split("|")[6].strip() != "-" for r in rows[2:]), rows
+    monkeypatch.setattr(sys, "argv", ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "30"])
+    with pytest.raises(SystemExit, match="a minute before its end"):
+        bench.main()

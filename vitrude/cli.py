@@ -626,6 +626,12 @@ def localize(
                 else ""
             )
             + (
+                f"; it looked about it at {len(p['particle_reseed_checks_triggered'])} keyframes "
+                "after the start's checks, where its fit fell"
+                if p.get("particle_reseed_checks_triggered")
+                else ""
+            )
+            + (
                 f"; {a['prior_waits']} keyframes at the start waited for the pose "
                 f"({a['prior_backfilled']} of their bearings assigned once it was found)"
                 if a["prior_waits"]

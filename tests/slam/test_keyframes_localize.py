@@ -124,10 +124,11 @@ def test_trajectory_at_odometry_is_the_same_to_the_bit_as_composing_each_stamp()
         trajectory_at_odometry(track, kf_stamps, bad)
 
 
-def _alley_run(xs=None):
+def _alley_run(xs=None, slip=None):
     """Two rows of trunks 1 m apart (at ``xs`` along the row, m: an irregular row), 28 m
     driven at 20 Hz, bearings at 5 Hz (0.5 deg noise, 10 % false, widths exact as seen from a
-    camera 0.6 m ahead), odometry with a yaw-rate bias: (odometry, observations, their true
+    camera 0.6 m ahead), odometry with a yaw-rate bias and, with ``slip`` ((stamp index,
+    metres)), the wheels reading that much more there: (odometry, observations, their true
     trunk (-1: false), true poses, stamps, trunks, diameters, settings)."""
     rng = np.random.default_rng(3)
     xs = np.arange(0.0, 30.0, 1.0) if xs is None else np.asarray(xs, np.float64)
@@ -148,6 +149,8 @@ def _alley_run(xs=None):
         d = b[:2] - a[:2]
         inc = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], b[2] - a[2]])
         inc += rng.normal(0, [0.002, 0.001, 0.0005]) + [0.0, 0.0, 0.0004]
+        if slip is not None and k == slip[0]:
+            inc[0] += slip[1]
         c, s = math.cos(odo[k - 1, 2]), math.sin(odo[k - 1, 2])
         odo[k] = odo[k - 1] + [c * inc[0] - s * inc[1], s * inc[0] + c * inc[1], inc[2]]
     odometry = _odometry_along(odo, stamps, sigma=(0.002, 0.001, 0.0007))
@@ -303,12 +306,12 @@ def test_localize_against_a_prior_map_keeps_its_ids_and_leaves_out_the_trunks_ne
     assert result.diagnostics["isam2_optimizer"] == "gauss-newton"  # against a map (prior_map.isam2_optimizer)
 
 
-def _irregular_alley(row_seed: int, offset: tuple[float, float, float]):
+def _irregular_alley(row_seed: int, offset: tuple[float, float, float], slip=None):
     """An irregular alley (vines 0.6-1.4 m apart, drawn by ``row_seed``), its 2 cm survey and a
-    start ``offset`` (m, m, deg) from the truth: (odometry, observations, truth, reference,
-    survey, start, settings)."""
+    start ``offset`` (m, m, deg) from the truth (``slip``: ``_alley_run``'s): (odometry,
+    observations, truth, reference, survey, start, settings)."""
     xs = np.cumsum(np.random.default_rng(row_seed).uniform(0.6, 1.4, 40))
-    odometry, observations, _obs_truth, truth, stamps, trunks, _d, settings = _alley_run(xs[xs < 30.0])
+    odometry, observations, _obs_truth, truth, stamps, trunks, _d, settings = _alley_run(xs[xs < 30.0], slip)
     start = (truth[0, 0] + offset[0], truth[0, 1] + offset[1], truth[0, 2] + math.radians(offset[2]))
     return odometry, observations, truth, Trajectory2D(stamps, truth), _survey_of(trunks, 0.02), start, settings
 
@@ -528,3 +531,34 @@ def test_localize_against_a_prior_map_with_the_particle_filter_beside_the_graph(
     d = result.diagnostics["prior_map"]  # KLD-sampling: the cloud that has the pose is the smallest allowed
     assert d["particles_median"] == settings.prior_map.particles.min_count < d["particles_max"] <= 1000, d
     assert "pose_hints_taken" in result.diagnostics["association"]
+
+
+@pytest.mark.parametrize(("row_seed", "reseeded_by"), [(5, 70), (6, 70), (7, 90)])
+def test_a_slip_after_the_checks_schedule_is_found_where_the_filters_fit_falls(row_seed, reseeded_by):
+    """An irregular alley against a 2 cm survey, the wheels reading 1.5 m too far halfway
+    (about keyframe 50), the filter's scheduled checks over by keyframe 20: without the
+    trigger (``particles.reseed_trigger_nats``) the run stays lost to its end (measured 0.92-1.87
+    m over the last 40 stamps), with it a check where the cloud's fit fell (and its follow-up a
+    window later: the first one's window straddles the slip) re-seeds the cloud by keyframe 60-80
+    and the graph follows it (measured 0.026-0.043 m); the keyframes before the slip keep
+    their place (no restart: a triggered re-seed is of a slip, not of the start)."""
+    from dataclasses import replace
+
+    odometry, observations, truth, reference, survey, start, settings = _irregular_alley(
+        row_seed, (0, 0, 0), (200, 1.5)
+    )
+    pm = settings.prior_map
+    ends = {}
+    for trigger in (None, pm.particles.reseed_trigger_nats):
+        particles = replace(pm.particles, reseed_until_keyframe=20, reseed_trigger_nats=trigger)
+        run = replace(settings, prior_map=replace(pm, particle_filter=True, particles=particles))
+        result = localize(odometry, observations, run, start, prior_map=survey)
+        error = np.hypot(*(result.trajectory.poses_xyyaw[:, :2] - truth[:, :2]).T)
+        ends[trigger] = float(error[-40:].max())
+        d = result.diagnostics["prior_map"]
+        if trigger is not None:
+            assert error[:190].max() < 0.1, error[:190].max()
+            assert d["particle_reseed_checks_triggered"] and d["particle_reseeds"], d
+            assert all(50 <= k <= reseeded_by for k in d["particle_reseeds"]), d["particle_reseeds"]
+            assert "restarts" not in d, d.get("restarts")
+    assert ends[None] > 0.5 and ends[pm.particles.reseed_trigger_nats] < 0.08, ends

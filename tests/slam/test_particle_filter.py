@@ -151,14 +151,48 @@ def test_a_start_off_by_tens_of_degrees_is_found_by_the_first_checks_wide_search
 def test_a_cloud_that_has_the_pose_is_not_seeded_again_and_the_checks_stop_when_told():
     """From the true start the checks find nothing better by the gain (none re-seeds, the
     best gain measured 1.3 on seeds 2-4, the first three checks wide), every tenth keyframe up to
-    reseed_until_keyframe."""
+    reseed_until_keyframe (and none triggered after: reseed_trigger_nats off)."""
     points, diameters = _rows()
     kept: list[ParticleLocalizer] = []
-    errors = _drive(points, diameters, np.zeros(3), kept=kept, reseed_until_keyframe=50)
+    errors = _drive(points, diameters, np.zeros(3), kept=kept, reseed_until_keyframe=50, reseed_trigger_nats=None)
     pf = kept[0]
     assert not pf.reseeds and np.all(errors[10:, 0] < 0.08)
     assert [k for k, _gain in pf.reseed_checks] == [9, 19, 29, 39, 49]
     assert max(gain for _k, gain in pf.reseed_checks) < pf.settings.reseed_min_gain
+
+
+def test_a_slip_after_the_checks_schedule_is_found_where_the_clouds_fit_falls():
+    """The wheels read 1.5 m too far at keyframe 50, the scheduled checks over at 30: without
+    the trigger the cloud stays behind (measured 1.41-1.42 m at keyframes 70-79, seeds 2-4);
+    with it the window's fit falls by 10 nats within a few keyframes (measured 17.6-27.6
+    within ten, slips of 1-2.5 m, seeds 2-4), the check then finds nothing (its window
+    straddles the slip) and its follow-up a window later re-seeds the cloud by keyframe 66
+    (gains 30-35): within 8 cm from keyframe 70 (measured 0.05 m). Without the slip nothing is
+    re-seeded."""
+    points, diameters = _rows()
+    for seed in (2, 3, 4):
+        kept: list[ParticleLocalizer] = []
+        errors = _drive(
+            points, diameters, np.zeros(3), slip_at=50, slip_m=1.5, seed=seed, kept=kept, reseed_until_keyframe=30
+        )
+        pf = kept[0]
+        assert np.all(errors[70:, 0] < 0.08), (seed, errors[70:, 0].max())
+        assert pf.reseeds and all(50 <= k <= 66 for k in pf.reseeds), (seed, pf.reseeds)
+        assert set(pf.reseeds) <= set(pf.triggered_checks), (seed, pf.reseeds, pf.triggered_checks)
+        lost = _drive(
+            points,
+            diameters,
+            np.zeros(3),
+            slip_at=50,
+            slip_m=1.5,
+            seed=seed,
+            reseed_until_keyframe=30,
+            reseed_trigger_nats=None,
+        )
+        assert np.all(lost[70:, 0] > 0.8), (seed, lost[70:, 0].min())
+        kept.clear()
+        steady = _drive(points, diameters, np.zeros(3), seed=seed, kept=kept, reseed_until_keyframe=30)
+        assert not kept[0].reseeds and np.all(steady[10:, 0] < 0.08), (seed, kept[0].reseeds)
 
 
 def test_on_a_look_alike_alley_a_cloud_that_has_the_pose_keeps_it_against_the_refined_search():
@@ -350,6 +384,8 @@ def test_one_sided_a_narrow_width_is_no_evidence_against_a_near_trunk_and_a_wide
         ("reseed_wide_checks", -1, "reseed_wide_checks"),
         ("reseed_stepped", 10, "reseed_stepped"),
         ("reseed_min_gain", 0.0, "reseed_min_gain"),
+        ("reseed_trigger_nats", 0.0, "reseed_trigger_nats"),
+        ("reseed_trigger_memory_keyframes", 0.5, "reseed_trigger_memory_keyframes"),
     ],
 )
 def test_bad_particle_settings_say_which(field, value, says):
