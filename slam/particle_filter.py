@@ -37,8 +37,8 @@ a re-seed can take a look-alike place: the next wide check finds the truth from 
 (docs/benchmarks.md, sessions 27-30). The checks run every ``reseed_every_keyframes`` up to
 ``reseed_until_keyframe`` (a start said wrongly); later, only where the cloud's fit of the
 window's detections has fallen well below its running level (a slip mid-run; augmented MCL's
-test, Thrun et al. 8.3.5, deciding when to look rather than injecting particles). The search draws on its own random stream: a run that
-never re-seeds is the same as without it.
+test, Thrun et al. 8.3.5, deciding when to look rather than injecting particles). The search
+draws on its own random stream: a run that never re-seeds is the same as without it.
 """
 
 from __future__ import annotations
@@ -676,7 +676,10 @@ def _best_d2(
     the trunk of each (an index into ``points``; -1: none).
 
     The particles are shared among numba's threads (``NUMBA_NUM_THREADS``, all cores by
-    default), each particle's row the same to the bit whichever thread computes it."""
+    default), each particle's row the same to the bit whichever thread computes it. Numba's
+    default threading layer (workqueue) runs one such call at a time in a process: a filter
+    per thread of one process needs ``NUMBA_THREADING_LAYER=tbb`` (``slam.localize`` itself
+    runs on one thread)."""
     n_p, n_t, n_d = poses.shape[0], points.shape[0], bearings.shape[0]
     out = np.full((n_p, n_d), np.inf)
     index = np.full((n_p, n_d), -1, np.int64)
