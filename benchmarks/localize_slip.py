@@ -3,6 +3,7 @@ the particle filter's scheduled checks are over, and whether the filter's trigge
 (``ParticleSettings.reseed_trigger_nats``) brings the run back.
 
     python benchmarks/localize_slip.py [--duration-s 300] [--slip-at-s 150] [--slips-m 0 1 1.5 2.5]
+        [--plot FILE.png]
 
 The run: `localize_scaling.py`'s long vineyard cut at ``--duration-s`` (truth bearings of the
 trunks within 8 m, 0.5 deg, 10 % false; its 5 cm survey; the vineyard defaults of `vitrude
@@ -10,7 +11,8 @@ localize --prior-map`), the odometry after ``--slip-at-s`` moved by each slip al
 robot's heading there (a slip the driver does not report: its covariance unchanged). Each
 slip is localized with the trigger (the default) and without it. Prints, per case, the ATE
 (unaligned), the largest error over the run's last minute, the median from 30 s after the
-slip, the keyframes re-seeded at and checked because of the trigger, and the wall time.
+slip, the keyframes re-seeded at and checked because of the trigger, and the wall time;
+``--plot`` draws each case's position error over time.
 """
 
 from __future__ import annotations
@@ -72,6 +74,8 @@ def one_case(duration_s: float, slip_at_s: float, slip_m: float, trigger: bool) 
         "reseeds": list(p["particle_reseeds"]),
         "triggered": list(p["particle_reseed_checks_triggered"]),
         "wall_s": wall_s,
+        "t_s": t_s,
+        "error_m": error,
     }
 
 
@@ -80,6 +84,7 @@ def main() -> None:
     parser.add_argument("--duration-s", type=float, default=300.0)
     parser.add_argument("--slip-at-s", type=float, default=150.0)
     parser.add_argument("--slips-m", type=float, nargs="+", default=[0.0, 1.0, 1.5, 2.5])
+    parser.add_argument("--plot", type=Path, default=None, help="draw each case's position error over time here")
     args = parser.parse_args()
     if not 0 < args.slip_at_s < args.duration_s - 60.0:
         raise SystemExit(
@@ -90,15 +95,26 @@ def main() -> None:
         "| slip m | trigger | ATE m | last minute max m | median from 30 s after m | re-seeded at | triggered | wall s |"
     )
     print("|---:|---|---:|---:|---:|---|---|---:|")
+    curves = {}
     for slip_m in args.slips_m:
         for trigger in (True, False):
             r = one_case(args.duration_s, args.slip_at_s, slip_m, trigger)
+            curves[f"slip {slip_m:g} m, trigger {'on' if trigger else 'off'}"] = (r["t_s"], r["error_m"])
             print(
                 f"| {slip_m:g} | {'on' if trigger else 'off'} | {r['ate_m']:.3f} | {r['last_minute_max_m']:.3f} | "
                 f"{r['after_median_m']:.3f} | {', '.join(map(str, r['reseeds'])) or '-'} | "
                 f"{len(r['triggered'])} | {r['wall_s']:.1f} |",
                 flush=True,
             )
+    if args.plot is not None:
+        from vitrude.plot import plot_position_errors
+
+        plot_position_errors(
+            args.plot,
+            curves,
+            f"against a 5 cm survey, the wheels reading a slip too far at {args.slip_at_s:g} s",
+            [(args.slip_at_s, "the slip")],
+        )
 
 
 if __name__ == "__main__":

@@ -128,10 +128,23 @@ def test_victoria_park_writes_its_summary_and_every_cases_files(monkeypatch, cap
     assert "| a (range+bearing, file's ids) |" in table and "| n/a | n/a |" in table
 
 
-def test_localize_slip_prints_a_row_for_each_slip_with_the_trigger_and_without(monkeypatch, capsys):
+def test_localize_slip_prints_a_row_for_each_slip_with_the_trigger_and_without(monkeypatch, capsys, tmp_path):
     bench = _benchmark("localize_slip")
     monkeypatch.setattr(
-        sys, "argv", ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "5", "--slips-m", "0", "1.5"]
+        sys,
+        "argv",
+        [
+            "localize_slip.py",
+            "--duration-s",
+            "70",
+            "--slip-at-s",
+            "5",
+            "--slips-m",
+            "0",
+            "1.5",
+            "--plot",
+            str(tmp_path / "slip.png"),
+        ],
     )
     bench.main()
     rows = [
@@ -142,6 +155,7 @@ def test_localize_slip_prints_a_row_for_each_slip_with_the_trigger_and_without(m
     assert max(ates[:2]) < 0.1, rows  # no slip: against a 5 cm survey
     # 5 s in, the start's scheduled checks find a 1.5 m slip whether the trigger is on or not
     assert max(ates[2:]) < 0.5 and all(r.split("|")[6].strip() != "-" for r in rows[2:]), rows
+    assert (tmp_path / "slip.png").stat().st_size > 10_000  # the four cases' errors drawn
     monkeypatch.setattr(sys, "argv", ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "30"])
     with pytest.raises(SystemExit, match="a minute before its end"):
         bench.main()

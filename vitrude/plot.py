@@ -262,6 +262,25 @@ def plot_heading_errors(
     _finish_plot(fig, ax, path, "along the true path (m)", "heading error per segment (deg)", title)
 
 
+def plot_position_errors(
+    path: Path,
+    curves: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]],
+    title: str | None = None,
+    marks_s: Sequence[tuple[float, str]] = (),
+) -> None:
+    """The position error of each estimate over time, on a log scale: ``curves`` maps a label
+    to ((n,) time into the run, s; (n,) the distance to the truth, m); ``marks_s``: (time,
+    label) drawn as vertical lines (a slip, say)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(11, 3.6))
+    for at_s, mark in marks_s:
+        ax.axvline(at_s, c="0.5", lw=0.8, ls="--", label=mark)
+    for label, (t_s, error_m) in curves.items():
+        ax.plot(t_s, np.maximum(error_m, 1e-3), lw=0.9, label=label)
+    ax.set_yscale("log")
+    _finish_plot(fig, ax, path, "time into the run (s)", "position error (m)", title)
+
+
 def _finish_plot(fig, ax, path: Path, xlabel: str, ylabel: str, title: str | None) -> None:
     """Axis labels, the legend beside the axes, the title when given; then saved."""
     ax.set_xlabel(xlabel)
