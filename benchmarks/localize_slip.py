@@ -46,13 +46,13 @@ def slipped(at_s: float, slip_m: float):
     return change
 
 
-def one_case(duration_s: float, slip_at_s: float, slip_m: float, trigger: bool) -> dict:
-    """Localize the run with ``slip_m`` at ``slip_at_s``, the trigger on or off: the row."""
+def one_case(run, slip_at_s: float, slip_m: float, trigger: bool) -> dict:
+    """Localize ``run`` (``long_run``'s, with ``slip_m`` at ``slip_at_s``), the trigger on or
+    off: the row."""
     from slam.localize import localize
     from slam.metrics import ate
     from vitrude.pipeline import localize_settings
 
-    run = long_run(duration_s, slipped(slip_at_s, slip_m) if slip_m else None)
     settings = localize_settings()
     if not trigger:
         pm = settings.prior_map
@@ -97,8 +97,10 @@ def main() -> None:
     print("|---:|---|---:|---:|---:|---|---|---:|")
     curves = {}
     for slip_m in args.slips_m:
+        # planned once per slip: the two cases localize the same run
+        run = long_run(args.duration_s, slipped(args.slip_at_s, slip_m) if slip_m else None)
         for trigger in (True, False):
-            r = one_case(args.duration_s, args.slip_at_s, slip_m, trigger)
+            r = one_case(run, args.slip_at_s, slip_m, trigger)
             curves[f"slip {slip_m:g} m, trigger {'on' if trigger else 'off'}"] = (r["t_s"], r["error_m"])
             print(
                 f"| {slip_m:g} | {'on' if trigger else 'off'} | {r['ate_m']:.3f} | {r['last_minute_max_m']:.3f} | "
