@@ -59,16 +59,27 @@ class Draw:
         return f"{self.run.name}-s{self.seed}"
 
 
+def parse_seeds(seeds: str) -> list[int]:
+    """``0,1,2`` or ``0-5`` or ``0-2,7`` -> the seeds, in order; ValueError when malformed."""
+    numbers = []
+    for part in seeds.split(","):
+        first, dash, last = part.partition("-")
+        if dash and int(last) < int(first):
+            raise ValueError(part)
+        numbers.extend(range(int(first), int(last) + 1) if dash else [int(part)])
+    return numbers
+
+
 def parse_draws(specs: list[str]) -> list[Draw]:
-    """``RUN:0,1,2`` -> a draw per seed; exits with one message when a spec is malformed or a
-    run folder has no bag."""
+    """``RUN:0,1,2`` or ``RUN:0-5`` -> a draw per seed; exits with one message when a spec is
+    malformed or a run folder has no bag."""
     draws = []
     for spec in specs:
         run, _, seeds = spec.rpartition(":")
         try:
-            numbers = [int(s) for s in seeds.split(",")]
+            numbers = parse_seeds(seeds)
         except ValueError:
-            sys.exit(f"sim_draws: --draw {spec!r}: expected RUN:SEED[,SEED...], e.g. build/run:0,1,2")
+            sys.exit(f"sim_draws: --draw {spec!r}: expected RUN:SEED[,SEED...] or RUN:FIRST-LAST, e.g. build/run:0,1,2")
         if not run or not any(Path(run).glob("*.mcap")):
             sys.exit(f"sim_draws: --draw {spec!r}: {run or '(empty)'} is not a `vitrude simulate` folder (no .mcap)")
         draws.extend(Draw(Path(run), n) for n in numbers)

@@ -130,32 +130,33 @@ def test_victoria_park_writes_its_summary_and_every_cases_files(monkeypatch, cap
 
 def test_localize_slip_prints_a_row_for_each_slip_with_the_trigger_and_without(monkeypatch, capsys, tmp_path):
     bench = _benchmark("localize_slip")
-    monkeypatch.setattr(
-        sys,
-        "argv",
-        [
-            "localize_slip.py",
-            "--duration-s",
-            "70",
-            "--slip-at-s",
-            "5",
-            "--slips-m",
-            "0",
-            "1.5",
-            "--plot",
-            str(tmp_path / "slip.png"),
-        ],
-    )
+    argv = ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "5", "--slips-m", "0", "1.5"]
+    monkeypatch.setattr(sys, "argv", [*argv, "--slips-deg", "10", "--plot", str(tmp_path / "slip.png")])
     bench.main()
-    rows = [
-        line for line in capsys.readouterr().out.splitlines() if line.startswith("| 0 |") or line.startswith("| 1.5 |")
+    rows = [line.split("|") for line in capsys.readouterr().out.splitlines() if line.startswith("| 5 |")]
+    assert [(r[2].strip(), r[3].strip()) for r in rows] == [
+        (slip, trigger) for slip in ("0 m", "1.5 m", "10 deg") for trigger in ("on", "off")
     ]
-    assert [r.split("|")[2].strip() for r in rows] == ["on", "off", "on", "off"]
-    ates = [float(r.split("|")[3]) for r in rows]
+    ates = [float(r[4]) for r in rows]
     assert max(ates[:2]) < 0.1, rows  # no slip: against a 5 cm survey
-    # 5 s in, the start's scheduled checks find a 1.5 m slip whether the trigger is on or not
-    assert max(ates[2:]) < 0.5 and all(r.split("|")[6].strip() != "-" for r in rows[2:]), rows
-    assert (tmp_path / "slip.png").stat().st_size > 10_000  # the four cases' errors drawn
-    monkeypatch.setattr(sys, "argv", ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "30"])
+    # 5 s in, the start's scheduled checks find a 1.5 m slip whether the trigger is on or not,
+    # re-seeding the filter; a 10 deg turn the filter follows by itself
+    assert max(ates[2:]) < 0.5 and all(r[7].strip() != "-" for r in rows[2:4]), rows
+    assert (tmp_path / "slip.png").stat().st_size > 10_000  # the six cases' errors drawn
+    monkeypatch.setattr(sys, "argv", ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "5", "30"])
     with pytest.raises(SystemExit, match="a minute before its end"):
         bench.main()
+    monkeypatch.setattr(sys, "argv", ["localize_slip.py", "--turns"])
+    bench.main()
+    assert capsys.readouterr().out.splitlines()[0].startswith("headland turn: 129.5-155.0 s")
+
+
+def test_sim_draws_reads_seed_lists_and_ranges_and_refuses_a_malformed_one(tmp_path):
+    bench = _benchmark("sim_draws")
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "default.mcap").write_bytes(b"")
+    draws = bench.parse_draws([f"{tmp_path / 'run'}:0-2,7", f"{tmp_path / 'run'}:9"])
+    assert [d.seed for d in draws] == [0, 1, 2, 7, 9]
+    for bad in ("0-", "3-1", "a", ""):
+        with pytest.raises(SystemExit, match="expected RUN:SEED"):
+            bench.parse_draws([f"{tmp_path / 'run'}:{bad}"])
