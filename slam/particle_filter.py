@@ -37,7 +37,9 @@ a re-seed can take a look-alike place: the next wide check finds the truth from 
 (docs/benchmarks.md, sessions 27-30). The checks run every ``reseed_every_keyframes`` up to
 ``reseed_until_keyframe`` (a start said wrongly); later, only where the cloud's fit of the
 window's detections has fallen well below its running level (a slip mid-run; augmented MCL's
-test, Thrun et al. 8.3.5, deciding when to look rather than injecting particles). The search
+test, Thrun et al. 8.3.5, deciding when to look rather than injecting particles), searching as
+wide as a start's checks where told (``reseed_trigger_wide``: a skid in a headland turn turns
+the cloud out of the narrow search's reach). The search
 draws on its own random stream: a run that never re-seeds is the same as without it.
 """
 
@@ -117,6 +119,16 @@ class ParticleSettings:
     # re-seeded, 2.8 s of 67
     reseed_trigger_nats: float | None = 10.0
     reseed_trigger_memory_keyframes: float = 100.0
+    # a triggered check (and its follow-up) searches as wide as the first checks after a start
+    # (reseed_wide_*): a skid in a headland turn, where few trunks are seen, turns the cloud out
+    # of the narrow search's reach. Off by default (docs/benchmarks.md, session 33): on the
+    # simulator's run 10 deg too far at 135 s (the cloud 15 deg and 0.4 m off at the turn's
+    # first trunks) ATE 1.92 m with it against 7.86 narrow, 1.5 m too far at 145 s 0.22 against
+    # 3.88; the eighteen draws and ten detector vineyards the same to the bit; but on one of the
+    # three test alleys of a slip mid-row 0.24 m against 0.04 (the narrow check that found the
+    # truth finds less wide; our reading, not measured: look-alikes from further off crowd the
+    # truth out of the 400 stepped scouts)
+    reseed_trigger_wide: bool = False
     reseed_window_keyframes: int = 10
     reseed_search_m: float = 3.0
     reseed_search_deg: float = 15.0
@@ -374,7 +386,8 @@ class ParticleLocalizer:
         s = self.settings
         rng = self._reseed_rng
         mean, _ = self.estimate()
-        if self._checks_since_start < s.reseed_wide_checks:
+        triggered = self.keyframes - 1 in self.triggered_checks[-1:]
+        if self._checks_since_start < s.reseed_wide_checks or (triggered and s.reseed_trigger_wide):
             scouts = _scattered(rng, mean, s.reseed_wide_scouts, s.reseed_wide_search_m, s.reseed_wide_search_deg)
         else:
             scouts = _scattered(rng, mean, s.reseed_scouts, s.reseed_search_m, s.reseed_search_deg)

@@ -131,18 +131,18 @@ def test_victoria_park_writes_its_summary_and_every_cases_files(monkeypatch, cap
 def test_localize_slip_prints_a_row_for_each_slip_with_the_trigger_and_without(monkeypatch, capsys, tmp_path):
     bench = _benchmark("localize_slip")
     argv = ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "5", "--slips-m", "0", "1.5"]
-    monkeypatch.setattr(sys, "argv", [*argv, "--slips-deg", "10", "--plot", str(tmp_path / "slip.png")])
+    monkeypatch.setattr(sys, "argv", [*argv, "--slips-deg", "10", "--wide", "--plot", str(tmp_path / "slip.png")])
     bench.main()
     rows = [line.split("|") for line in capsys.readouterr().out.splitlines() if line.startswith("| 5 |")]
     assert [(r[2].strip(), r[3].strip()) for r in rows] == [
-        (slip, trigger) for slip in ("0 m", "1.5 m", "10 deg") for trigger in ("on", "off")
+        (slip, trigger) for slip in ("0 m", "1.5 m", "10 deg") for trigger in ("on", "wide", "off")
     ]
     ates = [float(r[4]) for r in rows]
-    assert max(ates[:2]) < 0.1, rows  # no slip: against a 5 cm survey
-    # 5 s in, the start's scheduled checks find a 1.5 m slip whether the trigger is on or not,
-    # re-seeding the filter; a 10 deg turn the filter follows by itself
-    assert max(ates[2:]) < 0.5 and all(r[7].strip() != "-" for r in rows[2:4]), rows
-    assert (tmp_path / "slip.png").stat().st_size > 10_000  # the six cases' errors drawn
+    assert max(ates[:3]) < 0.1, rows  # no slip: against a 5 cm survey
+    # 5 s in, the start's scheduled checks find a 1.5 m slip whatever the trigger, re-seeding
+    # the filter; a 10 deg turn the filter follows by itself
+    assert max(ates[3:]) < 0.5 and all(r[7].strip() != "-" for r in rows[3:6]), rows
+    assert (tmp_path / "slip.png").stat().st_size > 10_000  # the nine cases' errors drawn
     monkeypatch.setattr(sys, "argv", ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "5", "30"])
     with pytest.raises(SystemExit, match="a minute before its end"):
         bench.main()

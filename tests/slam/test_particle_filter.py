@@ -37,11 +37,23 @@ def _detections(pose, points, diameters, rng, false_fraction=0.2, sigma_deg=0.5)
 
 
 def _drive(
-    points, diameters, start_offset, slip_at=None, slip_m=0.0, measure=True, seed=2, over_read=(), kept=None, **settings
+    points,
+    diameters,
+    start_offset,
+    slip_at=None,
+    slip_m=0.0,
+    measure=True,
+    seed=2,
+    over_read=(),
+    kept=None,
+    slip_deg=0.0,
+    blind=(),
+    **settings,
 ):
     """Drive along the alley (y = 0) 0.3 m a keyframe with exact odometry, the filter started
     ``start_offset`` (3,) from the truth with a 0.3 m / 3 deg spread; at keyframe ``slip_at``
-    the odometry says ``slip_m`` more than was driven, and at the keyframes ``over_read`` a
+    the odometry says ``slip_m`` more than was driven and ``slip_deg`` more turned (no trunks
+    seen at the keyframes ``blind``), and at the keyframes ``over_read`` a
     quarter more (the wheels spinning on loose soil, as the simulator's slip bursts). The world
     is turned by 35 deg (the heading matters); ``settings``: ParticleSettings' besides count
     and seed. The filter's error (m, rad) at each keyframe; the filter appended to ``kept``."""
@@ -58,8 +70,9 @@ def _drive(
         if k:
             truth = truth + [0.3 * c, 0.3 * s, 0.0]
             said = 0.3 + (slip_m if k == slip_at else 0.0) + (0.075 if k in over_read else 0.0)
-            pf.predict(np.array([said, 0.0, 0.0]), step_cov)
-        if measure:
+            turned = math.radians(slip_deg) if k == slip_at else 0.0
+            pf.predict(np.array([said, 0.0, turned]), step_cov)
+        if measure and k not in blind:
             pf.correct(*_detections(truth, points, diameters, rng))
         pose, _cov = pf.estimate()
         errors.append((math.hypot(*(pose[:2] - truth[:2])), abs(math.remainder(pose[2] - truth[2], math.tau))))
@@ -193,6 +206,24 @@ def test_a_slip_after_the_checks_schedule_is_found_where_the_clouds_fit_falls():
         kept.clear()
         steady = _drive(points, diameters, np.zeros(3), seed=seed, kept=kept, reseed_until_keyframe=30)
         assert not kept[0].reseeds and np.all(steady[10:, 0] < 0.08), (seed, kept[0].reseeds)
+
+
+def test_a_skid_that_turns_the_cloud_past_the_narrow_search_is_found_by_the_triggered_checks_wide_one():
+    """The wheels read a turn of 40 deg that was not driven at keyframe 50 (a skid; the narrow
+    search reaches 15 deg about the cloud's mean): the triggered check's follow-up searching as
+    wide as a start's (reseed_trigger_wide) re-seeds the cloud by keyframe 60, within 8 cm from
+    keyframe 70 (measured 0.034-0.072 m, seeds 2-6); searching narrow (the default), it
+    re-seeds on look-alikes and stays off (measured 0.18-5.5 m at worst after keyframe 70,
+    seeds 2-6)."""
+    points, diameters = _rows()
+    for seed in (2, 3, 4):
+        kept: list[ParticleLocalizer] = []
+        skid = {"slip_at": 50, "slip_deg": 40.0, "seed": seed, "reseed_until_keyframe": 30}
+        errors = _drive(points, diameters, np.zeros(3), kept=kept, reseed_trigger_wide=True, **skid)
+        assert np.all(errors[70:, 0] < 0.08), (seed, errors[70:, 0].max())
+        assert kept[0].reseeds and all(50 <= k <= 60 for k in kept[0].reseeds), (seed, kept[0].reseeds)
+        narrow = _drive(points, diameters, np.zeros(3), **skid)
+        assert narrow[70:, 0].max() > 0.15, (seed, narrow[70:, 0].max())
 
 
 def test_on_a_look_alike_alley_a_cloud_that_has_the_pose_keeps_it_against_the_refined_search():
