@@ -153,7 +153,7 @@ def main() -> None:
     print("|---:|---|---|---:|---:|---:|---|---|---:|")
     curves = {}
     for slip in slips:
-        # planned once per slip: the two cases localize the same run
+        # planned once per slip: its cases (the trigger on, wide, off) localize the same run
         run = long_run(args.duration_s, None if slip.is_none else slipped(slip))
         for trigger in ("on", "wide", "off") if args.wide else ("on", "off"):
             r = one_case(run, slip, trigger)
