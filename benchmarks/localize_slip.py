@@ -111,11 +111,12 @@ def print_turns(duration_s: float) -> None:
     from localize_scaling import long_scene
     from sim_bearing_slam import turning_stretches_m
 
+    from slam.metrics import path_m as travelled_m
     from vitrude.sim.simulate import plan_simulation
 
     sim = plan_simulation(long_scene(duration_s))
     truth = sim.truth
-    path_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth.poses_xyyaw[:, :2], axis=0), axis=1))])
+    path_m = travelled_m(truth.poses_xyyaw[:, :2])
     t_s = (truth.stamps_ns - sim.start_ns) / 1e9
     for a_m, b_m in turning_stretches_m(truth):
         print(f"headland turn: {np.interp(a_m, path_m, t_s):.1f}-{np.interp(b_m, path_m, t_s):.1f} s into the run")

@@ -401,8 +401,10 @@ def survey_map(trunk_ids, trunk_xy, trunk_diameters, sigma_m: float, seed: int =
 def turning_stretches_m(truth, window_m: float = 5.0, min_deg: float = 45.0) -> list[tuple[float, float]]:
     """(start, end) along the true path, m, where its heading turns more than ``min_deg`` within
     ``window_m`` of path (the headland turns)."""
-    xy, yaw = truth.poses_xyyaw[:, :2], np.unwrap(truth.poses_xyyaw[:, 2])
-    path_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    from slam.metrics import path_m as travelled_m
+
+    yaw = np.unwrap(truth.poses_xyyaw[:, 2])
+    path_m = travelled_m(truth.poses_xyyaw[:, :2])
     ahead = np.interp(path_m + window_m, path_m, yaw)
     turning = np.abs(ahead - yaw) > np.radians(min_deg)
     edges = np.flatnonzero(np.diff(np.concatenate([[0], turning.astype(np.int8), [0]])))

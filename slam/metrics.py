@@ -125,10 +125,14 @@ def _relative(p: NDArray[np.float64], q: NDArray[np.float64]) -> NDArray[np.floa
     return np.column_stack([c * dx + s * dy, -s * dx + c * dy, np.angle(np.exp(1j * (q[:, 2] - p[:, 2])))])
 
 
+def path_m(xy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(n,) the distance travelled along the path ``xy`` (n, 2) to each of its points, m."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+
+
 def pairs_by_path(xy: NDArray[np.float64], delta_m: float) -> list[tuple[int, int]]:
     """Consecutive index pairs (i, j) whose path length from i first reaches ``delta_m``."""
-    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    cumulative = np.concatenate([[0.0], np.cumsum(steps)])
+    cumulative = path_m(xy)
     pairs = []
     i = 0
     while True:
@@ -161,8 +165,7 @@ def relative_errors(
     if not pairs:
         raise RecordError(f"the reference path is shorter than delta_m = {delta_m} m")
     a, b = np.array(pairs).T
-    path_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1))])
-    return path_m[a], _relative(_relative(ref[a], ref[b]), _relative(est[a], est[b]))
+    return path_m(ref[:, :2])[a], _relative(_relative(ref[a], ref[b]), _relative(est[a], est[b]))
 
 
 def rpe_per_distance(

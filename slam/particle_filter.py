@@ -49,6 +49,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from statistics import NormalDist
+from typing import Literal
 
 import numba
 import numpy as np
@@ -338,8 +339,9 @@ class ParticleLocalizer:
             w /= w.sum()
             if 1.0 / np.sum(w**2) < self.settings.resample_fraction * len(w):
                 self._resample(w)
-        if self._reseed_due():
-            self._check_reseed()
+        due = self._reseed_due()
+        if due is not None:
+            self._check_reseed(wide=due == "triggered" and self.settings.reseed_trigger_wide)
 
     def _follow_fit(self, likelihood: NDArray[np.float64], detections: int) -> None:
         """Note how well the cloud (its weights before this keyframe) fits this keyframe's
@@ -356,17 +358,17 @@ class ParticleLocalizer:
             self._fits_followed, self.settings.reseed_trigger_memory_keyframes
         )
 
-    def _reseed_due(self) -> bool:
-        """Whether this keyframe is one to check for a re-seed (see the settings): every
-        ``reseed_every_keyframes`` up to ``reseed_until_keyframe``, then where the cloud's fit
-        has fallen (``reseed_trigger_nats``)."""
+    def _reseed_due(self) -> Literal["scheduled", "triggered"] | None:
+        """Whether this keyframe is one to check for a re-seed (see the settings), and why:
+        every ``reseed_every_keyframes`` up to ``reseed_until_keyframe`` (scheduled), then where
+        the cloud's fit has fallen (``reseed_trigger_nats``; triggered); None: not."""
         s, latest = self.settings, self.keyframes - 1
         if s.reseed_every_keyframes is None or len(self._window) < s.reseed_window_keyframes:
-            return False
+            return None
         if s.reseed_until_keyframe is None or latest <= s.reseed_until_keyframe:
-            return self.keyframes % s.reseed_every_keyframes == 0
+            return "scheduled" if self.keyframes % s.reseed_every_keyframes == 0 else None
         if s.reseed_trigger_nats is None or len(self._shortfalls) < s.reseed_window_keyframes:
-            return False
+            return None
         if self._follow_up_at is not None and latest >= self._follow_up_at:
             # the window of the triggered check straddled where the cloud was lost (a slip's
             # keyframes explained by no one pose); this one's lies after it
@@ -374,20 +376,20 @@ class ParticleLocalizer:
         else:
             last_checked = self.reseed_checks[-1][0] if self.reseed_checks else -math.inf
             if latest - last_checked < s.reseed_window_keyframes or sum(self._shortfalls) < s.reseed_trigger_nats:
-                return False
+                return None
             self._follow_up_at = latest + s.reseed_window_keyframes
         self.triggered_checks.append(latest)
-        return True
+        return "triggered"
 
-    def _check_reseed(self) -> None:
+    def _check_reseed(self, wide: bool = False) -> None:
         """Score poses about the cloud's mean on the window's detections and re-seed the cloud
         about the best where it beats the cloud's best particles (``RESEED_CLOUD_POSES``),
-        refined alike, by ``reseed_min_gain``."""
+        refined alike, by ``reseed_min_gain``; ``wide``: as far as the first
+        ``reseed_wide_checks`` after a start always search (``reseed_wide_*``)."""
         s = self.settings
         rng = self._reseed_rng
         mean, _ = self.estimate()
-        triggered = self.keyframes - 1 in self.triggered_checks[-1:]
-        if self._checks_since_start < s.reseed_wide_checks or (triggered and s.reseed_trigger_wide):
+        if wide or self._checks_since_start < s.reseed_wide_checks:
             scouts = _scattered(rng, mean, s.reseed_wide_scouts, s.reseed_wide_search_m, s.reseed_wide_search_deg)
         else:
             scouts = _scattered(rng, mean, s.reseed_scouts, s.reseed_search_m, s.reseed_search_deg)

@@ -273,8 +273,10 @@ def plot_position_errors(
     label) drawn as vertical lines (a slip, say)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(11, 3.6))
+    labelled: set[str] = set()  # a label once in the legend
     for at_s, mark in marks_s:
-        ax.axvline(at_s, c="0.5", lw=0.8, ls="--", label=mark)
+        ax.axvline(at_s, c="0.5", lw=0.8, ls="--", label=None if mark in labelled else mark)
+        labelled.add(mark)
     for label, (t_s, error_m) in curves.items():
         ax.plot(t_s, np.maximum(error_m, 1e-3), lw=0.9, label=label)
     ax.set_yscale("log")
