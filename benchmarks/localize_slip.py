@@ -3,15 +3,16 @@ went, once, after the particle filter's scheduled checks are over, and whether t
 trigger (``ParticleSettings.reseed_trigger_nats``) brings the run back.
 
     python benchmarks/localize_slip.py [--duration-s 300] [--slip-at-s 150 [S ...]]
-        [--slips-m 0 1 1.5 2.5] [--slips-deg D [D ...]] [--wide] [--turns] [--plot FILE.png]
+        [--slips-m 0 1 1.5 2.5] [--slips-deg D [D ...]] [--narrow] [--turns] [--plot FILE.png]
 
 The run: `localize_scaling.py`'s long vineyard cut at ``--duration-s`` (truth bearings of the
 trunks within 8 m, 0.5 deg, 10 % false; its 5 cm survey; the vineyard defaults of `vitrude
 localize --prior-map`), the odometry after each ``--slip-at-s`` moved by each slip: ``--slips-m``
 along the robot's heading there, ``--slips-deg`` a turn about the robot there (a skid in a
 headland turn); a slip the driver does not report: its covariance unchanged. Each case is
-localized with the trigger (the default) and without it (``--wide``: also with the triggered
-checks searching as wide as a start's, ``reseed_trigger_wide``). Prints, per case, the ATE
+localized with the trigger (the default: its checks search both narrow and as wide as a start's)
+and without it (``--narrow``: also with the triggered checks searching only narrow,
+``reseed_trigger_wide`` off, as before session 34). Prints, per case, the ATE
 (unaligned), the largest error over the run's last minute, the median from 30 s after the
 slip, the keyframes re-seeded at and checked because of the trigger, and the wall time;
 ``--turns`` prints when the run's headland turns are (to put a slip in one); ``--plot`` draws
@@ -73,8 +74,8 @@ def slipped(slip: Slip):
 
 
 def one_case(run, slip: Slip, trigger: str) -> dict:
-    """Localize ``run`` (``long_run``'s, with ``slip``), the trigger ``on``, ``wide`` (its checks
-    searching as a start's: ``reseed_trigger_wide``) or ``off``: the row."""
+    """Localize ``run`` (``long_run``'s, with ``slip``), the trigger ``on`` (the defaults),
+    ``narrow`` (its checks searching only narrow: ``reseed_trigger_wide`` off) or ``off``: the row."""
     from slam.localize import localize
     from slam.metrics import ate
     from vitrude.pipeline import localize_settings
@@ -82,7 +83,7 @@ def one_case(run, slip: Slip, trigger: str) -> dict:
     settings = localize_settings()
     pm = settings.prior_map
     if trigger != "on":
-        change = {"reseed_trigger_nats": None} if trigger == "off" else {"reseed_trigger_wide": True}
+        change = {"reseed_trigger_nats": None} if trigger == "off" else {"reseed_trigger_wide": False}
         settings = replace(settings, prior_map=replace(pm, particles=replace(pm.particles, **change)))
     t0 = time.perf_counter()
     result = localize(
@@ -130,7 +131,7 @@ def main() -> None:
     parser.add_argument("--slips-deg", type=float, nargs="*", default=[], help="turns about the robot, deg")
     parser.add_argument("--turns", action="store_true", help="print when the run turns at the headlands, then stop")
     parser.add_argument(
-        "--wide", action="store_true", help="a third case per slip: the triggered checks searching wide"
+        "--narrow", action="store_true", help="a third case per slip: the triggered checks searching only narrow"
     )
     parser.add_argument("--plot", type=Path, default=None, help="draw each case's position error over time here")
     args = parser.parse_args()
@@ -154,9 +155,9 @@ def main() -> None:
     print("|---:|---|---|---:|---:|---:|---|---|---:|")
     curves = {}
     for slip in slips:
-        # planned once per slip: its cases (the trigger on, wide, off) localize the same run
+        # planned once per slip: its cases (the trigger on, narrow, off) localize the same run
         run = long_run(args.duration_s, None if slip.is_none else slipped(slip))
-        for trigger in ("on", "wide", "off") if args.wide else ("on", "off"):
+        for trigger in ("on", "narrow", "off") if args.narrow else ("on", "off"):
             r = one_case(run, slip, trigger)
             curves[f"{slip.label} at {slip.at_s:g} s, trigger {trigger}"] = (r["t_s"], r["error_m"])
             print(

@@ -354,8 +354,7 @@ def _solve(
                 particle_counts.append(len(particles.poses))
                 # a check the filter's schedule made (one its fallen fit triggered is of a slip
                 # mid-run, not of the start)
-                checked = particles.reseed_checks and particles.reseed_checks[-1][0] == n
-                checked = checked and n not in particles.triggered_checks[-1:]
+                checked = n in particles.scheduled_checks[-1:]
                 if checked and n < restart_within and reseeded_at is None and particles.reseeds:
                     reseeded_at = n
                 if reseeded_at is not None:

@@ -38,8 +38,9 @@ a re-seed can take a look-alike place: the next wide check finds the truth from 
 ``reseed_until_keyframe`` (a start said wrongly); later, only where the cloud's fit of the
 window's detections has fallen well below its running level (a slip mid-run; augmented MCL's
 test, Thrun et al. 8.3.5, deciding when to look rather than injecting particles), searching as
-wide as a start's checks where told (``reseed_trigger_wide``: a skid in a headland turn turns
-the cloud out of the narrow search's reach). The search
+wide as a start's checks as well (``reseed_trigger_wide``: a skid in a headland turn turns
+the cloud out of the narrow search's reach; each region's best kept, so that look-alikes from
+further off do not crowd out what the narrow search finds). The search
 draws on its own random stream: a run that never re-seeds is the same as without it.
 """
 
@@ -121,15 +122,14 @@ class ParticleSettings:
     reseed_trigger_nats: float | None = 10.0
     reseed_trigger_memory_keyframes: float = 100.0
     # a triggered check (and its follow-up) searches as wide as the first checks after a start
-    # (reseed_wide_*): a skid in a headland turn, where few trunks are seen, turns the cloud out
-    # of the narrow search's reach. Off by default (docs/benchmarks.md, session 33): on the
-    # simulator's run 10 deg too far at 135 s (the cloud 15 deg and 0.4 m off at the turn's
-    # first trunks) ATE 1.92 m with it against 7.86 narrow, 1.5 m too far at 145 s 0.22 against
-    # 3.88; the eighteen draws and ten detector vineyards the same to the bit; but on one of the
-    # three test alleys of a slip mid-row 0.24 m against 0.04 (the narrow check that found the
-    # truth finds less wide; our reading, not measured: look-alikes from further off crowd the
-    # truth out of the 400 stepped scouts)
-    reseed_trigger_wide: bool = False
+    # (reseed_wide_*) beside the narrow search, the best of each kept: a skid in a headland turn,
+    # where few trunks are seen, turns the cloud out of the narrow search's reach. Measured
+    # (docs/benchmarks.md, session 34): on the simulator's run 10 deg too far at 135 s (the cloud
+    # 15 deg and 0.4 m off at the turn's first trunks) ATE 0.28 m against 7.86 narrow only, 1.5 m
+    # too far at 145 s 0.21 against 3.88; on the three test alleys of a slip mid-row as narrow
+    # (0.026-0.043 m; session 33's wide search alone, without the narrow region's best, 0.24 on
+    # one: look-alikes from further off crowded out the truth)
+    reseed_trigger_wide: bool = True
     reseed_window_keyframes: int = 10
     reseed_search_m: float = 3.0
     reseed_search_deg: float = 15.0
@@ -251,12 +251,14 @@ class ParticleLocalizer:
         self.resamples = 0
         self._most = settings.count  # the most particles a resampling draws (start_count's, then count)
         # re-seeding: the last keyframes' odometry increments (into each) and detections, the
-        # keyframes so far, each check's (keyframe, gain), the keyframes re-seeded at
+        # keyframes so far, each check's (keyframe, gain), the keyframes checked on the schedule
+        # (reseed_every_keyframes), the keyframes re-seeded at
         self._window: deque[tuple[NDArray[np.float64], _Detections | None]] = deque(
             maxlen=settings.reseed_window_keyframes
         )
         self.keyframes = 0
         self.reseed_checks: list[tuple[int, float]] = []
+        self.scheduled_checks: list[int] = []
         self.reseeds: list[int] = []
         # the trigger (reseed_trigger_nats): the cloud's running fit per detection (None: no
         # keyframe with detections yet), each keyframe's shortfall against it over the window,
@@ -366,7 +368,10 @@ class ParticleLocalizer:
         if s.reseed_every_keyframes is None or len(self._window) < s.reseed_window_keyframes:
             return None
         if s.reseed_until_keyframe is None or latest <= s.reseed_until_keyframe:
-            return "scheduled" if self.keyframes % s.reseed_every_keyframes == 0 else None
+            if self.keyframes % s.reseed_every_keyframes:
+                return None
+            self.scheduled_checks.append(latest)
+            return "scheduled"
         if s.reseed_trigger_nats is None or len(self._shortfalls) < s.reseed_window_keyframes:
             return None
         if self._follow_up_at is not None and latest >= self._follow_up_at:
@@ -384,33 +389,25 @@ class ParticleLocalizer:
     def _check_reseed(self, wide: bool = False) -> None:
         """Score poses about the cloud's mean on the window's detections and re-seed the cloud
         about the best where it beats the cloud's best particles (``RESEED_CLOUD_POSES``),
-        refined alike, by ``reseed_min_gain``; ``wide``: as far as the first
-        ``reseed_wide_checks`` after a start always search (``reseed_wide_*``)."""
+        refined alike, by ``reseed_min_gain``. The first ``reseed_wide_checks`` after a start
+        search wide (``reseed_wide_*``), the others narrow (``reseed_search_*``); ``wide``: both,
+        the best of each region kept (``_best_scouts``), so that look-alikes from further off do
+        not crowd out what the narrow search finds."""
         s = self.settings
         rng = self._reseed_rng
         mean, _ = self.estimate()
-        if wide or self._checks_since_start < s.reseed_wide_checks:
-            scouts = _scattered(rng, mean, s.reseed_wide_scouts, s.reseed_wide_search_m, s.reseed_wide_search_deg)
+        narrow = (s.reseed_scouts, s.reseed_search_m, s.reseed_search_deg)
+        whole = (s.reseed_wide_scouts, s.reseed_wide_search_m, s.reseed_wide_search_deg)
+        if self._checks_since_start < s.reseed_wide_checks:
+            regions = [whole]
         else:
-            scouts = _scattered(rng, mean, s.reseed_scouts, s.reseed_search_m, s.reseed_search_deg)
+            regions = [narrow, whole] if wide else [narrow]
         self._checks_since_start += 1
-        coarse_range_m = s.max_range_m if s.reseed_coarse_range_m is None else s.reseed_coarse_range_m
         views = self._window_views()
-        coarse = self._window_log_likelihood(
-            views, scouts, math.radians(s.reseed_coarse_sigma_deg), coarse_range_m, stride=2
-        )
-        fine_sigma = math.radians(s.min_bearing_sigma_deg)
-        order = np.argsort(-coarse, kind="stable")
-        if s.reseed_stepped:
-            stepped = self._gauss_newton_steps(views, scouts[order[: s.reseed_stepped]], RESEED_STEP_SIGMAS_DEG)
-            ranked = self._window_log_likelihood(
-                views, stepped, math.radians(s.reseed_coarse_sigma_deg), coarse_range_m
-            )
-            kept = stepped[np.argsort(-ranked, kind="stable")[: s.reseed_kept]]
-        else:
-            kept = scouts[order[: s.reseed_kept]]
+        kept = np.vstack([self._best_scouts(views, _scattered(rng, mean, *region)) for region in regions])
         scouted = len(kept)  # then the cloud's best, refined as the scouts are: a fair match for them
         kept = np.vstack([kept, self._heaviest_distinct(RESEED_CLOUD_POSES)])
+        fine_sigma = math.radians(s.min_bearing_sigma_deg)
         fits = self._window_log_likelihood(views, kept, fine_sigma, s.max_range_m)
         for step_m, step_deg in RESEED_STEPS:
             for _ in range(2):
@@ -431,6 +428,23 @@ class ParticleLocalizer:
         self.log_weights = np.zeros(s.count)
         self._most = s.count
         self.reseeds.append(self.keyframes - 1)
+
+    def _best_scouts(
+        self, views: list[tuple[int, NDArray[np.float64], _Detections]], scouts: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """(<= reseed_kept, 3) the best of ``scouts`` (N, 3) on the window's detections
+        (``_window_views``): ranked coarse (``reseed_coarse_*``), the best ``reseed_stepped``
+        moved to their basins' bottoms and ranked again (see the module)."""
+        s = self.settings
+        coarse_range_m = s.max_range_m if s.reseed_coarse_range_m is None else s.reseed_coarse_range_m
+        coarse_sigma = math.radians(s.reseed_coarse_sigma_deg)
+        coarse = self._window_log_likelihood(views, scouts, coarse_sigma, coarse_range_m, stride=2)
+        order = np.argsort(-coarse, kind="stable")
+        if not s.reseed_stepped:
+            return scouts[order[: s.reseed_kept]]
+        stepped = self._gauss_newton_steps(views, scouts[order[: s.reseed_stepped]], RESEED_STEP_SIGMAS_DEG)
+        ranked = self._window_log_likelihood(views, stepped, coarse_sigma, coarse_range_m)
+        return stepped[np.argsort(-ranked, kind="stable")[: s.reseed_kept]]
 
     def _heaviest_distinct(self, count: int) -> NDArray[np.float64]:
         """(<= count, 3) the heaviest distinct particles, heaviest first (a resampled cloud

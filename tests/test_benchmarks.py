@@ -131,11 +131,11 @@ def test_victoria_park_writes_its_summary_and_every_cases_files(monkeypatch, cap
 def test_localize_slip_prints_a_row_for_each_slip_with_the_trigger_and_without(monkeypatch, capsys, tmp_path):
     bench = _benchmark("localize_slip")
     argv = ["localize_slip.py", "--duration-s", "70", "--slip-at-s", "5", "--slips-m", "0", "1.5"]
-    monkeypatch.setattr(sys, "argv", [*argv, "--slips-deg", "10", "--wide", "--plot", str(tmp_path / "slip.png")])
+    monkeypatch.setattr(sys, "argv", [*argv, "--slips-deg", "10", "--narrow", "--plot", str(tmp_path / "slip.png")])
     bench.main()
     rows = [line.split("|") for line in capsys.readouterr().out.splitlines() if line.startswith("| 5 |")]
     assert [(r[2].strip(), r[3].strip()) for r in rows] == [
-        (slip, trigger) for slip in ("0 m", "1.5 m", "10 deg") for trigger in ("on", "wide", "off")
+        (slip, trigger) for slip in ("0 m", "1.5 m", "10 deg") for trigger in ("on", "narrow", "off")
     ]
     ates = [float(r[4]) for r in rows]
     assert max(ates[:3]) < 0.1, rows  # no slip: against a 5 cm survey

@@ -170,7 +170,7 @@ def test_a_cloud_that_has_the_pose_is_not_seeded_again_and_the_checks_stop_when_
     errors = _drive(points, diameters, np.zeros(3), kept=kept, reseed_until_keyframe=50, reseed_trigger_nats=None)
     pf = kept[0]
     assert not pf.reseeds and np.all(errors[10:, 0] < 0.08)
-    assert [k for k, _gain in pf.reseed_checks] == [9, 19, 29, 39, 49]
+    assert [k for k, _gain in pf.reseed_checks] == pf.scheduled_checks == [9, 19, 29, 39, 49]
     assert max(gain for _k, gain in pf.reseed_checks) < pf.settings.reseed_min_gain
 
 
@@ -178,10 +178,11 @@ def test_a_slip_after_the_checks_schedule_is_found_where_the_clouds_fit_falls():
     """The wheels read 1.5 m too far at keyframe 50, the scheduled checks over at 30: without
     the trigger the cloud stays behind (measured 1.41-1.42 m at keyframes 70-79, seeds 2-4);
     with it the window's fit falls by 10 nats within a few keyframes (measured 17.6-27.6
-    within ten, slips of 1-2.5 m, seeds 2-4), the check then finds nothing (its window
-    straddles the slip) and its follow-up a window later re-seeds the cloud by keyframe 66
-    (gains 30-35): within 8 cm from keyframe 70 (measured 0.05 m). Without the slip nothing is
-    re-seeded."""
+    within ten, slips of 1-2.5 m, seeds 2-4), the check then mostly finds too little (its
+    window straddles the slip; gains -0.1-1.9 on seeds 2 and 4-6, 12.4 on seed 3, which it
+    re-seeds) and its follow-up a window later re-seeds the cloud by keyframe 66 (gains
+    29-31): within 8 cm from keyframe 70 (measured 0.041-0.060 m, seeds 2-6). Without the slip
+    nothing is re-seeded."""
     points, diameters = _rows()
     for seed in (2, 3, 4):
         kept: list[ParticleLocalizer] = []
@@ -192,6 +193,7 @@ def test_a_slip_after_the_checks_schedule_is_found_where_the_clouds_fit_falls():
         assert np.all(errors[70:, 0] < 0.08), (seed, errors[70:, 0].max())
         assert pf.reseeds and all(50 <= k <= 66 for k in pf.reseeds), (seed, pf.reseeds)
         assert set(pf.reseeds) <= set(pf.triggered_checks), (seed, pf.reseeds, pf.triggered_checks)
+        assert pf.scheduled_checks == [9, 19, 29], pf.scheduled_checks  # the rest: triggered
         lost = _drive(
             points,
             diameters,
@@ -211,18 +213,18 @@ def test_a_slip_after_the_checks_schedule_is_found_where_the_clouds_fit_falls():
 def test_a_skid_that_turns_the_cloud_past_the_narrow_search_is_found_by_the_triggered_checks_wide_one():
     """The wheels read a turn of 40 deg that was not driven at keyframe 50 (a skid; the narrow
     search reaches 15 deg about the cloud's mean): the triggered check's follow-up searching as
-    wide as a start's (reseed_trigger_wide) re-seeds the cloud by keyframe 60, within 8 cm from
-    keyframe 70 (measured 0.034-0.072 m, seeds 2-6); searching narrow (the default), it
+    wide as a start's too (reseed_trigger_wide, the default) re-seeds the cloud by keyframe 60,
+    within 8 cm from keyframe 70 (measured 0.043-0.071 m, seeds 2-6); searching only narrow, it
     re-seeds on look-alikes and stays off (measured 0.18-5.5 m at worst after keyframe 70,
     seeds 2-6)."""
     points, diameters = _rows()
     for seed in (2, 3, 4):
         kept: list[ParticleLocalizer] = []
         skid = {"slip_at": 50, "slip_deg": 40.0, "seed": seed, "reseed_until_keyframe": 30}
-        errors = _drive(points, diameters, np.zeros(3), kept=kept, reseed_trigger_wide=True, **skid)
+        errors = _drive(points, diameters, np.zeros(3), kept=kept, **skid)
         assert np.all(errors[70:, 0] < 0.08), (seed, errors[70:, 0].max())
         assert kept[0].reseeds and all(50 <= k <= 60 for k in kept[0].reseeds), (seed, kept[0].reseeds)
-        narrow = _drive(points, diameters, np.zeros(3), **skid)
+        narrow = _drive(points, diameters, np.zeros(3), reseed_trigger_wide=False, **skid)
         assert narrow[70:, 0].max() > 0.15, (seed, narrow[70:, 0].max())
 
 
