@@ -396,12 +396,12 @@ class ParticleLocalizer:
         s = self.settings
         rng = self._reseed_rng
         mean, _ = self.estimate()
-        narrow = (s.reseed_scouts, s.reseed_search_m, s.reseed_search_deg)
-        whole = (s.reseed_wide_scouts, s.reseed_wide_search_m, s.reseed_wide_search_deg)
+        narrow_region = (s.reseed_scouts, s.reseed_search_m, s.reseed_search_deg)
+        wide_region = (s.reseed_wide_scouts, s.reseed_wide_search_m, s.reseed_wide_search_deg)
         if self._checks_since_start < s.reseed_wide_checks:
-            regions = [whole]
+            regions = [wide_region]
         else:
-            regions = [narrow, whole] if wide else [narrow]
+            regions = [narrow_region, wide_region] if wide else [narrow_region]
         self._checks_since_start += 1
         views = self._window_views()
         kept = np.vstack([self._best_scouts(views, _scattered(rng, mean, *region)) for region in regions])
