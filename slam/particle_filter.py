@@ -39,8 +39,9 @@ a re-seed can take a look-alike place: the next wide check finds the truth from 
 window's detections has fallen well below its running level (a slip mid-run; augmented MCL's
 test, Thrun et al. 8.3.5, deciding when to look rather than injecting particles), searching as
 wide as a start's checks as well (``reseed_trigger_wide``: a skid in a headland turn turns
-the cloud out of the narrow search's reach; each region's best kept, so that look-alikes from
-further off do not crowd out what the narrow search finds). The search
+the cloud out of the narrow search's reach; each region's best kept and refined apart, the wide
+one on a random stream of its own, so that look-alikes from further off neither crowd out nor
+change what the narrow search finds). The search
 draws on its own random stream: a run that never re-seeds is the same as without it.
 """
 
@@ -122,11 +123,12 @@ class ParticleSettings:
     reseed_trigger_nats: float | None = 10.0
     reseed_trigger_memory_keyframes: float = 100.0
     # a triggered check (and its follow-up) searches as wide as the first checks after a start
-    # (reseed_wide_*) beside the narrow search, the best of each kept: a skid in a headland turn,
+    # (reseed_wide_*) beside the narrow search, each region's best kept and refined apart (the
+    # narrow search's result a narrow-only check's to the bit): a skid in a headland turn,
     # where few trunks are seen, turns the cloud out of the narrow search's reach. Measured
     # (docs/benchmarks.md, session 34): on the simulator's run 10 deg too far at 135 s (the cloud
     # 15 deg and 0.4 m off at the turn's first trunks) ATE 0.28 m against 7.86 narrow only, 1.5 m
-    # too far at 145 s 0.21 against 3.88; on the three test alleys of a slip mid-row as narrow
+    # too far at 145 s 0.22 against 3.88; on the three test alleys of a slip mid-row as narrow
     # (0.026-0.043 m; session 33's wide search alone, without the narrow region's best, 0.24 on
     # one: look-alikes from further off crowded out the truth)
     reseed_trigger_wide: bool = True
@@ -391,8 +393,9 @@ class ParticleLocalizer:
         about the best where it beats the cloud's best particles (``RESEED_CLOUD_POSES``),
         refined alike, by ``reseed_min_gain``. The first ``reseed_wide_checks`` after a start
         search wide (``reseed_wide_*``), the others narrow (``reseed_search_*``); ``wide``: both,
-        the best of each region kept (``_best_scouts``), so that look-alikes from further off do
-        not crowd out what the narrow search finds."""
+        each region's best kept and refined apart (``_best_scouts``, ``_refined``; the wide one
+        on its own random stream), so that look-alikes from further off neither crowd out nor
+        change what the narrow search finds."""
         s = self.settings
         rng = self._reseed_rng
         mean, _ = self.estimate()
@@ -404,18 +407,20 @@ class ParticleLocalizer:
             regions = [narrow_region, wide_region] if wide else [narrow_region]
         self._checks_since_start += 1
         views = self._window_views()
-        kept = np.vstack([self._best_scouts(views, _scattered(rng, mean, *region)) for region in regions])
-        scouted = len(kept)  # then the cloud's best, refined as the scouts are: a fair match for them
-        kept = np.vstack([kept, self._heaviest_distinct(RESEED_CLOUD_POSES)])
-        fine_sigma = math.radians(s.min_bearing_sigma_deg)
-        fits = self._window_log_likelihood(views, kept, fine_sigma, s.max_range_m)
-        for step_m, step_deg in RESEED_STEPS:
-            for _ in range(2):
-                moved = kept + rng.standard_normal(kept.shape) * [step_m, step_m, math.radians(step_deg)]
-                moved_fits = self._window_log_likelihood(views, moved, fine_sigma, s.max_range_m)
-                better = moved_fits > fits
-                kept[better], fits[better] = moved[better], moved_fits[better]
-        kept, fits, cloud = kept[:scouted], fits[:scouted], fits[scouted:]
+        # the first region on the check's stream with the cloud's best, as a check of it alone;
+        # the wide region beside the narrow one on a stream of its own, so that the narrow
+        # search's refinement is a narrow-only check's to the bit
+        streams = (rng, np.random.default_rng([s.seed, 2, self.keyframes]))
+        kept_parts, fit_parts, cloud = [], [], np.empty(0)
+        for r, (region, stream) in enumerate(zip(regions, streams[: len(regions)], strict=True)):
+            scouts = self._best_scouts(views, _scattered(stream, mean, *region))
+            poses = np.vstack([scouts, self._heaviest_distinct(RESEED_CLOUD_POSES)]) if r == 0 else scouts
+            poses, fits = self._refined(views, poses, stream)
+            kept_parts.append(poses[: len(scouts)])
+            fit_parts.append(fits[: len(scouts)])
+            if r == 0:
+                cloud = fits[len(scouts) :]  # the cloud's best, refined as the scouts are: a fair match
+        kept, fits = np.vstack(kept_parts), np.concatenate(fit_parts)
         gain = float(fits.max() - cloud.max())
         self.reseed_checks.append((self.keyframes - 1, gain))
         if gain < s.reseed_min_gain:
@@ -428,6 +433,27 @@ class ParticleLocalizer:
         self.log_weights = np.zeros(s.count)
         self._most = s.count
         self.reseeds.append(self.keyframes - 1)
+
+    def _refined(
+        self,
+        views: list[tuple[int, NDArray[np.float64], _Detections]],
+        poses: NDArray[np.float64],
+        stream: np.random.Generator,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``poses`` (N, 3) moved by random steps (``RESEED_STEPS``, drawn from ``stream``, each
+        kept where it fits the window's detections better) and (N,) their fits (log likelihood,
+        bearings at least ``min_bearing_sigma_deg`` wide)."""
+        s = self.settings
+        fine_sigma = math.radians(s.min_bearing_sigma_deg)
+        poses = np.array(poses, np.float64)
+        fits = self._window_log_likelihood(views, poses, fine_sigma, s.max_range_m)
+        for step_m, step_deg in RESEED_STEPS:
+            for _ in range(2):
+                moved = poses + stream.standard_normal(poses.shape) * [step_m, step_m, math.radians(step_deg)]
+                moved_fits = self._window_log_likelihood(views, moved, fine_sigma, s.max_range_m)
+                better = moved_fits > fits
+                poses[better], fits[better] = moved[better], moved_fits[better]
+        return poses, fits
 
     def _best_scouts(
         self, views: list[tuple[int, NDArray[np.float64], _Detections]], scouts: NDArray[np.float64]

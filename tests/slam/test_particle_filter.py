@@ -179,9 +179,9 @@ def test_a_slip_after_the_checks_schedule_is_found_where_the_clouds_fit_falls():
     the trigger the cloud stays behind (measured 1.41-1.42 m at keyframes 70-79, seeds 2-4);
     with it the window's fit falls by 10 nats within a few keyframes (measured 17.6-27.6
     within ten, slips of 1-2.5 m, seeds 2-4), the check then mostly finds too little (its
-    window straddles the slip; gains -0.1-1.9 on seeds 2 and 4-6, 12.4 on seed 3, which it
+    window straddles the slip; gains -0.1-6.7 on seeds 2 and 4-6, 11.6 on seed 3, which it
     re-seeds) and its follow-up a window later re-seeds the cloud by keyframe 66 (gains
-    29-31): within 8 cm from keyframe 70 (measured 0.041-0.060 m, seeds 2-6). Without the slip
+    29-33): within 8 cm from keyframe 70 (measured 0.038-0.072 m, seeds 2-6). Without the slip
     nothing is re-seeded."""
     points, diameters = _rows()
     for seed in (2, 3, 4):
@@ -214,7 +214,7 @@ def test_a_skid_that_turns_the_cloud_past_the_narrow_search_is_found_by_the_trig
     """The wheels read a turn of 40 deg that was not driven at keyframe 50 (a skid; the narrow
     search reaches 15 deg about the cloud's mean): the triggered check's follow-up searching as
     wide as a start's too (reseed_trigger_wide, the default) re-seeds the cloud by keyframe 60,
-    within 8 cm from keyframe 70 (measured 0.043-0.071 m, seeds 2-6); searching only narrow, it
+    within 8 cm from keyframe 70 (measured 0.033-0.067 m, seeds 2-6); searching only narrow, it
     re-seeds on look-alikes and stays off (measured 0.18-5.5 m at worst after keyframe 70,
     seeds 2-6)."""
     points, diameters = _rows()
@@ -226,6 +226,28 @@ def test_a_skid_that_turns_the_cloud_past_the_narrow_search_is_found_by_the_trig
         assert kept[0].reseeds and all(50 <= k <= 60 for k in kept[0].reseeds), (seed, kept[0].reseeds)
         narrow = _drive(points, diameters, np.zeros(3), reseed_trigger_wide=False, **skid)
         assert narrow[70:, 0].max() > 0.15, (seed, narrow[70:, 0].max())
+
+
+def test_a_check_searching_wide_and_narrow_finds_at_least_what_the_narrow_one_alone_finds():
+    """The same filter driven twice over a 1.5 m slip at keyframe 50, its triggered checks
+    searching narrow only and narrow and wide: up to the first re-seed of either the two are
+    the same cloud, and the narrow region's search (its scouts, steps and refinement) the same
+    to the bit, so each check's gain searching both is at least the narrow one's (measured on
+    seeds 2-4: equal at the start's wide checks, 0.0-3.5 more at the triggered ones)."""
+    points, diameters = _rows()
+    for seed in (2, 3, 4):
+        filters = {}
+        slip = {"slip_at": 50, "slip_m": 1.5, "seed": seed, "reseed_until_keyframe": 30}
+        for wide in (False, True):
+            kept: list[ParticleLocalizer] = []
+            _drive(points, diameters, np.zeros(3), kept=kept, reseed_trigger_wide=wide, **slip)
+            filters[wide] = kept[0]
+        narrow, both = filters[False], filters[True]
+        first = min([*narrow.reseeds, *both.reseeds])
+        pairs = [(a, b) for a, b in zip(narrow.reseed_checks, both.reseed_checks, strict=False) if a[0] <= first]
+        assert [a[0] for a, _b in pairs] == [b[0] for _a, b in pairs], (seed, pairs)
+        assert any(a[0] in narrow.triggered_checks for a, _b in pairs), (seed, pairs)  # a triggered one compared
+        assert all(b[1] >= a[1] for a, b in pairs), (seed, pairs)
 
 
 def test_on_a_look_alike_alley_a_cloud_that_has_the_pose_keeps_it_against_the_refined_search():
