@@ -407,20 +407,15 @@ class ParticleLocalizer:
             regions = [narrow_region, wide_region] if wide else [narrow_region]
         self._checks_since_start += 1
         views = self._window_views()
-        # the first region on the check's stream with the cloud's best, as a check of it alone;
-        # the wide region beside the narrow one on a stream of its own, so that the narrow
-        # search's refinement is a narrow-only check's to the bit
-        streams = (rng, np.random.default_rng([s.seed, 2, self.keyframes]))
-        kept_parts, fit_parts, cloud = [], [], np.empty(0)
-        for r, (region, stream) in enumerate(zip(regions, streams[: len(regions)], strict=True)):
-            scouts = self._best_scouts(views, _scattered(stream, mean, *region))
-            poses = np.vstack([scouts, self._heaviest_distinct(RESEED_CLOUD_POSES)]) if r == 0 else scouts
-            poses, fits = self._refined(views, poses, stream)
-            kept_parts.append(poses[: len(scouts)])
-            fit_parts.append(fits[: len(scouts)])
-            if r == 0:
-                cloud = fits[len(scouts) :]  # the cloud's best, refined as the scouts are: a fair match
-        kept, fits = np.vstack(kept_parts), np.concatenate(fit_parts)
+        # the first region on the check's stream with the cloud's best, as a check of it alone
+        first, *beside = regions
+        scouts = self._best_scouts(views, _scattered(rng, mean, *first))
+        poses, all_fits = self._refined(views, np.vstack([scouts, self._heaviest_distinct(RESEED_CLOUD_POSES)]), rng)
+        kept, fits, cloud = poses[: len(scouts)], all_fits[: len(scouts)], all_fits[len(scouts) :]
+        for region in beside:  # the wide one on a stream of its own: the narrow search's result stays its own
+            stream = np.random.default_rng([s.seed, 2, self.keyframes])
+            more, more_fits = self._refined(views, self._best_scouts(views, _scattered(stream, mean, *region)), stream)
+            kept, fits = np.vstack([kept, more]), np.concatenate([fits, more_fits])
         gain = float(fits.max() - cloud.max())
         self.reseed_checks.append((self.keyframes - 1, gain))
         if gain < s.reseed_min_gain:
