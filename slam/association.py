@@ -307,6 +307,11 @@ class AssociationDiagnostics:
     # those detections the ones assigned to the prior map afterwards (_backfill)
     prior_waits: int = 0
     prior_backfilled: int = 0
+    # keyframes associated again after a slip (associate_again), their detections dropped from
+    # the graph (each one's factors) and those assigned to the prior map again
+    slip_keyframes: int = 0
+    slip_observations_dropped: int = 0
+    slip_reassociated: int = 0
 
 
 # why a track never became a trunk (AssociationDiagnostics.dropped_detections_by_reason's keys),
@@ -1353,28 +1358,103 @@ class AssociatingSlam:
             at, at_cov = moved_back(at, at_cov, increment, q)
             measurements = waited.pop(pose_id, None)
             if measurements:
-                at, at_cov = self._assign_waited(pose_id, measurements, at, at_cov)
+                at, at_cov, assigned = self._assign_from(pose_id, measurements, at, at_cov)
+                self.diagnostics.prior_backfilled += assigned
         self._end_wait()
 
-    def _assign_waited(
-        self, pose_id: int, measurements: list[Measurement], at: gtsam.Pose2, cov: NDArray[np.float64]
-    ) -> tuple[gtsam.Pose2, NDArray[np.float64]]:
-        """A waited keyframe's detections assigned to the prior map from its pose ``at`` with
-        the (3, 3) ``cov`` (``_backfill``'s), as the latest keyframe's are: its unambiguous fits
-        update the pose (``fit_pose``, the propagated pose its prior: even one or two, for the
-        wheels may slip beyond the odometry's covariance), and from there every detection is assigned again
-        (on the fitted margin where ``_MIN_POSE_FIT`` or more fitted); the pose and its
-        covariance after."""
-        pose = xyyaw_of(at)
+    def prior_misfit(
+        self, measurements: list[Measurement], pose: NDArray[np.float64], cov: NDArray[np.float64] | None = None
+    ) -> float:
+        """How badly ``measurements`` fit the prior map's trunks in the graph from ``pose`` (x,
+        y, yaw) taken as exact, or with its (3, 3) ``cov`` first fitted to those that fit one
+        trunk unambiguously from it (``fit_pose``): each one's best d2 to a trunk within reach
+        (bearing, and width), capped at its gate, summed (0: every one on a trunk)."""
+        gates = self._prior_gates(measurements)
+        trunks = self._active_prior_within(pose)
+        if not trunks:
+            return float(gates.sum())
+        points, point_covs, width_model = self._prior_arrays(trunks)
+        if cov is not None:
+            margin = self.settings.prior_ambiguity_margin
+            first = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
+            if first:
+                pose, _ = fit_pose(
+                    pose, cov, [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
+                )
+        costs = predicted_d2(measurements, pose, np.zeros((3, 3)), points, point_covs)
+        costs += self._width_costs(measurements, pose, points, width_model)
+        return float(np.minimum(costs.min(axis=1), gates).sum())
+
+    def associate_again(
+        self,
+        keyframes: list[tuple[int, list[Measurement], NDArray[np.float64], NDArray[np.float64]]],
+        latest: tuple[NDArray[np.float64], NDArray[np.float64]],
+        loosened: dict[int, NDArray[np.float64]],
+    ) -> tuple[int, int]:
+        """Associate again the detections of earlier ``keyframes`` (pose id, its detections, the
+        odometry from it to the next keyframe (3,) and its (3, 3) covariance; in order, the last
+        one's next the latest pose), e.g. after a particle filter re-seeded where a slip had
+        left the graph: their factors leave the graph, the odometry into each pose of
+        ``loosened`` takes that (3, 3) covariance (the slip), the graph is solved afresh
+        (``LandmarkSlam.revise``, each pose started at the latest one moved back along the
+        odometry), and from the ``latest`` pose (x, y, yaw) with its (3, 3) covariance each
+        keyframe in turn, latest first, is assigned to the prior map as a waited keyframe's
+        (``_assign_from``: the pose moved back from the later one's fit). Tracks left without
+        sightings are forgotten. How many observations left the graph, and how many detections
+        were assigned again."""
+        pose_ids = {pose_id for pose_id, *_ in keyframes}
+        for obj in [*self._objects, *self._dormant]:
+            obj.sightings = [(p, m) for p, m in obj.sightings if p not in pose_ids]
+        self._objects = [o for o in self._objects if o.sightings or o.trunk_id is not None]
+        self._dormant = [o for o in self._dormant if o.sightings]
+        for m in (m for _p, ms, *_ in keyframes for m in ms):
+            self.associations.pop(m.index, None)
+        backs = []
+        at, cov = pose2(latest[0]), latest[1]
+        for pose_id, _ms, increment, q in reversed(keyframes):
+            at, cov = moved_back(at, cov, pose2(increment), q)
+            backs.append((pose_id, at))
+        dropped = self.slam.revise(pose_ids, loosened, {pose_id: xyyaw_of(b) for pose_id, b in backs})
+        self._pose_cache.clear()
+        self._landmark_cache.clear()
+        assigned = 0
+        at, cov = pose2(latest[0]), latest[1]
+        for pose_id, measurements, increment, q in reversed(keyframes):
+            at, cov = moved_back(at, cov, pose2(increment), q)
+            if measurements:
+                at, cov, n = self._assign_from(pose_id, measurements, at, cov)
+                assigned += n
+            self.associations.update({m.index: None for m in measurements if m.index not in self.associations})
+        d = self.diagnostics
+        d.slip_keyframes += len(keyframes)
+        d.slip_observations_dropped += dropped
+        d.slip_reassociated += assigned
+        return dropped, assigned
+
+    def _active_prior_within(self, pose: NDArray[np.float64]) -> list[int]:
+        """The prior map's trunks in the graph within reach of ``pose`` (``max_range_m`` plus
+        ``prior_activation_margin_m``), after those within reach enter it."""
         self._activate_prior_near(pose)
         reach = self.settings.max_range_m + self.settings.prior_activation_margin_m
-        trunks = [
+        return [
             t
             for t in self._prior_near(pose, reach)
             if self._prior_active[self._prior_index[t]] and math.hypot(*(self._landmark(t) - pose[:2])) <= reach
         ]
+
+    def _assign_from(
+        self, pose_id: int, measurements: list[Measurement], at: gtsam.Pose2, cov: NDArray[np.float64]
+    ) -> tuple[gtsam.Pose2, NDArray[np.float64], int]:
+        """An earlier keyframe's detections assigned to the prior map from its pose ``at`` with
+        the (3, 3) ``cov`` (``_backfill``'s, ``associate_again``'s), as the latest keyframe's are:
+        its unambiguous fits update the pose (``fit_pose``, the propagated pose its prior: even
+        one or two, for the wheels may slip beyond the odometry's covariance), and from there
+        every detection is assigned again (on the fitted margin where ``_MIN_POSE_FIT`` or more
+        fitted); the pose and its covariance after, and how many were assigned."""
+        pose = xyyaw_of(at)
+        trunks = self._active_prior_within(pose)
         if not trunks:
-            return at, cov
+            return at, cov, 0
         points, point_covs, width_model = self._prior_arrays(trunks)
         margin = self.settings.prior_ambiguity_margin
         first = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
@@ -1383,7 +1463,8 @@ class AssociatingSlam:
             pose, cov = fit_pose(pose, cov, matches)
             if len(first) >= _MIN_POSE_FIT:
                 margin = self._fitted_margin()
-        for i, j in self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin):
+        fits = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
+        for i, j in fits:
             m, trunk = measurements[i], self._trunks[trunks[j]]
             assert trunk.trunk_id is not None
             self.slam.add_observations(
@@ -1392,8 +1473,7 @@ class AssociatingSlam:
             self.associations[m.index] = trunk.trunk_id
             trunk.sightings.append((pose_id, m))
             trunk.sightings.sort(key=lambda sighting: sighting[0])
-            self.diagnostics.prior_backfilled += 1
-        return pose2(pose), cov
+        return pose2(pose), cov, len(fits)
 
     def _end_wait(self) -> None:
         """The wait over: the waited detections not assigned dropped (as "waited")."""

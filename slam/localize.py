@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -111,6 +112,25 @@ class PriorMapSettings:
     # and the filter has told the places apart, or restart_settle_keyframes keyframes
     restart_settled_sigma_m: float = 0.3
     restart_settle_keyframes: int = 20
+    # where the particle filter re-seeds at a check its fallen fit triggered (a slip mid-run),
+    # and away from where its cloud was (beyond slip_apart_probability, chi-square 3 dof), the
+    # keyframes since slip_keyframes before the first check of the trigger's run of checks (a
+    # trigger, its follow-up, the checks that fell again; the trigger's window can miss the
+    # slip: a cloud in a headland turn loses slowly, the simulator's 1.5 m slip at 145 s lay
+    # 14 keyframes before its check) are looked at again from the re-seeded pose moved back
+    # along the odometry (their detections were associated while the graph followed the
+    # wheels off, to look-alikes): where those from some keyframe on fit the map better from
+    # there than from the filter's poses of the time (their misfits, d2 capped at the gates:
+    # AssociatingSlam.prior_misfit) by slip_min_gain, each keyframe costing slip_keyframe_cost
+    # (a keyframe with few detections can fit a look-alike as well as the truth), they are
+    # associated again from there and the odometry into that keyframe takes slip_sigma_m and
+    # slip_sigma_deg more (the slip; AssociatingSlam.associate_again). None: never
+    slip_keyframes: int | None = 20
+    slip_min_gain: float = 10.0
+    slip_keyframe_cost: float = 5.0
+    slip_apart_probability: float = 0.999
+    slip_sigma_m: float = 3.0
+    slip_sigma_deg: float = 30.0
 
     def __post_init__(self) -> None:
         check_settings(
@@ -133,6 +153,13 @@ class PriorMapSettings:
                 (self.sigma_m is None or self.sigma_m > 0, "sigma_m must be > 0 (or None)"),
                 (self.odometry_covariance_factor > 0, "odometry_covariance_factor must be > 0"),
                 (self.start_sigma_m > 0 and self.start_sigma_deg > 0, "start sigmas must be > 0"),
+                (self.slip_keyframes is None or self.slip_keyframes >= 1, "slip_keyframes must be >= 1 (or None)"),
+                (
+                    self.slip_min_gain > 0 and self.slip_sigma_m > 0 and self.slip_sigma_deg > 0,
+                    "slip_min_gain, slip_sigma_m and slip_sigma_deg must be > 0",
+                ),
+                (self.slip_keyframe_cost >= 0, "slip_keyframe_cost must be >= 0"),
+                (0 < self.slip_apart_probability < 1, "slip_apart_probability must be within (0, 1)"),
             ),
         )
 
@@ -322,6 +349,13 @@ def _solve(
     found_within = settings.prior_map.restart_found_within_keyframes if restart else 0
     restart_gate = gate_chi2(settings.prior_map.restart_probability, 3)
     reseeded_at: int | None = None  # the keyframe of this pass's first re-seed, while its cloud settles
+    # the latest keyframes (pose id, detections, the filter's pose, the odometry into it), for a
+    # slip found by a triggered re-seed (PriorMapSettings.slip_*)
+    slip_keyframes = settings.prior_map.slip_keyframes
+    window = settings.prior_map.particles.reseed_window_keyframes
+    # (a run of checks: a trigger, its follow-up, one more)
+    recent: deque[_Keyframe] = deque(maxlen=(slip_keyframes or 0) + 4 * window + 1)
+    slips: list[dict] = []
     last_pose = last_cov = None
     skipped = 0
     for stamp in stamps:
@@ -348,6 +382,9 @@ def _solve(
         if known_ids is None:
             measurements = [_measurement(k, observations[k]) for k in by_stamp[stamp]]
             hint = None
+            increment_into: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+            if last_pose is not None:
+                increment_into = sensor_inc
             if particles is not None:
                 particles.correct(*_particle_inputs(measurements))
                 hint = particles.estimate()
@@ -373,6 +410,15 @@ def _solve(
                 if known_ids[k] >= 0:
                     front.add_known(_measurement(k, observations[k]), int(known_ids[k]))
         front.update()
+        if particles is not None and slip_keyframes is not None:
+            assert hint is not None  # the filter's, every keyframe
+            recent.append(_Keyframe(n, measurements, *hint, increment_into))
+            if particles.reseeds[-1:] == [n] and particles.triggered_checks[-1:] == [n]:
+                since = _first_of_checks(particles.triggered_checks, window) - slip_keyframes
+                slip = _associate_slip_again(front, [k for k in recent if k.pose_id >= since], settings.prior_map)
+                if slip is not None:
+                    slips.append(slip)
+                recent.clear()
         kf_stamps.append(stamp)
         last_pose, last_cov = pose, cov
     front.finish()
@@ -424,6 +470,7 @@ def _solve(
             # of which made because the cloud's fit fell (after the checks' schedule ended)
             diagnostics["prior_map"]["particle_reseed_checks_triggered"] = list(particles.triggered_checks)
             diagnostics["prior_map"]["particle_reseed_gain_max"] = max(gains) if gains else None
+            diagnostics["prior_map"]["slips"] = slips  # the keyframes associated again after a slip
             sizes = particle_counts or [particles.settings.count]
             diagnostics["prior_map"]["particles_median"] = int(np.median(sizes))  # of the keyframes'
             diagnostics["prior_map"]["particles_max"] = int(max(sizes))
@@ -468,6 +515,82 @@ class _Restart:
     keyframe: int
     seconds: float
     reseeded_at: int | None
+
+
+@dataclass(frozen=True)
+class _Keyframe:
+    """A keyframe as a slip found later looks at it: its pose id, detections, the particle
+    filter's pose (3,) and (3, 3) covariance then, and the odometry into it (the sensor's
+    increment (3,) and its (3, 3) covariance as the graph took them; None: the first)."""
+
+    pose_id: int
+    measurements: list[Measurement]
+    filter_pose_xyyaw: NDArray[np.float64]
+    filter_cov: NDArray[np.float64]
+    increment_into: tuple[NDArray[np.float64], NDArray[np.float64]] | None
+
+
+def _first_of_checks(triggered: list[int], window: int) -> int:
+    """The first check (keyframe) of the run of ``triggered`` checks the latest ends: each
+    within two ``window`` s of the next (a trigger, its follow-up, the checks that fell again)."""
+    first = len(triggered) - 1
+    while first > 0 and triggered[first] - triggered[first - 1] <= 2 * window:
+        first -= 1
+    return triggered[first]
+
+
+def _associate_slip_again(
+    front: AssociatingSlam, keyframes: list[_Keyframe], settings: PriorMapSettings
+) -> dict | None:
+    """Where the particle filter re-seeded at the latest of ``keyframes`` (a slip found by
+    its trigger) away from where it was (``slip_apart_probability``), the earlier ones (their
+    detections associated while the graph was lost) from the re-seeded pose moved back along
+    the odometry: from the keyframe on whose detections fit the map best so (the filter's poses
+    of the time before it; ``slip_min_gain`` better in all, each keyframe costing
+    ``slip_keyframe_cost``) associated again from there, the odometry into it the slip
+    (``slip_sigma_*`` more; ``AssociatingSlam.associate_again``). What was done (None: nothing)."""
+    latest, earlier = keyframes[-1], keyframes[:-1]
+    at, cov = pose2(latest.filter_pose_xyyaw), latest.filter_cov
+    back: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []  # the earlier keyframes', latest first
+    for later in reversed(keyframes[1:]):
+        increment, q = _increment_into(later)
+        at, cov = moved_back(at, cov, pose2(increment), q)
+        back.append((xyyaw_of(at), cov))
+    back.reverse()
+    gate = gate_chi2(settings.slip_apart_probability, 3)
+    if not earlier or not poses_apart(earlier[-1].filter_pose_xyyaw, earlier[-1].filter_cov, *back[-1], gate):
+        return None
+    then = np.array([front.prior_misfit(k.measurements, k.filter_pose_xyyaw, k.filter_cov) for k in earlier])
+    moved = np.array([front.prior_misfit(k.measurements, *b) for k, b in zip(earlier, back, strict=True)])
+    # the gain of associating from each keyframe on from the moved-back poses
+    gains = np.cumsum((then - moved - settings.slip_keyframe_cost)[::-1])[::-1]
+    first = int(np.argmax(gains))
+    if gains[first] < settings.slip_min_gain:
+        return None
+    slip_sigmas = np.array([settings.slip_sigma_m, settings.slip_sigma_m, math.radians(settings.slip_sigma_deg)])
+    into = earlier[first].increment_into
+    loosened = {} if into is None else {earlier[first].pose_id: into[1] + np.diag(slip_sigmas**2)}
+    again = [
+        (k.pose_id, k.measurements, *_increment_into(later))
+        for k, later in zip(earlier[first:], keyframes[first + 1 :], strict=True)
+    ]
+    t0 = time.perf_counter()
+    dropped, assigned = front.associate_again(again, (latest.filter_pose_xyyaw, latest.filter_cov), loosened)
+    return {
+        "reseeded_at_keyframe": latest.pose_id,
+        "slip_into_keyframe": earlier[first].pose_id,
+        "keyframes_associated_again": len(again),
+        "observations_dropped": dropped,
+        "detections_assigned_again": assigned,
+        "misfit_gain": float(gains[first]),
+        "seconds": time.perf_counter() - t0,  # the graph solved afresh and the detections assigned again
+    }
+
+
+def _increment_into(keyframe: _Keyframe) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The odometry into ``keyframe`` (not the run's first): the increment (3,) and its (3, 3) covariance."""
+    assert keyframe.increment_into is not None  # only the run's first has none
+    return keyframe.increment_into
 
 
 def _spread_m(cov: NDArray[np.float64]) -> float:

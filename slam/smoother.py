@@ -155,6 +155,7 @@ class LandmarkSlam:
         self.isam = self._new_isam2()
         self.graph = gtsam.NonlinearFactorGraph()  # every factor, for the final polish
         self._odometry_factors: list[tuple] = []  # (index in graph, i, j, increment, covariance)
+        self._observation_factors: list[tuple[int, int]] = []  # (index in graph, pose id)
         self._new = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._last_pose_id: int | None = None
@@ -279,6 +280,7 @@ class LandmarkSlam:
         for pose_id, bearing, sigma, range_m, range_sigma in observations:
             if pose_id not in self._pose_set:
                 raise SlamError(f"landmark {landmark_id}: observation from unknown pose {pose_id}")
+            self._observation_factors.append((self.graph.size(), pose_id))
             self._add(
                 observation_factor(
                     pose_id, landmark_id, bearing, sigma, range_m, range_sigma, s.robust_kernel, s.robust_k
@@ -366,18 +368,59 @@ class LandmarkSlam:
             self._last_pose = self.isam.calculateEstimatePose2(pose_key(self._last_pose_id))
             self._optimised_pose_id = self._last_pose_id
 
-    def _rebuild(self, failure: str) -> None:
-        """A fresh iSAM2 over every factor (``graph``), started from the old iSAM2's estimate
-        and the pending values of variables it did not have; ``failure`` says why."""
-        try:
-            values = self.isam.calculateEstimate()
-        except RuntimeError:
-            values = gtsam.Values(self.isam.getLinearizationPoint())
-        pending = gtsam.Values(self._new_values)
-        for key in pending.keys():
-            if values.exists(key):
-                pending.erase(key)
-        values.insert(pending)
+    def revise(
+        self,
+        drop_from: set[int],
+        loosened: dict[int, NDArray[np.float64]],
+        starts: dict[int, NDArray[np.float64]],
+    ) -> int:
+        """The graph revised, and iSAM2 solved afresh over it: the observations from the poses
+        ``drop_from`` (ids) dropped (their landmarks keep their other factors and priors;
+        bearing-only rays waiting to triangulate too), the odometry into each pose of
+        ``loosened`` given that (3, 3) covariance instead, and each pose of ``starts`` started
+        at that (x, y, yaw). Add the poses' observations again after (``add_observations``). The
+        number of observations dropped."""
+        if self._new.size() or self._new_values.size():
+            self.update()
+        dropped = {index for index, pose_id in self._observation_factors if pose_id in drop_from}
+        odometry = {entry[0]: entry for entry in self._odometry_factors}
+        graph = gtsam.NonlinearFactorGraph()
+        renumbered: dict[int, int] = {}
+        self._odometry_factors = []
+        for index in range(self.graph.size()):
+            if index in dropped:
+                continue
+            renumbered[index] = graph.size()
+            factor = self.graph.at(index)
+            if index in odometry:
+                _, i, j, increment, covariance = odometry[index]
+                if j in loosened:
+                    covariance = np.asarray(loosened[j], np.float64)
+                    factor = between_factor(i, j, increment, covariance)
+                self._odometry_factors.append((graph.size(), i, j, increment, covariance))
+            graph.add(factor)
+        self.graph = graph
+        self._observation_factors = [(renumbered[i], p) for i, p in self._observation_factors if i not in dropped]
+        self.diagnostics.n_observation_factors -= len(dropped)
+        for landmark_id in list(self._pending):
+            rays = [ray for ray in self._pending[landmark_id] if ray[0] not in drop_from]
+            if rays:
+                self._pending[landmark_id] = rays
+            else:
+                del self._pending[landmark_id]
+        values = self.isam.calculateEstimate()
+        for pose_id, xyyaw in starts.items():
+            values.update(pose_key(pose_id), pose2(xyyaw))
+        self._rebuild("a revision", values, counted=False)
+        self._last_pose = self.isam.calculateEstimatePose2(pose_key(self.latest_pose_id))
+        return len(dropped)
+
+    def _rebuild(self, failure: str, values: gtsam.Values | None = None, counted: bool = True) -> None:
+        """A fresh iSAM2 over every factor (``graph``), started from ``values`` (None: the old
+        iSAM2's estimate and the pending values of variables it did not have); ``failure``
+        says why; ``counted``: in ``diagnostics.isam2_rebuilds`` (a revision is not)."""
+        if values is None:
+            values = self._current_values()
         isam = self._new_isam2()
         try:
             isam.update(self.graph, values)
@@ -388,8 +431,22 @@ class LandmarkSlam:
                 "association; try stricter association gates"
             ) from None
         self.isam = isam
-        if self._last_pose_id is not None:
+        if counted and self._last_pose_id is not None:
             self.diagnostics.isam2_rebuilds.append(self._last_pose_id)
+
+    def _current_values(self) -> gtsam.Values:
+        """iSAM2's estimate (its linearisation point where it cannot give one) and the pending
+        values of variables it does not have."""
+        try:
+            values = self.isam.calculateEstimate()
+        except RuntimeError:
+            values = gtsam.Values(self.isam.getLinearizationPoint())
+        pending = gtsam.Values(self._new_values)
+        for key in pending.keys():
+            if values.exists(key):
+                pending.erase(key)
+        values.insert(pending)
+        return values
 
     # ---- results -----------------------------------------------------------------------------
     def estimate(self, polish: bool = True) -> SlamEstimate:

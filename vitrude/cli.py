@@ -631,6 +631,12 @@ def localize(
                 if p.get("particle_reseed_checks_triggered")
                 else ""
             )
+            + "".join(
+                f"; a slip into keyframe {s['slip_into_keyframe']} (found at {s['reseeded_at_keyframe']}): "
+                f"{s['keyframes_associated_again']} keyframes associated again "
+                f"({s['detections_assigned_again']} bearings, {s['observations_dropped']} before)"
+                for s in p.get("slips", [])
+            )
             + (
                 f"; {a['prior_waits']} keyframes at the start waited for the pose "
                 f"({a['prior_backfilled']} of their bearings assigned once it was found)"

@@ -562,3 +562,62 @@ def test_a_slip_after_the_checks_schedule_is_found_where_the_filters_fit_falls(r
             assert all(50 <= k <= reseeded_by for k in d["particle_reseeds"]), d["particle_reseeds"]
             assert "restarts" not in d, d.get("restarts")
     assert ends[None] > 0.5 and ends[pm.particles.reseed_trigger_nats] < 0.08, ends
+
+
+@pytest.mark.parametrize("row_seed", [5, 6, 7])
+def test_after_a_slip_found_late_the_keyframes_since_are_associated_again_from_the_reseed(row_seed):
+    """The slip test's alleys (1.5 m too far at keyframe 50, re-seeded at 60, 68 or 80): the
+    keyframes between were associated while the graph followed the wheels off, and stay 1.46-1.56
+    m off (measured) where nothing looks back; associated again from the re-seeded pose moved
+    back along the odometry (``prior_map.slip_*``), the odometry into the slip loosened, they
+    come within 10 cm from keyframe 51 on (measured 0.038 / 0.091 / 0.042 m; on row 6 keyframe
+    50 fits a look-alike as well as the truth, and the split comes one keyframe late)."""
+    from dataclasses import replace
+
+    odometry, observations, truth, _reference, survey, start, settings = _irregular_alley(
+        row_seed, (0, 0, 0), (200, 1.5)
+    )
+    pm = settings.prior_map
+    particles = replace(pm.particles, reseed_until_keyframe=20)
+    worst = {}
+    for slip_keyframes in (None, pm.slip_keyframes):
+        run = replace(
+            settings, prior_map=replace(pm, particle_filter=True, particles=particles, slip_keyframes=slip_keyframes)
+        )
+        result = localize(odometry, observations, run, start, prior_map=survey)
+        d = result.diagnostics["prior_map"]
+        (reseeded,) = d["particle_reseeds"]
+        keyframe_stamps = result.keyframes.stamps_ns
+        slip_at = int(
+            np.searchsorted(keyframe_stamps, result.trajectory.stamps_ns[200])
+        )  # the odometry into it slipped
+        # from the keyframe after the slip's: the split may come one keyframe late (row 6)
+        between = (result.trajectory.stamps_ns >= keyframe_stamps[slip_at + 1]) & (
+            result.trajectory.stamps_ns < keyframe_stamps[reseeded]
+        )
+        worst[slip_keyframes] = float(
+            np.hypot(*(result.trajectory.poses_xyyaw[between, :2] - truth[between, :2]).T).max()
+        )
+        if slip_keyframes is None:
+            assert d["slips"] == [], d["slips"]
+        else:
+            (slip,) = d["slips"]
+            assert slip["reseeded_at_keyframe"] == reseeded and slip_at <= slip["slip_into_keyframe"] <= slip_at + 1, (
+                slip
+            )
+            assert slip["detections_assigned_again"] >= 0.8 * slip["observations_dropped"], slip
+    assert worst[None] > 1.0 and worst[pm.slip_keyframes] < 0.1, worst
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"slip_keyframes": 0}, "slip_keyframes must be >= 1"),
+        ({"slip_sigma_m": 0.0}, "slip_min_gain, slip_sigma_m and slip_sigma_deg must be > 0"),
+        ({"slip_keyframe_cost": -1.0}, "slip_keyframe_cost must be >= 0"),
+        ({"slip_apart_probability": 1.0}, "slip_apart_probability must be within"),
+    ],
+)
+def test_slip_settings_out_of_range_are_one_clear_error(change, message):
+    with pytest.raises(RecordError, match=message):
+        PriorMapSettings(**change)

@@ -316,3 +316,60 @@ def test_isam2_relinearises_often_enough_for_bearings_of_near_trunks_to_stay_at_
     assert every_update <= 1.05 * final
     gtsam_default, _ = _row_passing_run(SlamSettings(relinearize_skip=10), seed)
     assert gtsam_default > 1.3 * final
+
+
+ROW_TRUNKS = {
+    k: np.array([x, side]) for k, (x, side) in enumerate((x, s) for s in (-1.1, 1.1) for x in np.arange(15) * 1.2)
+}
+SLIPPED = range(8, 12)  # the poses after the slip
+
+
+def _one_along(pose_id: int, trunk: int) -> int:
+    """A slipped pose's association: each trunk taken for the next one along its row."""
+    return trunk + 1 if pose_id in SLIPPED and trunk % 15 < 14 else trunk
+
+
+def _seen(pose) -> list[int]:
+    return [k for k, xy in ROW_TRUNKS.items() if np.hypot(*(xy - pose[:2])) < 4.0]
+
+
+def _slipped_row(slam: LandmarkSlam):
+    """Poses 0.5 m apart along a row of prior trunks 1.2 m apart on both sides (exact, tight
+    priors), exact bearings of the trunks within 4 m; the odometry into pose 8 1.5 m too long
+    (a slip the wheels did not report), and poses 8-11 seeing each trunk as the next one along
+    (``_one_along``: the graph followed the wheels). The true poses (N, 3)."""
+    for k, xy in ROW_TRUNKS.items():
+        slam.add_prior_landmark(k, xy, np.eye(2) * 1e-6)
+    truth = np.column_stack([np.arange(20) * 0.5, np.zeros(20), np.zeros(20)])
+    slam.add_first_pose(0, truth[0], np.diag([1e-6, 1e-6, 1e-8]))
+    for i, pose in enumerate(truth):
+        if i:
+            increment = _increment(truth[i - 1], pose) + np.array([1.5 if i == SLIPPED[0] else 0.0, 0.0, 0.0])
+            slam.add_odometry(i, increment, np.diag([1e-4, 1e-4, 1e-6]))
+        for k in _seen(pose):
+            slam.add_observation(_one_along(i, k), _bearing(pose, ROW_TRUNKS[k]), 0.01)
+        slam.update()
+    return truth
+
+
+def test_a_revision_drops_a_slips_wrong_associations_and_loosens_its_odometry():
+    """A row's poses 8-11 associated to the trunks one along (``_slipped_row``): the estimate is
+    off by decimetres; revised (their observations dropped, the odometry into 8 loosened, 8-11
+    started where they are) and their right observations added, every pose comes back to 1e-6
+    m, and the factor count drops by the observations dropped (not counted as a rebuild)."""
+    wrong = LandmarkSlam(SlamSettings(robust_kernel="none"))
+    truth = _slipped_row(wrong)
+    assert np.abs(wrong.estimate(polish=True).poses_xyyaw[:, 0] - truth[:, 0]).max() > 0.2
+    slam = LandmarkSlam(SlamSettings(robust_kernel="none"))
+    _slipped_row(slam)
+    before = slam.diagnostics.n_observation_factors
+    loose = np.diag([1e4, 1e4, 1e2])
+    dropped = slam.revise(set(SLIPPED), {SLIPPED[0]: loose}, {i: truth[i] for i in SLIPPED})
+    assert dropped == sum(len(_seen(truth[i])) for i in SLIPPED) == before - slam.diagnostics.n_observation_factors
+    assert slam.graph.size() == wrong.graph.size() - dropped
+    assert slam.diagnostics.isam2_rebuilds == []  # solved afresh by choice: not an update iSAM2 failed
+    for i in SLIPPED:
+        for k in _seen(truth[i]):
+            slam.add_observations(k, [(i, _bearing(truth[i], ROW_TRUNKS[k]), 0.01, None, None)])
+    slam.update()
+    np.testing.assert_allclose(slam.estimate(polish=True).poses_xyyaw, truth, atol=1e-6)
