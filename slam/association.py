@@ -75,7 +75,16 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from slam.errors import SlamError, check_settings
-from slam.graph import landmark_from_observation, landmark_key, moved_back, pose2, pose_key, poses_apart, xyyaw_of
+from slam.graph import (
+    landmark_from_observation,
+    landmark_key,
+    moved_back,
+    pose2,
+    pose_key,
+    poses_apart,
+    walked_back,
+    xyyaw_of,
+)
 from slam.landmarks import in_front_of_all, parallax_rad, triangulate
 from slam.smoother import LandmarkSlam
 from slam.types import wrap_angle_rad
@@ -1409,12 +1418,10 @@ class AssociatingSlam:
         self._dormant = [o for o in self._dormant if o.sightings]
         for m in (m for _p, ms, *_ in keyframes for m in ms):
             self.associations.pop(m.index, None)
-        backs = []
-        at, cov = pose2(latest[0]), latest[1]
-        for pose_id, _ms, increment, q in reversed(keyframes):
-            at, cov = moved_back(at, cov, pose2(increment), q)
-            backs.append((pose_id, at))
-        dropped = self.slam.revise(pose_ids, loosened, {pose_id: xyyaw_of(b) for pose_id, b in backs})
+        backs = walked_back(*latest, [(increment, q) for _p, _ms, increment, q in keyframes])[::-1]
+        dropped = self.slam.revise(
+            pose_ids, loosened, {k[0]: pose for k, (pose, _c) in zip(keyframes, backs, strict=True)}
+        )
         self._pose_cache.clear()
         self._landmark_cache.clear()
         assigned = 0

@@ -7,6 +7,7 @@ a robust kernel (Huber by default for observations; odometry and priors stay Gau
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Literal
 
 import gtsam
@@ -67,6 +68,21 @@ def moved_back(
     pose's tangent."""
     ad = increment.AdjointMap()  # the later pose's tangent into the earlier's
     return at.compose(increment.inverse()), ad @ (cov + increment_cov) @ ad.T
+
+
+def walked_back(
+    pose_xyyaw: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    increments: Sequence[tuple[NDArray[np.float64], NDArray[np.float64]]],
+) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """The earlier poses (3,) with their (3, 3) covariances (``moved_back``), latest first,
+    from the latest ``pose_xyyaw`` with ``cov`` and the odometry's (increment (3,), covariance
+    (3, 3)) into each later pose, in order (the last one's into the latest)."""
+    at, out = pose2(pose_xyyaw), []
+    for increment, q in reversed(increments):
+        at, cov = moved_back(at, cov, pose2(increment), q)
+        out.append((xyyaw_of(at), cov))
+    return out
 
 
 def poses_apart(

@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from slam.association import AssociatingSlam, AssociationSettings, Measurement, gate_chi2
 from slam.errors import RecordError, check_settings
-from slam.graph import moved_back, pose2, poses_apart, xyyaw_of
+from slam.graph import poses_apart, walked_back
 from slam.keyframes import (
     KeyframeSettings,
     OdometryTrack,
@@ -550,13 +550,8 @@ def _associate_slip_again(
     ``slip_keyframe_cost``) associated again from there, the odometry into it the slip
     (``slip_sigma_*`` more; ``AssociatingSlam.associate_again``). What was done (None: nothing)."""
     latest, earlier = keyframes[-1], keyframes[:-1]
-    at, cov = pose2(latest.filter_pose_xyyaw), latest.filter_cov
-    back: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []  # the earlier keyframes', latest first
-    for later in reversed(keyframes[1:]):
-        increment, q = _increment_into(later)
-        at, cov = moved_back(at, cov, pose2(increment), q)
-        back.append((xyyaw_of(at), cov))
-    back.reverse()
+    increments = [_increment_into(later) for later in keyframes[1:]]
+    back = walked_back(latest.filter_pose_xyyaw, latest.filter_cov, increments)[::-1]  # the earlier keyframes'
     gate = gate_chi2(settings.slip_apart_probability, 3)
     if not earlier or not poses_apart(earlier[-1].filter_pose_xyyaw, earlier[-1].filter_cov, *back[-1], gate):
         return None
@@ -571,8 +566,8 @@ def _associate_slip_again(
     into = earlier[first].increment_into
     loosened = {} if into is None else {earlier[first].pose_id: into[1] + np.diag(slip_sigmas**2)}
     again = [
-        (k.pose_id, k.measurements, *_increment_into(later))
-        for k, later in zip(earlier[first:], keyframes[first + 1 :], strict=True)
+        (k.pose_id, k.measurements, *increment)
+        for k, increment in zip(earlier[first:], increments[first:], strict=True)
     ]
     t0 = time.perf_counter()
     dropped, assigned = front.associate_again(again, (latest.filter_pose_xyyaw, latest.filter_cov), loosened)
@@ -607,10 +602,7 @@ def _back_to_first(
     ``pose_xyyaw`` and ``cov``, and the odometry's (increment (3,), covariance (3, 3)) into
     each keyframe after the first, undone from the latest: each step back the covariance plus
     the step's, carried into the earlier pose's tangent (as the association's back-fill)."""
-    at = pose2(pose_xyyaw)
-    for increment, q in reversed(increments):
-        at, cov = moved_back(at, cov, pose2(increment), q)
-    return xyyaw_of(at), cov
+    return walked_back(pose_xyyaw, cov, increments)[-1] if increments else (pose_xyyaw, cov)
 
 
 def _particle_filter(prior_map: TrunkMap | None, settings: PriorMapSettings) -> ParticleLocalizer | None:

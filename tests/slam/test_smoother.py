@@ -373,3 +373,24 @@ def test_a_revision_drops_a_slips_wrong_associations_and_loosens_its_odometry():
             slam.add_observations(k, [(i, _bearing(truth[i], ROW_TRUNKS[k]), 0.01, None, None)])
     slam.update()
     np.testing.assert_allclose(slam.estimate(polish=True).poses_xyyaw, truth, atol=1e-6)
+
+
+def test_walked_back_undoes_the_odometry_and_grows_the_covariance_by_each_step():
+    """``slam.graph.walked_back``: from the latest of poses along a curve, back along the
+    increments between them, each earlier pose comes back to 1e-12 (latest first), and each
+    step's covariance adds to the later pose's carried into the earlier one's tangent (the
+    first step: Ad(inc) (cov + q) Ad(inc)^T, from gtsam's Pose2 adjoint)."""
+    import gtsam
+
+    from slam.graph import walked_back
+
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.2, 0.3], [1.8, 0.7, 0.9], [2.2, 1.6, 1.5]])
+    q = np.diag([1e-3, 2e-3, 1e-4])
+    increments = [(_increment(poses[i - 1], poses[i]), q) for i in range(1, len(poses))]
+    cov = np.diag([0.01, 0.02, 0.003])
+    back = walked_back(poses[-1], cov, increments)
+    assert len(back) == 3
+    np.testing.assert_allclose([pose for pose, _ in back], poses[-2::-1], atol=1e-12)
+    ad = gtsam.Pose2(*increments[-1][0]).AdjointMap()
+    np.testing.assert_allclose(back[0][1], ad @ (cov + q) @ ad.T, atol=1e-15)
+    assert np.all(np.diff([np.trace(c) for _, c in back]) > 0)  # uncertainty only grows going back
