@@ -1238,11 +1238,7 @@ class AssociatingSlam:
         gates = gates_of(measurements)
 
         def misfit(at: NDArray[np.float64]) -> float:
-            """The detections' best d2 to a trunk from ``at`` taken as exact, each capped at
-            its gate, summed: how well the keyframe fits the map from there."""
-            costs = predicted_d2(measurements, at, np.zeros((3, 3)), points, point_covs)
-            costs += self._width_costs(measurements, at, points, width_model)
-            return float(np.minimum(costs.min(axis=1), gates).sum())
+            return self._misfit(measurements, at, points, point_covs, width_model, gates)
 
         first = unambiguous(measurements, pose, cov)
         if self._pose_hint is not None:
@@ -1390,8 +1386,22 @@ class AssociatingSlam:
                 pose, _ = fit_pose(
                     pose, cov, [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
                 )
-        costs = predicted_d2(measurements, pose, np.zeros((3, 3)), points, point_covs)
-        costs += self._width_costs(measurements, pose, points, width_model)
+        return self._misfit(measurements, pose, points, point_covs, width_model, gates)
+
+    def _misfit(
+        self,
+        measurements: list[Measurement],
+        at: NDArray[np.float64],
+        points: NDArray[np.float64],
+        point_covs: NDArray[np.float64],
+        width_model: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+        gates: NDArray[np.float64],
+    ) -> float:
+        """The detections' best d2 to one of the trunks (``_prior_arrays``' ``points``,
+        ``point_covs``, ``width_model``) from ``at`` taken as exact, each capped at its gate
+        (``gates`` (N,)), summed: how well the keyframe fits the map from there."""
+        costs = predicted_d2(measurements, at, np.zeros((3, 3)), points, point_covs)
+        costs += self._width_costs(measurements, at, points, width_model)
         return float(np.minimum(costs.min(axis=1), gates).sum())
 
     def associate_again(

@@ -364,6 +364,7 @@ def _solve(
             skipped += len(by_stamp[stamp])
             continue
         n = len(kf_stamps)
+        sensor_inc: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None  # the odometry into it
         if last_pose is None:
             start = sensor_pose(np.asarray(start_pose_xyyaw, np.float64), sensor_xy_m)
             start_cov = ad @ np.diag(first_sigmas**2) @ ad.T
@@ -382,9 +383,6 @@ def _solve(
         if known_ids is None:
             measurements = [_measurement(k, observations[k]) for k in by_stamp[stamp]]
             hint = None
-            increment_into: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
-            if last_pose is not None:
-                increment_into = sensor_inc
             if particles is not None:
                 particles.correct(*_particle_inputs(measurements))
                 hint = particles.estimate()
@@ -412,7 +410,7 @@ def _solve(
         front.update()
         if particles is not None and slip_keyframes is not None:
             assert hint is not None  # the filter's, every keyframe
-            recent.append(_Keyframe(n, measurements, *hint, increment_into))
+            recent.append(_Keyframe(n, measurements, *hint, sensor_inc))
             if particles.reseeds[-1:] == [n] and particles.triggered_checks[-1:] == [n]:
                 since = _first_of_checks(particles.triggered_checks, window) - slip_keyframes
                 slip = _associate_slip_again(front, [k for k in recent if k.pose_id >= since], settings.prior_map)
