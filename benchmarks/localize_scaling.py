@@ -109,7 +109,7 @@ def one_case(duration_s: float, mode: str) -> dict:
     """Localize the run of ``duration_s`` (``mode`` 'survey' or 'none'): the table's numbers."""
     from slam.keyframes import dead_reckoning
     from slam.localize import localize
-    from slam.metrics import ate
+    from slam.metrics import ate, path_m
     from vitrude.pipeline import localize_settings
 
     run = long_run(duration_s)
@@ -118,11 +118,11 @@ def one_case(duration_s: float, mode: str) -> dict:
     t0 = time.perf_counter()
     result = localize(odometry, observations, localize_settings(), run.start_xyyaw, prior_map=prior, sensor_xy_m=mount)
     wall_s = time.perf_counter() - t0
-    path_m = float(np.sum(np.linalg.norm(np.diff(truth.poses_xyyaw[:, :2], axis=0), axis=1)))
+    travelled_m = float(path_m(truth.poses_xyyaw[:, :2])[-1])
     return {
         "duration_s": duration_s,
         "mode": mode,
-        "path_m": path_m,
+        "path_m": travelled_m,
         "keyframes": int(result.diagnostics["keyframes"]),
         "observations": len(observations),
         "wall_s": wall_s,

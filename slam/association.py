@@ -79,6 +79,7 @@ from slam.graph import (
     landmark_from_observation,
     landmark_key,
     moved_back,
+    moved_on,
     pose2,
     pose_key,
     poses_apart,
@@ -1367,26 +1368,57 @@ class AssociatingSlam:
                 self.diagnostics.prior_backfilled += assigned
         self._end_wait()
 
-    def prior_misfit(
-        self, measurements: list[Measurement], pose: NDArray[np.float64], cov: NDArray[np.float64] | None = None
-    ) -> float:
-        """How badly ``measurements`` fit the prior map's trunks in the graph from ``pose`` (x,
-        y, yaw) taken as exact, or with its (3, 3) ``cov`` first fitted to those that fit one
-        trunk unambiguously from it (``fit_pose``): each one's best d2 to a trunk within reach
-        (bearing, and width), capped at its gate, summed (0: every one on a trunk)."""
+    def walked_misfits(
+        self,
+        measurements: list[list[Measurement]],
+        steps: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+        pose: NDArray[np.float64],
+        cov: NDArray[np.float64],
+        backward: bool = False,
+    ) -> NDArray[np.float64]:
+        """(K,) how badly K keyframes' detections fit the prior map's trunks along a walk on the
+        odometry from ``pose`` (x, y, yaw) with its (3, 3) ``cov``: each keyframe in turn (the
+        last first when ``backward``) reached by its step (``steps[k]``, an increment (3,) and
+        its (3, 3) covariance: forward the odometry into keyframe k, backward from keyframe k to
+        the next), its pose fitted to the detections that fit one trunk unambiguously from there
+        (``fit_pose``) before the next step, as ``_assign_from`` walks back; each detection's
+        best d2 to a trunk within reach from the fitted pose (bearing, and width), capped at its
+        gate, summed (0: every one on a trunk; ``_misfit``)."""
+        out = np.zeros(len(measurements))
+        at = pose2(pose)
+        for k in reversed(range(len(measurements))) if backward else range(len(measurements)):
+            increment, q = steps[k]
+            at, cov = (moved_back if backward else moved_on)(at, cov, pose2(increment), q)
+            fitted, cov, out[k] = self._fitted_misfit(measurements[k], xyyaw_of(at), cov)
+            at = pose2(fitted)
+        return out
+
+    def _fitted_misfit(
+        self, measurements: list[Measurement], pose: NDArray[np.float64], cov: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+        """``pose`` (3,) with its (3, 3) ``cov`` fitted to the detections that fit one of the prior
+        map's trunks unambiguously from it (``_fitted_to_prior``), and ``_misfit`` from there."""
         gates = self._prior_gates(measurements)
         trunks = self._active_prior_within(pose)
         if not trunks:
-            return float(gates.sum())
-        points, point_covs, width_model = self._prior_arrays(trunks)
-        if cov is not None:
-            margin = self.settings.prior_ambiguity_margin
-            first = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
-            if first:
-                pose, _ = fit_pose(
-                    pose, cov, [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
-                )
-        return self._misfit(measurements, pose, points, point_covs, width_model, gates)
+            return pose, cov, float(gates.sum())
+        pose, cov, _n, (points, point_covs, width_model) = self._fitted_to_prior(measurements, pose, cov, trunks)
+        return pose, cov, self._misfit(measurements, pose, points, point_covs, width_model, gates)
+
+    def _fitted_to_prior(
+        self, measurements: list[Measurement], pose: NDArray[np.float64], cov: NDArray[np.float64], trunks: list[int]
+    ):
+        """``pose`` (3,) and its (3, 3) ``cov`` fitted (``fit_pose``, the pose its prior) to the
+        detections that fit one of the prior map's ``trunks`` unambiguously from it (by
+        ``prior_ambiguity_margin``): the pose and covariance after, how many fitted, and the
+        trunks' ``_prior_arrays``."""
+        arrays = points, point_covs, width_model = self._prior_arrays(trunks)
+        margin = self.settings.prior_ambiguity_margin
+        first = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
+        if first:
+            matches = [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
+            pose, cov = fit_pose(pose, cov, matches)
+        return pose, cov, len(first), arrays
 
     def _misfit(
         self,
@@ -1472,14 +1504,8 @@ class AssociatingSlam:
         trunks = self._active_prior_within(pose)
         if not trunks:
             return at, cov, 0
-        points, point_covs, width_model = self._prior_arrays(trunks)
-        margin = self.settings.prior_ambiguity_margin
-        first = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
-        if first:
-            matches = [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
-            pose, cov = fit_pose(pose, cov, matches)
-            if len(first) >= _MIN_POSE_FIT:
-                margin = self._fitted_margin()
+        pose, cov, fitted, (points, point_covs, width_model) = self._fitted_to_prior(measurements, pose, cov, trunks)
+        margin = self._fitted_margin() if fitted >= _MIN_POSE_FIT else self.settings.prior_ambiguity_margin
         fits = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
         for i, j in fits:
             m, trunk = measurements[i], self._trunks[trunks[j]]

@@ -70,6 +70,17 @@ def moved_back(
     return at.compose(increment.inverse()), ad @ (cov + increment_cov) @ ad.T
 
 
+def moved_on(
+    at: gtsam.Pose2, cov: NDArray[np.float64], increment: gtsam.Pose2, increment_cov: NDArray[np.float64]
+) -> tuple[gtsam.Pose2, NDArray[np.float64]]:
+    """The later pose and its (3, 3) covariance (its tangent) from the earlier pose ``at`` with
+    ``cov`` (its tangent) and the odometry's ``increment`` between them with ``increment_cov``
+    (the later pose's tangent): ``moved_back`` undone, the covariance carried into the later
+    pose's tangent plus the increment's."""
+    ad = increment.inverse().AdjointMap()  # the earlier pose's tangent into the later's
+    return at.compose(increment), ad @ cov @ ad.T + increment_cov
+
+
 def walked_back(
     pose_xyyaw: NDArray[np.float64],
     cov: NDArray[np.float64],

@@ -117,17 +117,16 @@ class PriorMapSettings:
     # keyframes since slip_keyframes before the first check of the trigger's run of checks (a
     # trigger, its follow-up, the checks that fell again; the trigger's window can miss the
     # slip: a cloud in a headland turn loses slowly, the simulator's 1.5 m slip at 145 s lay
-    # 14 keyframes before its check) are looked at again from the re-seeded pose moved back
-    # along the odometry (their detections were associated while the graph followed the
-    # wheels off, to look-alikes): where those from some keyframe on fit the map better from
-    # there than from the filter's poses of the time (their misfits, d2 capped at the gates:
-    # AssociatingSlam.prior_misfit) by slip_min_gain, each keyframe costing slip_keyframe_cost
-    # (a keyframe with few detections can fit a look-alike as well as the truth), they are
-    # associated again from there and the odometry into that keyframe takes slip_sigma_m and
+    # 14 keyframes before its check) are looked at again (their detections were associated
+    # while the graph followed the wheels off, to look-alikes): scored on two walks along the
+    # odometry, each keyframe's pose fitted to its detections before the next step, one forward
+    # from the filter's pose at the first of them, one back from the re-seeded pose (their
+    # misfits, d2 capped at the gates: AssociatingSlam.walked_misfits), where those from some
+    # keyframe on fit the map better on the walk back by slip_min_gain, they are associated
+    # again from there and the odometry into that keyframe takes slip_sigma_m and
     # slip_sigma_deg more (the slip; AssociatingSlam.associate_again). None: never
     slip_keyframes: int | None = 20
     slip_min_gain: float = 10.0
-    slip_keyframe_cost: float = 5.0
     slip_apart_probability: float = 0.999
     slip_sigma_m: float = 3.0
     slip_sigma_deg: float = 30.0
@@ -158,7 +157,6 @@ class PriorMapSettings:
                     self.slip_min_gain > 0 and self.slip_sigma_m > 0 and self.slip_sigma_deg > 0,
                     "slip_min_gain, slip_sigma_m and slip_sigma_deg must be > 0",
                 ),
-                (self.slip_keyframe_cost >= 0, "slip_keyframe_cost must be >= 0"),
                 (0 < self.slip_apart_probability < 1, "slip_apart_probability must be within (0, 1)"),
             ),
         )
@@ -542,21 +540,27 @@ def _associate_slip_again(
 ) -> dict | None:
     """Where the particle filter re-seeded at the latest of ``keyframes`` (a slip found by
     its trigger) away from where it was (``slip_apart_probability``), the earlier ones (their
-    detections associated while the graph was lost) from the re-seeded pose moved back along
-    the odometry: from the keyframe on whose detections fit the map best so (the filter's poses
-    of the time before it; ``slip_min_gain`` better in all, each keyframe costing
-    ``slip_keyframe_cost``) associated again from there, the odometry into it the slip
-    (``slip_sigma_*`` more; ``AssociatingSlam.associate_again``). What was done (None: nothing)."""
+    detections associated while the graph was lost) scored on a walk forward from the filter's
+    pose at the first of them and on a walk back from the re-seeded pose (each keyframe fitted
+    before the next step: ``AssociatingSlam.walked_misfits``): from the keyframe on whose
+    detections fit the map better walked back (``slip_min_gain`` in all, the most) associated
+    again from there, the odometry into it the slip (``slip_sigma_*`` more;
+    ``AssociatingSlam.associate_again``). What was done (None: nothing)."""
     latest, earlier = keyframes[-1], keyframes[:-1]
     increments = [_increment_into(later) for later in keyframes[1:]]
-    back = walked_back(latest.filter_pose_xyyaw, latest.filter_cov, increments)[::-1]  # the earlier keyframes'
-    gate = gate_chi2(settings.slip_apart_probability, 3)
-    if not earlier or not poses_apart(earlier[-1].filter_pose_xyyaw, earlier[-1].filter_cov, *back[-1], gate):
+    if not earlier:
         return None
-    then = np.array([front.prior_misfit(k.measurements, k.filter_pose_xyyaw, k.filter_cov) for k in earlier])
-    moved = np.array([front.prior_misfit(k.measurements, *b) for k, b in zip(earlier, back, strict=True)])
-    # the gain of associating from each keyframe on from the moved-back poses
-    gains = np.cumsum((then - moved - settings.slip_keyframe_cost)[::-1])[::-1]
+    (before,) = walked_back(latest.filter_pose_xyyaw, latest.filter_cov, increments[-1:])  # the keyframe before
+    gate = gate_chi2(settings.slip_apart_probability, 3)
+    if not poses_apart(earlier[-1].filter_pose_xyyaw, earlier[-1].filter_cov, *before, gate):
+        return None
+    detections = [k.measurements for k in earlier]
+    still = (np.zeros(3), np.zeros((3, 3)))  # the walk forward starts at the first keyframe
+    forward = front.walked_misfits(
+        detections, [still, *increments[: len(earlier) - 1]], earlier[0].filter_pose_xyyaw, earlier[0].filter_cov
+    )
+    back = front.walked_misfits(detections, increments, latest.filter_pose_xyyaw, latest.filter_cov, backward=True)
+    gains = np.cumsum((forward - back)[::-1])[::-1]  # of associating each keyframe on again, walked back
     first = int(np.argmax(gains))
     if gains[first] < settings.slip_min_gain:
         return None

@@ -728,3 +728,38 @@ def test_from_a_start_known_to_metres_the_map_waits_for_the_filter_then_assigns_
     assert sum(d.dropped_detections_by_reason.values()) == d.dropped_detections
     held_errors, held = _rough_start(prior_wait_sigma_m=None)
     assert held_errors[:20].min() > 0.5 and held.diagnostics.prior_waits == 0
+
+
+def _seen_from(trunks, pose, sigma_b=0.01):
+    """The noise-free detections of ``trunks`` from ``pose`` (as ``_drive`` sees them)."""
+    out = []
+    for tx, ty in trunks:
+        dx, dy = tx - pose[0], ty - pose[1]
+        b = math.atan2(dy, dx) - pose[2]
+        if 0.8 < math.hypot(dx, dy) < 6.0 and abs(b) < math.radians(60):
+            out.append(Measurement(len(out), b, sigma_b))
+    return out
+
+
+def test_walked_misfits_fit_from_the_truth_either_way_and_not_from_a_pose_beside_it():
+    """``AssociatingSlam.walked_misfits`` on an alley localized against its survey: ten
+    keyframes' noise-free detections walked forward from the first true pose, or back from
+    the pose after the last, along the true odometry, fit the map (misfit a few d2 in all:
+    the survey's 2 cm) and alike either way; walked from the truth moved 0.5 m along the row
+    (between two trunks, so no look-alike) they do not (measured 39 % of the gates, though the
+    fits pull the walk back as it goes)."""
+    trunks = _rows_world()
+    front, _truth, poses = _drive(trunks, False, false_rate=0.0, prior_map=_survey(trunks), n_steps=60)
+    walk = poses[20:31]  # ten keyframes and the pose after them
+    detections = [_seen_from(trunks, p) for p in walk[:-1]]
+    steps = [xyyaw_of(gtsam.Pose2(*a).between(gtsam.Pose2(*b))) for a, b in zip(walk[:-1], walk[1:], strict=True)]
+    q, cov = np.diag([0.01, 0.005, 0.003]) ** 2, np.diag([0.05, 0.05, 0.02]) ** 2
+    into = [(np.zeros(3), np.zeros((3, 3))), *[(s, q) for s in steps[:-1]]]  # forward: into each keyframe
+    forward = front.walked_misfits(detections, into, walk[0], cov)
+    back = front.walked_misfits(detections, [(s, q) for s in steps], walk[-1], cov, backward=True)
+    gates = sum(len(d) for d in detections) * gate_chi2(front.settings.gate_probability, 1)
+    assert forward.sum() < 0.02 * gates and back.sum() < 0.02 * gates, (forward, back, gates)
+    np.testing.assert_allclose(forward, back, atol=1.0)
+    beside = gtsam.Pose2(*walk[0]).compose(gtsam.Pose2(0.5, 0.0, 0.0))
+    off = front.walked_misfits(detections, into, xyyaw_of(beside), cov)
+    assert off.sum() > 0.3 * gates and off.sum() > 20 * forward.sum(), (off, forward, gates)

@@ -569,9 +569,11 @@ def test_after_a_slip_found_late_the_keyframes_since_are_associated_again_from_t
     """The slip test's alleys (1.5 m too far at keyframe 50, re-seeded at 60, 68 or 80): the
     keyframes between were associated while the graph followed the wheels off, and stay 1.46-1.56
     m off (measured) where nothing looks back; associated again from the re-seeded pose moved
-    back along the odometry (``prior_map.slip_*``), the odometry into the slip loosened, they
-    come within 10 cm from keyframe 51 on (measured 0.038 / 0.091 / 0.042 m; on row 6 keyframe
-    50 fits a look-alike as well as the truth, and the split comes one keyframe late)."""
+    back along the odometry (``prior_map.slip_*``: both sides walked and fitted keyframe by
+    keyframe), the odometry into the slip loosened, they come within 10 cm from the slip on
+    (measured 0.038 / 0.078 / 0.042 m), the split at the slip's keyframe itself (with the
+    filter's poses of the time against moved-back poses fitted once, and a cost per keyframe,
+    row 6's came one keyframe late)."""
     from dataclasses import replace
 
     odometry, observations, truth, _reference, survey, start, settings = _irregular_alley(
@@ -591,8 +593,7 @@ def test_after_a_slip_found_late_the_keyframes_since_are_associated_again_from_t
         slip_at = int(
             np.searchsorted(keyframe_stamps, result.trajectory.stamps_ns[200])
         )  # the odometry into it slipped
-        # from the keyframe after the slip's: the split may come one keyframe late (row 6)
-        between = (result.trajectory.stamps_ns >= keyframe_stamps[slip_at + 1]) & (
+        between = (result.trajectory.stamps_ns >= keyframe_stamps[slip_at]) & (
             result.trajectory.stamps_ns < keyframe_stamps[reseeded]
         )
         worst[slip_keyframes] = float(
@@ -602,9 +603,7 @@ def test_after_a_slip_found_late_the_keyframes_since_are_associated_again_from_t
             assert d["slips"] == [], d["slips"]
         else:
             (slip,) = d["slips"]
-            assert slip["reseeded_at_keyframe"] == reseeded and slip_at <= slip["slip_into_keyframe"] <= slip_at + 1, (
-                slip
-            )
+            assert slip["reseeded_at_keyframe"] == reseeded and slip["slip_into_keyframe"] == slip_at, slip
             assert slip["detections_assigned_again"] >= 0.8 * slip["observations_dropped"], slip
     assert worst[None] > 1.0 and worst[pm.slip_keyframes] < 0.1, worst
 
@@ -614,7 +613,6 @@ def test_after_a_slip_found_late_the_keyframes_since_are_associated_again_from_t
     [
         ({"slip_keyframes": 0}, "slip_keyframes must be >= 1"),
         ({"slip_sigma_m": 0.0}, "slip_min_gain, slip_sigma_m and slip_sigma_deg must be > 0"),
-        ({"slip_keyframe_cost": -1.0}, "slip_keyframe_cost must be >= 0"),
         ({"slip_apart_probability": 1.0}, "slip_apart_probability must be within"),
     ],
 )

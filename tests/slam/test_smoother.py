@@ -375,6 +375,26 @@ def test_a_revision_drops_a_slips_wrong_associations_and_loosens_its_odometry():
     np.testing.assert_allclose(slam.estimate(polish=True).poses_xyyaw, truth, atol=1e-6)
 
 
+def test_moved_on_is_moved_back_undone_and_carries_the_covariance_by_gtsams_jacobian():
+    """``slam.graph.moved_on``: a pose moved back along an increment and on again comes back
+    to 1e-12, and its covariance is the earlier one carried by the Jacobian gtsam's
+    ``Pose2.compose`` gives (of the composition with respect to the earlier pose) plus the
+    increment's."""
+    import gtsam
+
+    from slam.graph import moved_back, moved_on
+
+    later, increment = gtsam.Pose2(2.2, 1.6, 1.5), gtsam.Pose2(0.9, 0.3, 0.6)
+    q, cov = np.diag([1e-3, 2e-3, 1e-4]), np.array([[0.01, 0.002, 0.0], [0.002, 0.02, 0.001], [0.0, 0.001, 0.003]])
+    earlier, _ = moved_back(later, cov, increment, q)
+    again, again_cov = moved_on(earlier, cov, increment, q)
+    np.testing.assert_allclose([again.x(), again.y(), again.theta()], [2.2, 1.6, 1.5], atol=1e-12)
+    h1 = np.zeros((3, 3), order="F")
+    earlier.compose(increment, h1, np.zeros((3, 3), order="F"))
+    np.testing.assert_allclose(again_cov, h1 @ cov @ h1.T + q, atol=1e-15)
+    assert not np.allclose(h1, np.eye(3))  # the turn moves the covariance: not the identity
+
+
 def test_walked_back_undoes_the_odometry_and_grows_the_covariance_by_each_step():
     """``slam.graph.walked_back``: from the latest of poses along a curve, back along the
     increments between them, each earlier pose comes back to 1e-12 (latest first), and each
