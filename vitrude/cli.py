@@ -533,6 +533,7 @@ def localize(
         localize_settings,
         localize_to_folder,
         lost_on_map_line,
+        prior_map_line,
         restarted_line,
         unassociated_line,
     )
@@ -605,45 +606,9 @@ def localize(
         f"{summary['bearings_associated']}/{summary['bearings']} bearings associated)"
     )
     _echo(unassociated_line(summary["diagnostics"]))
-    if "prior_map" in summary["diagnostics"]:
-        p = summary["diagnostics"]["prior_map"]
-        a = summary["diagnostics"]["association"]
-        _echo(
-            f"against the prior map: {p['trunks_seen']} of its {p['trunks']} trunks seen "
-            f"({p['observations_of_prior_trunks']} bearings), {p['new_trunks']} new trunks; "
-            f"the pose searched for at {a['pose_searches']} keyframes, fixed after {a['pose_searches_fitted']}"
-            + (
-                f"; the particle filter's pose taken at {a['pose_hints_taken']} "
-                f"(apart from the graph's at {a['pose_hints_apart']}; its cloud {p['particles_median']} "
-                f"particles, median of the keyframes, at most {p['particles_max']})"
-                if "particle_resamples" in p
-                else ""
-            )
-            + (
-                f"; the filter seeded again at keyframes {', '.join(map(str, p['particle_reseeds']))} "
-                "(its cloud elsewhere than the bearings fit)"
-                if p.get("particle_reseeds")
-                else ""
-            )
-            + (
-                f"; it looked about it at {len(p['particle_reseed_checks_triggered'])} keyframes "
-                "after the start's checks, where its fit fell"
-                if p.get("particle_reseed_checks_triggered")
-                else ""
-            )
-            + "".join(
-                f"; a slip into keyframe {s['slip_into_keyframe']} (found at {s['reseeded_at_keyframe']}): "
-                f"{s['keyframes_associated_again']} keyframes associated again "
-                f"({s['detections_assigned_again']} bearings, {s['observations_dropped']} before)"
-                for s in p.get("slips", [])
-            )
-            + (
-                f"; {a['prior_waits']} keyframes at the start waited for the pose "
-                f"({a['prior_backfilled']} of their bearings assigned once it was found)"
-                if a["prior_waits"]
-                else ""
-            )
-        )
+    prior_line = prior_map_line(summary["diagnostics"])
+    if prior_line is not None:
+        _echo(prior_line)
     for warning in (restarted_line(summary), lost_on_map_line(summary)):
         if warning is not None:
             logging.getLogger("vitrude.localize").warning(warning)

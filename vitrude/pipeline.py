@@ -752,6 +752,51 @@ def unassociated_line(diagnostics: dict) -> str:
     )
 
 
+def prior_map_line(diagnostics: dict) -> str | None:
+    """What a run against a prior map saw (``slam.localize.SlamResult.diagnostics``): the map's
+    trunks seen, the pose searches, the particle filter's pose taken, its re-seeds and triggered
+    checks, each slip's keyframes associated again, the start's wait; None without a map."""
+    if "prior_map" not in diagnostics:
+        return None
+    p, a = diagnostics["prior_map"], diagnostics["association"]
+    return (
+        f"against the prior map: {p['trunks_seen']} of its {p['trunks']} trunks seen "
+        f"({p['observations_of_prior_trunks']} bearings), {p['new_trunks']} new trunks; "
+        f"the pose searched for at {a['pose_searches']} keyframes, fixed after {a['pose_searches_fitted']}"
+        + (
+            f"; the particle filter's pose taken at {a['pose_hints_taken']} "
+            f"(apart from the graph's at {a['pose_hints_apart']}; its cloud {p['particles_median']} "
+            f"particles, median of the keyframes, at most {p['particles_max']})"
+            if "particle_resamples" in p
+            else ""
+        )
+        + (
+            f"; the filter seeded again at keyframes {', '.join(map(str, p['particle_reseeds']))} "
+            "(its cloud elsewhere than the bearings fit)"
+            if p.get("particle_reseeds")
+            else ""
+        )
+        + (
+            f"; it looked about it at {len(p['particle_reseed_checks_triggered'])} keyframes "
+            "after the start's checks, where its fit fell"
+            if p.get("particle_reseed_checks_triggered")
+            else ""
+        )
+        + "".join(
+            f"; a slip into keyframe {s['slip_into_keyframe']} (found at {s['reseeded_at_keyframe']}): "
+            f"{s['keyframes_associated_again']} keyframes associated again "
+            f"({s['detections_assigned_again']} bearings, {s['observations_dropped']} before)"
+            for s in p.get("slips", [])
+        )
+        + (
+            f"; {a['prior_waits']} keyframes at the start waited for the pose "
+            f"({a['prior_backfilled']} of their bearings assigned once it was found)"
+            if a["prior_waits"]
+            else ""
+        )
+    )
+
+
 # against a prior map, the graph's pose and the particle filter's disagree (beyond
 # association.pose_hint_disagreement_probability) at 0-2 of about 730 keyframes on the eighteen
 # simulator draws and ten detector vineyards that end within 10 cm, and at 189-365 on the runs

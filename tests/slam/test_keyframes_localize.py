@@ -573,8 +573,11 @@ def test_after_a_slip_found_late_the_keyframes_since_are_associated_again_from_t
     keyframe), the odometry into the slip loosened, they come within 10 cm from the slip on
     (measured 0.038 / 0.078 / 0.042 m), the split at the slip's keyframe itself (with the
     filter's poses of the time against moved-back poses fitted once, and a cost per keyframe,
-    row 6's came one keyframe late)."""
+    row 6's came one keyframe late); ``vitrude localize``'s line against a map says where
+    (``vitrude.pipeline.prior_map_line``)."""
     from dataclasses import replace
+
+    from vitrude.pipeline import prior_map_line
 
     odometry, observations, truth, _reference, survey, start, settings = _irregular_alley(
         row_seed, (0, 0, 0), (200, 1.5)
@@ -599,11 +602,14 @@ def test_after_a_slip_found_late_the_keyframes_since_are_associated_again_from_t
         worst[slip_keyframes] = float(
             np.hypot(*(result.trajectory.poses_xyyaw[between, :2] - truth[between, :2]).T).max()
         )
+        said = prior_map_line(result.diagnostics)  # vitrude localize's line against a map
         if slip_keyframes is None:
             assert d["slips"] == [], d["slips"]
+            assert "a slip" not in said, said
         else:
             (slip,) = d["slips"]
             assert slip["reseeded_at_keyframe"] == reseeded and slip["slip_into_keyframe"] == slip_at, slip
+            assert f"; a slip into keyframe {slip_at} (found at {reseeded}): " in said, said
             assert slip["detections_assigned_again"] >= 0.8 * slip["observations_dropped"], slip
     assert worst[None] > 1.0 and worst[pm.slip_keyframes] < 0.1, worst
 
