@@ -142,14 +142,44 @@ def _betweens(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.floa
     return _composed(inverse, b)
 
 
+# a turn counts as the travel of the wheels of a robot 1 m wide turning in place: 0.5 m a radian
+_TURN_M_PER_RAD = 0.5
+
+
+def _progress_m(poses_xyyaw: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N,) the odometry's progress to each of its poses (N, 3) from the first: the path's
+    length plus its turning (``_TURN_M_PER_RAD``), m."""
+    d = np.diff(poses_xyyaw, axis=0)
+    step = np.hypot(d[:, 0], d[:, 1]) + _TURN_M_PER_RAD * np.abs(wrap_angle_rad(d[:, 2]))
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
+def _blend_weights(
+    track: OdometryTrack, kf_stamps: NDArray[np.int64], n: NDArray[np.int64], j: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """How far into its keyframe interval ``j`` (from keyframe j to j + 1) each odometry stamp
+    ``n`` (indices into ``track``) lies: 0 at keyframe j, 1 at j + 1, by the odometry's progress
+    (``_progress_m``, between stamps linear as the track's poses are): the wheels' errors accrue
+    as they turn, a slip all at once where they read it; by time where the odometry did not move."""
+    stamps = track.stamps_ns
+    since = (stamps - stamps[0]).astype(np.float64)
+    progress = _progress_m(track.poses)
+    at_kf = np.interp((kf_stamps - stamps[0]).astype(np.float64), since, progress)
+    span = at_kf[j + 1] - at_kf[j]
+    by_time = (stamps[n] - kf_stamps[j]) / (kf_stamps[j + 1] - kf_stamps[j])
+    moved = span > 0.0
+    return np.where(moved, (progress[n] - at_kf[j]) / np.where(moved, span, 1.0), by_time)
+
+
 def trajectory_at_odometry(
     track: OdometryTrack, keyframe_stamps_ns: NDArray[np.int64], keyframe_poses: NDArray[np.float64]
 ) -> Trajectory2D:
     """The trajectory at every odometry stamp: each stamp takes the optimised pose of the
     keyframe before it composed with the odometry since, and the correction between that and
-    the next keyframe's optimised pose is blended in linearly over the interval (so the
-    trajectory is continuous). Before the first keyframe: its pose and the odometry before it.
-    All stamps at once, the same to the bit as composing ``Pose2D`` stamp by stamp."""
+    the next keyframe's optimised pose is blended in over the interval in proportion to the
+    odometry's progress (``_blend_weights``; so the trajectory is continuous). Before the first
+    keyframe: its pose and the odometry before it. All stamps at once, the same to the bit as
+    composing ``Pose2D`` stamp by stamp."""
     kf_stamps = np.asarray(keyframe_stamps_ns, np.int64)
     kf_poses = np.asarray(keyframe_poses, np.float64)
     if len(kf_stamps) == 0:
@@ -165,8 +195,7 @@ def trajectory_at_odometry(
     error = np.column_stack([kf_poses[1:, :2] - reached[:, :2], wrap_angle_rad(kf_poses[1:, 2] - reached[:, 2])])
     blended = (k >= 0) & (k < len(kf_stamps) - 1)
     n, j = np.flatnonzero(blended), k[blended]
-    w = (stamps[n] - kf_stamps[j]) / (kf_stamps[j + 1] - kf_stamps[j])
-    out[n] = out[n] + w[:, None] * error[j]
+    out[n] = out[n] + _blend_weights(track, kf_stamps, n, j)[:, None] * error[j]
     out[:, 2] = wrap_angle_rad(out[:, 2])
     return Trajectory2D(stamps.copy(), out)
 

@@ -7,7 +7,14 @@ import pytest
 from slam.association import AssociationSettings
 from slam.errors import RecordError
 from slam.io import format_associations_csv, format_trunk_map_csv, format_trunk_map_geojson, local_to_geodetic
-from slam.keyframes import KeyframeSettings, OdometryTrack, is_keyframe, odometry_increment, trajectory_at_odometry
+from slam.keyframes import (
+    KeyframeSettings,
+    OdometryTrack,
+    _blend_weights,
+    is_keyframe,
+    odometry_increment,
+    trajectory_at_odometry,
+)
 from slam.landmarks import DiameterSettings
 from slam.localize import LocalizeSettings, PriorMapSettings, localize
 from slam.metrics import association_scores, ate, map_scores
@@ -75,9 +82,35 @@ def test_trajectory_at_every_odometry_stamp_follows_the_corrected_keyframes():
         track.at(int(stamps[-1]) + 1)
 
 
+def test_the_correction_between_keyframes_is_blended_in_as_the_odometry_moves():
+    """The correction between two keyframes goes where the odometry moved (its errors are the
+    wheels'): none while it stands still, all of a slip at once where the wheels read it. A
+    robot that stands for half the interval, then drives 0.3 m, its wheels reading 1.5 m it
+    did not go in one step (the second keyframe optimised to where it really is): within 0.15
+    m of the truth at every stamp (blended by time instead: 1.19 m just before the slip, and
+    up to 0.75 m off while it stands)."""
+    n = 101
+    stamps = np.arange(n, dtype=np.int64) * 10_000_000
+    truth_x = np.clip(np.arange(n) - 50, 0, None) * 0.006  # stands, then 0.3 m
+    odom_x = truth_x + np.where(np.arange(n) >= 80, 1.5, 0.0)  # the slip between stamps 79 and 80
+    track = OdometryTrack(_odometry_along(np.column_stack([odom_x, np.zeros(n), np.zeros(n)]), stamps))
+    kf = np.array([0, n - 1])
+    weights = _blend_weights(track, stamps[kf], np.arange(n), np.zeros(n, np.int64))
+    np.testing.assert_allclose(weights[:51], 0.0, atol=1e-12)  # standing still
+    np.testing.assert_allclose(weights[80] - weights[79], (1.5 + 0.006) / 1.8, atol=1e-12)  # the slip at once
+    got = trajectory_at_odometry(track, stamps[kf], np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0]])).poses_xyyaw
+    assert np.abs(got[:, 0] - truth_x).max() < 0.15 + 1e-9, np.abs(got[:, 0] - truth_x).max()
+    # with no motion at all in an interval, by time
+    still = OdometryTrack(_odometry_along(np.zeros((n, 3)), stamps))
+    np.testing.assert_allclose(
+        _blend_weights(still, stamps[kf], np.arange(n), np.zeros(n, np.int64)), np.arange(n) / 100
+    )
+
+
 def _trajectory_stamp_by_stamp(track, kf_stamps, kf_poses):
     """``trajectory_at_odometry`` as it was written before it took every stamp at once: each
-    stamp's pose composed with ``Pose2D`` (the reference the vectorised one must equal)."""
+    stamp's pose composed with ``Pose2D`` (the reference the vectorised one must equal), the
+    blend's weight of each stamp its own call."""
 
     def between(a, b):
         return Pose2D(*a).between(Pose2D(*b)).as_array()
@@ -85,13 +118,13 @@ def _trajectory_stamp_by_stamp(track, kf_stamps, kf_poses):
     kf_odom = np.array([track.at(int(s))[0] for s in kf_stamps])
     out = np.zeros_like(track.poses)
     k = np.searchsorted(kf_stamps, track.stamps_ns, side="right") - 1
-    for n, stamp in enumerate(track.stamps_ns):
+    for n in range(len(track.stamps_ns)):
         i = max(int(k[n]), 0)
         start = Pose2D(*kf_poses[i])
         pose = start.compose(Pose2D(*between(kf_odom[i], track.poses[n]))).as_array()
         if 0 <= k[n] < len(kf_stamps) - 1:
             j = i + 1
-            w = (stamp - kf_stamps[i]) / (kf_stamps[j] - kf_stamps[i])
+            w = _blend_weights(track, kf_stamps, np.array([n]), np.array([i]))[0]  # tested below
             reached = start.compose(Pose2D(*between(kf_odom[i], kf_odom[j]))).as_array()
             error = np.array([*(kf_poses[j][:2] - reached[:2]), float(wrap_angle_rad(kf_poses[j][2] - reached[2]))])
             pose = pose + w * error
