@@ -518,6 +518,8 @@ _PRIOR_MOVE_M = 1.0
 _GRID_XY_M = 0.05  # the correlative pose search's steps
 _GRID_YAW_RAD = math.radians(0.25)
 _IDENTITY = gtsam.Pose2()
+# candidate trunks of a prior map as the assignment takes them (AssociatingSlam._prior_arrays)
+_PriorArrays = tuple[NDArray[np.float64], NDArray[np.float64], tuple[NDArray[np.float64], NDArray[np.float64]] | None]
 _SEARCH_CANDIDATES = 4  # the coarse grid's best basins refined on the fine one
 
 
@@ -1296,7 +1298,7 @@ class AssociatingSlam:
         jac, q_acc = self._pose_chain()
         return jac @ self.slam.isam.marginalCovariance(pose_key(base)) @ jac.T + q_acc
 
-    def _prior_arrays(self, trunks: list[int]):
+    def _prior_arrays(self, trunks: list[int]) -> _PriorArrays:
         """The prior map's candidate ``trunks`` as the assignment takes them: (T, 2) their
         current estimates, (T, 2, 2) the map's covariances, and ``_width_model``'s."""
         points = np.array([self._landmark(t) for t in trunks])
@@ -1407,7 +1409,7 @@ class AssociatingSlam:
 
     def _fitted_to_prior(
         self, measurements: list[Measurement], pose: NDArray[np.float64], cov: NDArray[np.float64], trunks: list[int]
-    ):
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], int, _PriorArrays]:
         """``pose`` (3,) and its (3, 3) ``cov`` fitted (``fit_pose``, the pose its prior) to the
         detections that fit one of the prior map's ``trunks`` unambiguously from it (by
         ``prior_ambiguity_margin``): the pose and covariance after, how many fitted, and the
