@@ -1231,17 +1231,17 @@ class AssociatingSlam:
         cov = self._predicted_cov()
         if not trunks or cov is None:
             return []
-        points, point_covs, width_model = self._prior_arrays(trunks)  # once per keyframe
+        arrays = points, point_covs, width_model = self._prior_arrays(trunks)  # once per keyframe
         gates_of = self._prior_gates
         margin = self.settings.prior_ambiguity_margin
 
         def unambiguous(ms: list[Measurement], at_pose, at_cov, by: float = margin) -> list[tuple[int, int]]:
-            return self._prior_fits(ms, at_pose, at_cov, points, point_covs, width_model, by)
+            return self._prior_fits(ms, at_pose, at_cov, arrays, by)
 
         gates = gates_of(measurements)
 
         def misfit(at: NDArray[np.float64]) -> float:
-            return self._misfit(measurements, at, points, point_covs, width_model, gates)
+            return self._misfit(measurements, at, arrays, gates)
 
         first = unambiguous(measurements, pose, cov)
         if self._pose_hint is not None:
@@ -1315,18 +1315,25 @@ class AssociatingSlam:
         measurements: list[Measurement],
         pose: NDArray[np.float64],
         cov: NDArray[np.float64],
-        points: NDArray[np.float64],
-        point_covs: NDArray[np.float64],
-        width_model: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+        arrays: _PriorArrays,
         margin: float,
     ) -> list[tuple[int, int]]:
         """(detection index, point index) of the detections that fit one of the prior map's
-        trunks (``points`` (T, 2), ``point_covs`` (T, 2, 2), ``width_model``: ``_width_model``'s)
-        from ``pose`` (x, y, yaw) with its (3, 3) ``cov`` unambiguously: the best assignment with
-        such a detection on another trunk costs ``margin`` (d2) more (``assign_with_margins``)."""
-        costs = predicted_d2(measurements, pose, cov, points, point_covs)
-        costs += self._width_costs(measurements, pose, points, width_model)
+        trunks (``arrays``: ``_prior_arrays``') from ``pose`` (x, y, yaw) with its (3, 3) ``cov``
+        unambiguously: the best assignment with such a detection on another trunk costs
+        ``margin`` (d2) more (``assign_with_margins``)."""
+        costs = self._prior_costs(measurements, pose, cov, arrays)
         return [(i, j) for i, j, gap in assign_with_margins(costs, self._prior_gates(measurements)) if gap >= margin]
+
+    def _prior_costs(
+        self, measurements: list[Measurement], pose: NDArray[np.float64], cov: NDArray[np.float64], arrays: _PriorArrays
+    ) -> NDArray[np.float64]:
+        """(N, T) each detection's d2 to each of the prior map's trunks (``arrays``:
+        ``_prior_arrays``') from ``pose`` (x, y, yaw) with its (3, 3) ``cov``: bearing (and
+        range), plus the width cue's."""
+        points, point_covs, width_model = arrays
+        costs = predicted_d2(measurements, pose, cov, points, point_covs)
+        return costs + self._width_costs(measurements, pose, points, width_model)
 
     # ---- a start known only roughly ----------------------------------------------------------
     def _waits(self, measurements: list[Measurement]) -> bool:
@@ -1404,8 +1411,8 @@ class AssociatingSlam:
         trunks = self._active_prior_within(pose)
         if not trunks:
             return pose, cov, float(gates.sum())
-        pose, cov, _n, (points, point_covs, width_model) = self._fitted_to_prior(measurements, pose, cov, trunks)
-        return pose, cov, self._misfit(measurements, pose, points, point_covs, width_model, gates)
+        pose, cov, _n, arrays = self._fitted_to_prior(measurements, pose, cov, trunks)
+        return pose, cov, self._misfit(measurements, pose, arrays, gates)
 
     def _fitted_to_prior(
         self, measurements: list[Measurement], pose: NDArray[np.float64], cov: NDArray[np.float64], trunks: list[int]
@@ -1414,28 +1421,20 @@ class AssociatingSlam:
         detections that fit one of the prior map's ``trunks`` unambiguously from it (by
         ``prior_ambiguity_margin``): the pose and covariance after, how many fitted, and the
         trunks' ``_prior_arrays``."""
-        arrays = points, point_covs, width_model = self._prior_arrays(trunks)
-        margin = self.settings.prior_ambiguity_margin
-        first = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
+        arrays = points, point_covs, _width_model = self._prior_arrays(trunks)
+        first = self._prior_fits(measurements, pose, cov, arrays, self.settings.prior_ambiguity_margin)
         if first:
             matches = [(measurements[i], points[j], point_covs[j], _IDENTITY) for i, j in first]
             pose, cov = fit_pose(pose, cov, matches)
         return pose, cov, len(first), arrays
 
     def _misfit(
-        self,
-        measurements: list[Measurement],
-        at: NDArray[np.float64],
-        points: NDArray[np.float64],
-        point_covs: NDArray[np.float64],
-        width_model: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
-        gates: NDArray[np.float64],
+        self, measurements: list[Measurement], at: NDArray[np.float64], arrays: _PriorArrays, gates: NDArray[np.float64]
     ) -> float:
-        """The detections' best d2 to one of the trunks (``_prior_arrays``' ``points``,
-        ``point_covs``, ``width_model``) from ``at`` taken as exact, each capped at its gate
-        (``gates`` (N,)), summed: how well the keyframe fits the map from there."""
-        costs = predicted_d2(measurements, at, np.zeros((3, 3)), points, point_covs)
-        costs += self._width_costs(measurements, at, points, width_model)
+        """The detections' best d2 to one of the trunks (``arrays``: ``_prior_arrays``') from
+        ``at`` taken as exact, each capped at its gate (``gates`` (N,)), summed: how well the
+        keyframe fits the map from there."""
+        costs = self._prior_costs(measurements, at, np.zeros((3, 3)), arrays)
         return float(np.minimum(costs.min(axis=1), gates).sum())
 
     def associate_again(
@@ -1506,9 +1505,9 @@ class AssociatingSlam:
         trunks = self._active_prior_within(pose)
         if not trunks:
             return at, cov, 0
-        pose, cov, fitted, (points, point_covs, width_model) = self._fitted_to_prior(measurements, pose, cov, trunks)
+        pose, cov, fitted, arrays = self._fitted_to_prior(measurements, pose, cov, trunks)
         margin = self._fitted_margin() if fitted >= _MIN_POSE_FIT else self.settings.prior_ambiguity_margin
-        fits = self._prior_fits(measurements, pose, cov, points, point_covs, width_model, margin)
+        fits = self._prior_fits(measurements, pose, cov, arrays, margin)
         for i, j in fits:
             m, trunk = measurements[i], self._trunks[trunks[j]]
             assert trunk.trunk_id is not None

@@ -408,7 +408,7 @@ class LandmarkSlam:
                 self._pending[landmark_id] = rays
             else:
                 del self._pending[landmark_id]
-        values = self.isam.calculateEstimate()
+        values = self._current_values()
         for pose_id, xyyaw in starts.items():
             values.update(pose_key(pose_id), pose2(xyyaw))
         self._rebuild("a revision", values, counted=False)
